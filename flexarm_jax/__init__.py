@@ -1,0 +1,71 @@
+"""flexarm-jax: a differentiable JAX simulator of a single-link flexible arm under closed-loop control."""
+
+from .controllers import (
+    ADRC,
+    CONTROLLERS,
+    PID,
+    PIDDOB,
+    SMADRC,
+    ADRCGains,
+    PIDDOBGains,
+    PIDGains,
+    SMADRCGains,
+    make_controller,
+)
+from .params import (
+    PAPER_CONFIG,
+    PAPER_PLANT,
+    REALISTIC_CONFIG,
+    PlantParams,
+    SimConfig,
+    nominal_omega0,
+)
+from .scenarios import (
+    SCENARIOS,
+    FunctionReference,
+    FunctionSignal,
+    LogLinearMassProfile,
+    QuinticReference,
+    SampledReference,
+    SampledSignal,
+    Scenario,
+    make_scenario,
+)
+from .simulate import METRIC_NAMES, Metrics, SimResult, Trace, metrics_to_dict, simulate, simulate_batch
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ADRC",
+    "ADRCGains",
+    "CONTROLLERS",
+    "FunctionReference",
+    "FunctionSignal",
+    "LogLinearMassProfile",
+    "METRIC_NAMES",
+    "Metrics",
+    "PAPER_CONFIG",
+    "PAPER_PLANT",
+    "PID",
+    "PIDDOB",
+    "PIDDOBGains",
+    "PIDGains",
+    "PlantParams",
+    "QuinticReference",
+    "REALISTIC_CONFIG",
+    "SCENARIOS",
+    "SMADRC",
+    "SMADRCGains",
+    "SampledReference",
+    "SampledSignal",
+    "Scenario",
+    "SimConfig",
+    "SimResult",
+    "Trace",
+    "make_controller",
+    "make_scenario",
+    "metrics_to_dict",
+    "nominal_omega0",
+    "simulate",
+    "simulate_batch",
+]

@@ -1,0 +1,103 @@
+"""Physical parameters of the arm (SPEC 1) and static simulation settings.
+
+`PlantParams` is a pytree of floats (it can be traced, vmapped and differentiated);
+`SimConfig` is static configuration (mode switches and sizes): changing it recompiles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+
+FRICTION_MODES = ("exact", "smooth", "off")
+INNER_LOOPS = ("pd", "ideal")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlantParams:
+    """DC motor, gearbox and flexible link (Tables 1-2 of the article; SI units).
+
+    Attributes:
+      motor_inertia: J, kg m^2.
+      viscous_friction: v, N m s.
+      motor_constant: k (electromechanical constant x amplifier gain), N m / V.
+      coulomb_friction: Gamma_coul, N m (motor side).
+      nominal_tip_mass: m0, kg.
+      link_length: L, m.
+      link_stiffness: c, N m (the table's value, not 3 EI / L).
+      gear_ratio: n (not given in the article; assumed 50).
+      inner_loop_pole: a_m, rad/s (double pole of the inner PD loop).
+    """
+
+    motor_inertia: float = 6.87e-5
+    viscous_friction: float = 1.041e-3
+    motor_constant: float = 0.21
+    coulomb_friction: float = 119.7e-3
+    nominal_tip_mass: float = 0.05
+    link_length: float = 0.7
+    link_stiffness: float = 1.395
+    gear_ratio: float = 50.0
+    inner_loop_pole: float = 300.0
+
+    def omega0_squared(self, mass_ratio=1.0):
+        """Squared natural frequency c / (m L^2) of the link for tip mass ratio x m0, rad^2/s^2."""
+        return self.link_stiffness / (mass_ratio * self.nominal_tip_mass * self.link_length**2)
+
+
+def nominal_omega0(plant: PlantParams | None = None) -> float:
+    """Nominal natural frequency sqrt(c / (m0 L^2)) in rad/s (7.546 for the paper preset)."""
+    p = plant or PlantParams()
+    return math.sqrt(p.link_stiffness / (p.nominal_tip_mass * p.link_length**2))
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of one simulation (hashable; part of the jit cache key).
+
+    Attributes:
+      ts: control sample time Ts, s.
+      substeps: plant substeps S per control period (h = Ts / S).
+      friction: Coulomb friction model: "exact" (stick/slip), "smooth" (tanh), "off".
+      vmax: motor voltage limit in V, or None for no limit (paper preset).
+      inner_loop: "pd" (SPEC 5) or "ideal" (gearbox angle follows u exactly; motor not simulated).
+      divergence_threshold: |e| in rad above which a run is flagged diverged.
+      error_bound: B in rad of the bounded error B tanh(|e|/B) used by `iae_bounded`.
+    """
+
+    ts: float = 1e-3
+    substeps: int = 1
+    friction: str = "exact"
+    vmax: float | None = None
+    inner_loop: str = "pd"
+    divergence_threshold: float = 10.0
+    error_bound: float = 10.0
+
+    def __post_init__(self):
+        _check_positive("ts", self.ts, "a sample time in s, > 0")
+        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or self.substeps < 1:
+            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if self.friction not in FRICTION_MODES:
+            raise ValueError(f"friction must be one of {', '.join(FRICTION_MODES)}; got {self.friction!r}")
+        if self.inner_loop not in INNER_LOOPS:
+            raise ValueError(f"inner_loop must be one of {', '.join(INNER_LOOPS)}; got {self.inner_loop!r}")
+        if self.vmax is not None:
+            _check_positive("vmax", self.vmax, "a voltage limit in V, > 0, or None")
+        _check_positive("divergence_threshold", self.divergence_threshold, "an error in rad, > 0")
+        _check_positive("error_bound", self.error_bound, "an error in rad, > 0")
+
+
+def _check_positive(name, value, what):
+    try:
+        ok = math.isfinite(float(value)) and float(value) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be finite and > 0 ({what}); got {value!r}")
+
+
+PAPER_PLANT = PlantParams()
+PAPER_CONFIG = SimConfig()
+REALISTIC_CONFIG = SimConfig(vmax=10.0)

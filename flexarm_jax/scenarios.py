@@ -1,0 +1,236 @@
+"""Scenarios (SPEC 7): reference trajectory, tip disturbance d(t) and tip-mass profile.
+
+Every signal is a small pytree with a ``__call__(t)``; their numbers are traced, so changing
+an amplitude or a knot does not recompile. User signals can be given as sampled arrays
+(`SampledSignal`, `SampledReference`) or as JAX-traceable functions of t (`FunctionSignal`,
+`FunctionReference`, whose derivatives are taken exactly with forward-mode autodiff).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+SCENARIOS = ("tracking", "sine", "varying-mass")
+
+_dc = dataclasses.dataclass(frozen=True)
+
+
+def _static(**kw):
+    return dataclasses.field(metadata={"static": True}, **kw)
+
+
+# ----------------------------------------------------------------------------- references
+@jax.tree_util.register_dataclass
+@_dc
+class QuinticReference:
+    """Rest-to-rest quintic out and back (SPEC 7, assumed): r = A (q((t-t1)/Tm) - q((t-t2)/Tm)).
+
+    q(x) = 10 x^3 - 15 x^4 + 6 x^5 with x clipped to [0, 1]. Units: rad, s.
+    """
+
+    amplitude: float = 0.5
+    t_out: float = 1.0
+    t_back: float = 8.0
+    move_time: float = 2.0
+
+    def __call__(self, t):
+        """(r, dr/dt, d2r/dt2) at time t."""
+        r0, d0, dd0 = _quintic(t, self.t_out, self.move_time)
+        r1, d1, dd1 = _quintic(t, self.t_back, self.move_time)
+        a = self.amplitude
+        return a * (r0 - r1), a * (d0 - d1), a * (dd0 - dd1)
+
+
+def _quintic(t, t0, tm):
+    x = jnp.clip((t - t0) / tm, 0.0, 1.0)
+    inside = (t > t0) & (t < t0 + tm)
+    q = x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+    dq = jnp.where(inside, 30.0 * x**2 * (1.0 - x) ** 2 / tm, 0.0)
+    ddq = jnp.where(inside, 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / tm**2, 0.0)
+    return q, dq, ddq
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class SampledReference:
+    """Reference given as samples (linear interpolation; held constant outside the samples).
+
+    Derivatives are precomputed by finite differences (`from_samples`) or given explicitly.
+    """
+
+    times: Any
+    values: Any
+    first_derivative: Any
+    second_derivative: Any
+
+    @classmethod
+    def from_samples(cls, times, values):
+        times, values = _check_samples("reference", times, values)
+        d = np.gradient(values, times)
+        dd = np.gradient(d, times)
+        return cls(jnp.asarray(times), jnp.asarray(values), jnp.asarray(d), jnp.asarray(dd))
+
+    def __call__(self, t):
+        return (
+            jnp.interp(t, self.times, self.values),
+            jnp.interp(t, self.times, self.first_derivative),
+            jnp.interp(t, self.times, self.second_derivative),
+        )
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class FunctionReference:
+    """Reference r(t) from a JAX-traceable function; dr and ddr by forward-mode autodiff."""
+
+    fn: Callable = _static()
+
+    def __call__(self, t):
+        def dr(s):
+            return jax.jvp(self.fn, (s,), (jnp.ones_like(s),))[1]
+
+        r = self.fn(t)
+        return r, dr(t), jax.jvp(dr, (t,), (jnp.ones_like(t),))[1]
+
+
+# ---------------------------------------------------------------------------- disturbances
+@jax.tree_util.register_dataclass
+@_dc
+class PulseDisturbance:
+    """Impact pulse d(t) = amplitude for t_on <= t < t_off, else 0 (rad; d = F L / c)."""
+
+    amplitude: float = math.pi / 180.0
+    t_on: float = 6.0
+    t_off: float = 6.1
+
+    def __call__(self, t):
+        return jnp.where((t >= self.t_on) & (t < self.t_off), self.amplitude, 0.0)
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class SineDisturbance:
+    """d(t) = amplitude sin(angular_frequency t) (rad, rad/s)."""
+
+    amplitude: float = 0.1
+    angular_frequency: float = math.pi
+
+    def __call__(self, t):
+        return self.amplitude * jnp.sin(self.angular_frequency * t)
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class ConstantSignal:
+    """A constant signal (zero disturbance, or a constant mass-profile factor)."""
+
+    value: float = 0.0
+
+    def __call__(self, t):
+        return jnp.zeros_like(t) + self.value
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class SampledSignal:
+    """Signal from samples, linear interpolation, held constant outside the samples."""
+
+    times: Any
+    values: Any
+
+    @classmethod
+    def from_samples(cls, times, values, name="signal"):
+        times, values = _check_samples(name, times, values)
+        return cls(jnp.asarray(times), jnp.asarray(values))
+
+    def __call__(self, t):
+        return jnp.interp(t, self.times, self.values)
+
+
+@jax.tree_util.register_dataclass
+@_dc
+class FunctionSignal:
+    """Signal from a JAX-traceable function of t."""
+
+    fn: Callable = _static()
+
+    def __call__(self, t):
+        return self.fn(t)
+
+
+# ------------------------------------------------------------------------------ mass profile
+@jax.tree_util.register_dataclass
+@_dc
+class LogLinearMassProfile:
+    """Tip-mass factor (ratio to m0), log-linear between knots, constant outside them."""
+
+    times: Any
+    log_ratios: Any
+
+    @classmethod
+    def from_knots(cls, times, ratios):
+        times, ratios = _check_samples("mass_profile", times, ratios)
+        if np.any(ratios <= 0):
+            raise ValueError("mass_profile ratios must be > 0")
+        return cls(jnp.asarray(times), jnp.asarray(np.log(ratios)))
+
+    def __call__(self, t):
+        return jnp.exp(jnp.interp(t, self.times, self.log_ratios))
+
+
+VARYING_MASS_TIMES = (0.0, 2.0, 2.5, 5.0, 5.5, 9.0, 9.5, 12.0, 12.5, 15.0)
+VARYING_MASS_RATIOS = (1.0, 1.0, 0.1, 0.1, 18.0, 18.0, 4.0, 4.0, 0.1, 0.1)
+
+
+# ---------------------------------------------------------------------------------- scenario
+@jax.tree_util.register_dataclass
+@_dc
+class Scenario:
+    """Reference, disturbance d(t) (rad) and tip-mass factor m(t)/(mass_ratio m0).
+
+    ``duration`` (s) and ``name`` are static. The tip mass of a run is
+    ``mass_ratio * mass_profile(t) * m0``.
+    """
+
+    reference: Any = dataclasses.field(default_factory=QuinticReference)
+    disturbance: Any = dataclasses.field(default_factory=PulseDisturbance)
+    mass_profile: Any = dataclasses.field(default_factory=lambda: ConstantSignal(1.0))
+    duration: float = _static(default=15.0)
+    name: str = _static(default="custom")
+
+    def n_steps(self, ts: float) -> int:
+        """Number of control periods N = round(T / Ts)."""
+        return int(round(self.duration / ts))
+
+
+def make_scenario(name: str, duration: float = 15.0) -> Scenario:
+    """One of the SPEC 7 scenarios: "tracking", "sine" or "varying-mass"."""
+    if name not in SCENARIOS:
+        raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
+    if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a finite time in s, > 0; got {duration!r}")
+    if name == "sine":
+        return Scenario(disturbance=SineDisturbance(), duration=duration, name=name)
+    if name == "varying-mass":
+        mass = LogLinearMassProfile.from_knots(VARYING_MASS_TIMES, VARYING_MASS_RATIOS)
+        return Scenario(mass_profile=mass, duration=duration, name=name)
+    return Scenario(duration=duration, name=name)
+
+
+def _check_samples(name, times, values):
+    times = np.asarray(times, dtype=float)
+    values = np.asarray(values, dtype=float)
+    if times.ndim != 1 or times.shape != values.shape or times.size < 2:
+        raise ValueError(f"{name}: times and values must be 1-D arrays of the same length >= 2")
+    if not (np.all(np.isfinite(times)) and np.all(np.isfinite(values))):
+        raise ValueError(f"{name}: times and values must be finite")
+    if np.any(np.diff(times) <= 0):
+        raise ValueError(f"{name}: times must be strictly increasing")
+    return times, values

@@ -1,0 +1,352 @@
+"""The closed loop as one `jax.lax.scan` over control periods, with metrics (SPEC 3, 8).
+
+`simulate` runs one configuration; `simulate_batch` vmaps it over tip-mass ratios and/or gains.
+Both are jitted once per static configuration (controller modes, `SimConfig`, scenario duration
+and kind, trace on/off); gains, masses, eps and signal parameters are traced and never
+recompile.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .controllers import make_controller
+from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
+from .plant import (
+    InnerLoopState,
+    PlantState,
+    ideal_substep,
+    inner_loop_voltage,
+    measure,
+    plant_substep,
+)
+from .scenarios import Scenario, make_scenario
+
+METRIC_NAMES = (
+    "iae",
+    "iae_6_7",
+    "max_abs_error",
+    "max_abs_voltage",
+    "rms_voltage",
+    "tv_u",
+    "kappa_final",
+    "diverged",
+    "t_diverged",
+)
+
+
+class Metrics(NamedTuple):
+    """Per-run metrics (SPEC 8). Units: rad s, rad, V, rad.
+
+    After a divergence the metrics are those accumulated over the samples before it.
+    ``t_diverged`` is the time (s) of the first bad sample, -1 when the run did not diverge.
+    ``iae_bounded`` is Ts sum B tanh(|e_k| / B) over all N samples, counting B for every
+    sample from the divergence on: finite, large for unstable runs, a smooth tuning loss.
+    ``time_saturated`` is the time (s) the voltage limit was active (0 without a limit).
+    """
+
+    iae: jax.Array
+    iae_6_7: jax.Array
+    max_abs_error: jax.Array
+    max_abs_voltage: jax.Array
+    rms_voltage: jax.Array
+    tv_u: jax.Array
+    kappa_final: jax.Array
+    diverged: jax.Array
+    t_diverged: jax.Array
+    iae_bounded: jax.Array
+    time_saturated: jax.Array
+
+
+class Trace(NamedTuple):
+    """Sampled signals, one entry per sample t_1..t_N (rad, V, s).
+
+    ``u``, ``voltage`` and ``kappa`` are the values applied over the period ending at t.
+    ``theta_m`` is the gearbox output angle thm / n; ``valid`` is False from a divergence on
+    (the state is then frozen at the last good sample).
+    """
+
+    t: jax.Array
+    ref: jax.Array
+    theta_t: jax.Array
+    theta_m: jax.Array
+    u: jax.Array
+    voltage: jax.Array
+    kappa: jax.Array
+    error: jax.Array
+    mass_ratio: jax.Array
+    disturbance: jax.Array
+    valid: jax.Array
+
+
+class LoopState(NamedTuple):
+    """Everything the loop carries between periods: plant, outer controller, inner loop."""
+
+    plant: PlantState
+    controller: Any
+    inner: InnerLoopState
+
+
+class _Acc(NamedTuple):
+    iae: jax.Array
+    iae_6_7: jax.Array
+    max_e: jax.Array
+    max_v: jax.Array
+    sum_v2: jax.Array
+    n_good: jax.Array
+    tv_u: jax.Array
+    u_prev: jax.Array
+    kappa: jax.Array
+    diverged: jax.Array
+    t_div: jax.Array
+    iae_bounded: jax.Array
+    t_sat: jax.Array
+
+
+class SimResult(NamedTuple):
+    metrics: Metrics
+    trace: Trace | None
+
+
+def _float_dtype():
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
+
+
+def initial_loop_state(controller, gains) -> LoopState:
+    z = jnp.zeros((), _float_dtype())
+    return LoopState(PlantState(z, z, z, z), controller.init(gains), InnerLoopState(z, z))
+
+
+def sample_time(k, ts, substeps=1, j=0):
+    """t = (k S + j) h computed from integers (correctly rounded division, no accumulation)."""
+    steps_per_second = substeps / ts
+    return (k * substeps + j).astype(_float_dtype()) / steps_per_second
+
+
+def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: PlantParams, config, loop, k):
+    """One control period from t_k to t_{k+1}: sample, control, hold V, integrate S substeps.
+
+    Returns (new LoopState, outputs dict with u, voltage, voltage_raw, kappa).
+    """
+    ts, n_sub = config.ts, config.substeps
+    t_k = sample_time(k, ts)
+    meas = measure(plant, loop.plant)
+    ref = scenario.reference(t_k)
+    u, ctrl_state, info = controller.step(gains, loop.controller, meas.tip_angle, ref, ts)
+    if config.inner_loop == "pd":
+        v, v_raw, inner = inner_loop_voltage(plant, config, loop.inner, meas, u, ts)
+    else:
+        v = v_raw = jnp.zeros_like(u)
+        inner = loop.inner
+    h = ts / n_sub
+
+    def substep(state, j):
+        tt = sample_time(k, ts, n_sub, j)
+        w0sq = plant.omega0_squared(mass_ratio * scenario.mass_profile(tt))
+        d = scenario.disturbance(tt)
+        if config.inner_loop == "pd":
+            return plant_substep(plant, config, state, v, w0sq, d, h), None
+        return ideal_substep(plant, state, u, w0sq, d, h), None
+
+    if n_sub == 1:
+        pstate, _ = substep(loop.plant, jnp.zeros((), jnp.int32))
+    else:
+        pstate, _ = jax.lax.scan(substep, loop.plant, jnp.arange(n_sub, dtype=jnp.int32))
+    outputs = {"u": u, "voltage": v, "voltage_raw": v_raw, "kappa": info["kappa"]}
+    return LoopState(pstate, ctrl_state, inner), outputs
+
+
+def _window_bounds(ts, lo, hi):
+    """Integer sample indices k with lo < k Ts <= hi."""
+    tol = 1e-9
+    return math.floor(lo / ts + tol) + 1, math.floor(hi / ts + tol)
+
+
+def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig, trace: bool):
+    ts = config.ts
+    n_steps = scenario.n_steps(ts)
+    dtype = _float_dtype()
+    mass_ratio = jnp.asarray(mass_ratio, dtype)
+    k_lo, k_hi = _window_bounds(ts, 6.0, 7.0)
+    bound = config.error_bound
+    zero = jnp.zeros((), dtype)
+    acc0 = _Acc(
+        *(zero,) * 8,
+        zero,
+        jnp.zeros((), bool),
+        jnp.asarray(-1.0, dtype),
+        zero,
+        zero,
+    )
+
+    def body(carry, k):
+        loop, acc = carry
+        new_loop, out = one_period(controller, gains, scenario, mass_ratio, plant, config, loop, k)
+        k1 = k + 1
+        t1 = sample_time(k1, ts)
+        r1 = scenario.reference(t1)[0]
+        tip = new_loop.plant.tht
+        e = r1 - tip
+        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new_loop)]))
+        bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
+        good = ~acc.diverged & ~bad
+        newly = ~acc.diverged & bad
+        e_safe = jnp.where(good, e, 0.0)
+        ae = jnp.abs(e_safe)
+        u = jnp.where(good, out["u"], acc.u_prev)
+        v = jnp.where(good, out["voltage"], 0.0)
+        in_window = (k1 >= k_lo) & (k1 <= k_hi)
+        saturated = (
+            jnp.zeros((), bool)
+            if config.vmax is None
+            else jnp.abs(out["voltage_raw"]) >= config.vmax
+        )
+        acc = _Acc(
+            iae=acc.iae + ts * ae,
+            iae_6_7=acc.iae_6_7 + jnp.where(in_window, ts * ae, 0.0),
+            max_e=jnp.maximum(acc.max_e, ae),
+            max_v=jnp.maximum(acc.max_v, jnp.abs(v)),
+            sum_v2=acc.sum_v2 + v**2,
+            n_good=acc.n_good + good,
+            tv_u=acc.tv_u + jnp.where(good & (k > 0), jnp.abs(u - acc.u_prev), 0.0),
+            u_prev=u,
+            kappa=jnp.where(good, out["kappa"], acc.kappa),
+            diverged=acc.diverged | bad,
+            t_div=jnp.where(newly, t1, acc.t_div),
+            iae_bounded=acc.iae_bounded
+            + ts * jnp.where(good, bound * jnp.tanh(ae / bound), bound),
+            t_sat=acc.t_sat + jnp.where(good & saturated, ts, 0.0),
+        )
+        loop = jax.tree.map(lambda a, b: jnp.where(good, a, b), new_loop, loop)
+        if not trace:
+            return (loop, acc), None
+        t_tr = sample_time(k, ts)
+        rec = Trace(
+            t=t1,
+            ref=r1,
+            theta_t=loop.plant.tht,
+            theta_m=loop.plant.thm / plant.gear_ratio,
+            u=u,
+            voltage=v,
+            kappa=acc.kappa,
+            error=e_safe,
+            mass_ratio=mass_ratio * scenario.mass_profile(t_tr),
+            disturbance=scenario.disturbance(t_tr),
+            valid=good,
+        )
+        return (loop, acc), rec
+
+    loop0 = initial_loop_state(controller, gains)
+    (_, acc), rec = jax.lax.scan(body, (loop0, acc0), jnp.arange(n_steps, dtype=jnp.int32))
+    metrics = Metrics(
+        iae=acc.iae,
+        iae_6_7=acc.iae_6_7,
+        max_abs_error=acc.max_e,
+        max_abs_voltage=acc.max_v,
+        rms_voltage=jnp.sqrt(acc.sum_v2 / jnp.maximum(acc.n_good, 1.0)),
+        tv_u=acc.tv_u,
+        kappa_final=acc.kappa,
+        diverged=acc.diverged,
+        t_diverged=acc.t_div,
+        iae_bounded=acc.iae_bounded,
+        time_saturated=acc.t_sat,
+    )
+    return SimResult(metrics, rec)
+
+
+_STATIC = ("config", "trace")
+_simulate_jit = jax.jit(_simulate, static_argnames=_STATIC)
+_batch_mass = jax.jit(
+    jax.vmap(_simulate, in_axes=(None, None, None, 0, None, None, None)), static_argnums=(5, 6)
+)
+_batch_gains = jax.jit(
+    jax.vmap(_simulate, in_axes=(None, 0, None, 0, None, None, None)), static_argnums=(5, 6)
+)
+
+
+def _resolve(controller, gains, scenario):
+    if isinstance(controller, str):
+        controller = make_controller(controller)
+    gains = controller.default_gains() if gains is None else controller.make_gains(gains)
+    if isinstance(scenario, str):
+        scenario = make_scenario(scenario)
+    return controller, gains, scenario
+
+
+def _check_mass_ratio(mass_ratio, name="mass_ratio"):
+    if isinstance(mass_ratio, jax.core.Tracer):
+        return
+    arr = np.asarray(mass_ratio, dtype=float)
+    if arr.size == 0:
+        raise ValueError(f"{name} must not be empty")
+    if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
+        raise ValueError(f"{name} must be finite and > 0 (tip mass / m0); got {mass_ratio!r}")
+
+
+def simulate(
+    controller="sm-adrc",
+    gains=None,
+    scenario="tracking",
+    mass_ratio=1.0,
+    *,
+    plant: PlantParams = PAPER_PLANT,
+    config: SimConfig = PAPER_CONFIG,
+    trace: bool = False,
+) -> SimResult:
+    """Simulate one closed-loop run; jit-compiled, differentiable in ``gains`` and ``mass_ratio``.
+
+    Args:
+      controller: a controller object (`PID`, `PIDDOB`, `ADRC`, `SMADRC`) or its name.
+      gains: the controller's gains NamedTuple or a mapping of names; None = paper gains.
+      scenario: a `Scenario` or one of "tracking", "sine", "varying-mass".
+      mass_ratio: tip mass / m0 (multiplies the scenario's mass profile).
+      plant: physical parameters; config: static settings (friction, substeps, vmax, ...).
+      trace: also return the sampled signals.
+    """
+    controller, gains, scenario = _resolve(controller, gains, scenario)
+    _check_mass_ratio(mass_ratio)
+    return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
+
+
+def simulate_batch(
+    controller="sm-adrc",
+    gains=None,
+    scenario="tracking",
+    mass_ratios=(1.0,),
+    *,
+    gains_batched: bool = False,
+    plant: PlantParams = PAPER_PLANT,
+    config: SimConfig = PAPER_CONFIG,
+    trace: bool = False,
+) -> SimResult:
+    """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` every gain
+    leaf also has a leading axis B (pair i runs gains[i] at mass_ratios[i])."""
+    controller, gains, scenario = _resolve(controller, gains, scenario)
+    _check_mass_ratio(mass_ratios, "mass_ratios")
+    dtype = _float_dtype()
+    mass_ratios = jnp.atleast_1d(jnp.asarray(mass_ratios, dtype))
+    if gains_batched:
+        gains = jax.tree.map(lambda g: jnp.asarray(g, dtype), gains)
+        return _batch_gains(controller, gains, scenario, mass_ratios, plant, config, trace)
+    return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
+
+
+def metrics_to_dict(metrics: Metrics, index=None) -> dict:
+    """Plain-Python metrics (one run, or run ``index`` of a batch); t_diverged None if stable."""
+    out = {}
+    for name, value in metrics._asdict().items():
+        arr = np.asarray(value if index is None else value[index])
+        out[name] = bool(arr) if arr.dtype == bool else float(arr)
+    if not out["diverged"]:
+        out["t_diverged"] = None
+    return out
+
+
+def is_concrete_number(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
