@@ -29,3 +29,12 @@ format: $(STAMP)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache results
+
+tune: $(STAMP)
+	$(PY) optimize/tune_gains.py
+
+reproduce: $(STAMP)
+	$(VENV)/bin/flexarm reproduce --out docs --preset both
+
+bench: $(STAMP)
+	$(PY) benchmarks/run.py
