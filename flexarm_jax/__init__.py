@@ -1,4 +1,4 @@
-"""flexarm-jax: a differentiable JAX simulator of a single-link flexible arm under closed-loop control."""
+"""flexarm-jax: differentiable JAX simulator of a single-link flexible arm in closed loop."""
 
 from .controllers import (
     ADRC,
@@ -31,30 +31,38 @@ from .scenarios import (
     Scenario,
     make_scenario,
 )
-from .simulate import METRIC_NAMES, Metrics, SimResult, Trace, metrics_to_dict, simulate, simulate_batch
+from .simulate import (
+    METRIC_NAMES,
+    Metrics,
+    SimResult,
+    Trace,
+    metrics_to_dict,
+    simulate,
+    simulate_batch,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "ADRC",
-    "ADRCGains",
     "CONTROLLERS",
-    "FunctionReference",
-    "FunctionSignal",
-    "LogLinearMassProfile",
     "METRIC_NAMES",
-    "Metrics",
     "PAPER_CONFIG",
     "PAPER_PLANT",
     "PID",
     "PIDDOB",
+    "REALISTIC_CONFIG",
+    "SCENARIOS",
+    "SMADRC",
+    "ADRCGains",
+    "FunctionReference",
+    "FunctionSignal",
+    "LogLinearMassProfile",
+    "Metrics",
     "PIDDOBGains",
     "PIDGains",
     "PlantParams",
     "QuinticReference",
-    "REALISTIC_CONFIG",
-    "SCENARIOS",
-    "SMADRC",
     "SMADRCGains",
     "SampledReference",
     "SampledSignal",

@@ -57,7 +57,7 @@ class PIDDOBGains(NamedTuple):
 
 
 class ADRCGains(NamedTuple):
-    """Linear ADRC: controller bandwidth wc (rad/s), observer bandwidth wo (rad/s), b_hat (1/s^2)."""
+    """Linear ADRC: controller bandwidth wc, observer bandwidth wo (rad/s), b_hat (1/s^2)."""
 
     wc: float = 5.0
     wo: float = 40.0

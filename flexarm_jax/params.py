@@ -77,12 +77,20 @@ class SimConfig:
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")
-        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or self.substeps < 1:
+        if (
+            not isinstance(self.substeps, int)
+            or isinstance(self.substeps, bool)
+            or self.substeps < 1
+        ):
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
         if self.friction not in FRICTION_MODES:
-            raise ValueError(f"friction must be one of {', '.join(FRICTION_MODES)}; got {self.friction!r}")
+            raise ValueError(
+                f"friction must be one of {', '.join(FRICTION_MODES)}; got {self.friction!r}"
+            )
         if self.inner_loop not in INNER_LOOPS:
-            raise ValueError(f"inner_loop must be one of {', '.join(INNER_LOOPS)}; got {self.inner_loop!r}")
+            raise ValueError(
+                f"inner_loop must be one of {', '.join(INNER_LOOPS)}; got {self.inner_loop!r}"
+            )
         if self.vmax is not None:
             _check_positive("vmax", self.vmax, "a voltage limit in V, > 0, or None")
         _check_positive("divergence_threshold", self.divergence_threshold, "an error in rad, > 0")

@@ -11,7 +11,7 @@ from .params import PlantParams, SimConfig
 
 
 class PlantState(NamedTuple):
-    """Motor angle thm (rad, motor side), motor speed wm (rad/s), tip angle tht (rad), tip speed wt."""
+    """Motor angle thm (rad, motor side), speed wm (rad/s), tip angle tht (rad), tip speed wt."""
 
     thm: jax.Array
     wm: jax.Array

@@ -207,7 +207,7 @@ class Scenario:
 
     def n_steps(self, ts: float) -> int:
         """Number of control periods N = round(T / Ts)."""
-        return int(round(self.duration / ts))
+        return round(self.duration / ts)
 
 
 def make_scenario(name: str, duration: float = 15.0) -> Scenario:

@@ -129,7 +129,9 @@ def sample_time(k, ts, substeps=1, j=0):
     return (k * substeps + j).astype(_float_dtype()) / steps_per_second
 
 
-def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: PlantParams, config, loop, k):
+def one_period(
+    controller, gains, scenario: Scenario, mass_ratio, plant: PlantParams, config, loop, k
+):
     """One control period from t_k to t_{k+1}: sample, control, hold V, integrate S substeps.
 
     Returns (new LoopState, outputs dict with u, voltage, voltage_raw, kappa).
@@ -219,8 +221,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             kappa=jnp.where(good, out["kappa"], acc.kappa),
             diverged=acc.diverged | bad,
             t_div=jnp.where(newly, t1, acc.t_div),
-            iae_bounded=acc.iae_bounded
-            + ts * jnp.where(good, bound * jnp.tanh(ae / bound), bound),
+            iae_bounded=acc.iae_bounded + ts * jnp.where(good, bound * jnp.tanh(ae / bound), bound),
             t_sat=acc.t_sat + jnp.where(good & saturated, ts, 0.0),
         )
         loop = jax.tree.map(lambda a, b: jnp.where(good, a, b), new_loop, loop)

@@ -43,13 +43,20 @@ C_STIFF = 1.395
 A_M = 300.0
 T_FINAL = 15.0
 
-OMEGA0_SQ_NOM = C_STIFF / (M0 * L_LINK ** 2)
+OMEGA0_SQ_NOM = C_STIFF / (M0 * L_LINK**2)
 
 PAPER_GAINS = {
-    "kp": 1.3, "ki": 6.02, "kd": 0.26,
+    "kp": 1.3,
+    "ki": 6.02,
+    "kd": 0.26,
     "wq": 40.0,
-    "wc": 5.0, "wo": 40.0, "bhat": 56.94,
-    "eta": 5.0, "lam": 0.02, "lam2": 0.02, "kappa0": 1.0,
+    "wc": 5.0,
+    "wo": 40.0,
+    "bhat": 56.94,
+    "eta": 5.0,
+    "lam": 0.02,
+    "lam2": 0.02,
+    "kappa0": 1.0,
 }
 
 # reference
@@ -71,9 +78,9 @@ MASS_R = np.array([1.0, 1.0, 0.1, 0.1, 18.0, 18.0, 4.0, 4.0, 0.1, 0.1])
 # ---------------------------------------------------------------- reference
 def _quintic(x):
     """q, dq/dx, d2q/dx2 for x already clipped to [0, 1] (arrays)."""
-    q = x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)
-    dq = 30.0 * x ** 2 - 60.0 * x ** 3 + 30.0 * x ** 4
-    ddq = 60.0 * x - 180.0 * x ** 2 + 120.0 * x ** 3
+    q = x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+    dq = 30.0 * x**2 - 60.0 * x**3 + 30.0 * x**4
+    ddq = 60.0 * x - 180.0 * x**2 + 120.0 * x**3
     return q, dq, ddq
 
 
@@ -87,7 +94,7 @@ def reference(t):
     q2, dq2, ddq2 = _quintic(x2)
     r = REF_A * (q1 - q2)
     dr = REF_A * (dq1 - dq2) / REF_TM
-    ddr = REF_A * (ddq1 - ddq2) / REF_TM ** 2
+    ddr = REF_A * (ddq1 - ddq2) / REF_TM**2
     return r, dr, ddr
 
 
@@ -114,7 +121,7 @@ def _scenario_arrays(scenario, mass_ratio, tt):
         d = _pulse(tt)
     else:
         raise ValueError(f"unknown scenario {scenario!r}")
-    w2 = C_STIFF / (m * L_LINK ** 2)
+    w2 = C_STIFF / (m * L_LINK**2)
     return w2, d
 
 
@@ -130,10 +137,24 @@ def _sign_exact(s):
 
 
 # ---------------------------------------------------------------- simulation
-def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *, n_steps=None,
-                       ts=1e-3, substeps=1, friction="exact", vmax=None, gear_ratio=50.0,
-                       sign="exact", eps=0.01, gain_law="eq24", surface="eta_e1_plus_e2",
-                       divergence_threshold=10.0) -> dict:
+def simulate_reference(
+    controller,
+    gains,
+    scenario="tracking",
+    mass_ratio=1.0,
+    *,
+    n_steps=None,
+    ts=1e-3,
+    substeps=1,
+    friction="exact",
+    vmax=None,
+    gear_ratio=50.0,
+    sign="exact",
+    eps=0.01,
+    gain_law="eq24",
+    surface="eta_e1_plus_e2",
+    divergence_threshold=10.0,
+) -> dict:
     if controller not in ("pid", "pid-dob", "adrc", "sm-adrc"):
         raise ValueError(f"unknown controller {controller!r}")
     if friction not in ("exact", "smooth", "off"):
@@ -153,14 +174,14 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
     S = int(substeps)
     h = ts / S
     n = float(gear_ratio)
-    N = int(round(T_FINAL / ts)) if n_steps is None else int(n_steps)
+    N = round(T_FINAL / ts) if n_steps is None else int(n_steps)
     mass_ratio = float(mass_ratio)
 
     # --- time grids (integer k, never accumulated)
     k_all = np.arange(N + 1, dtype=np.float64)
-    t_all = k_all * ts                                      # t_0 .. t_N
+    t_all = k_all * ts  # t_0 .. t_N
     r_all, dr_all, ddr_all = reference(t_all)
-    tt = t_all[:N, None] + np.arange(S, dtype=np.float64)[None, :] * h   # (N, S)
+    tt = t_all[:N, None] + np.arange(S, dtype=np.float64)[None, :] * h  # (N, S)
     w2_arr, d_arr = _scenario_arrays(scenario, mass_ratio, tt)
     w2_list = w2_arr.tolist()
     d_list = d_arr.tolist()
@@ -171,7 +192,7 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
 
     # --- constants
     bm = K_MOTOR / J
-    km1 = A_M ** 2
+    km1 = A_M**2
     km2 = 2.0 * A_M
     denom = 1.0 + h * V_VISC / J
     lam_f = (h * GAMMA_COUL / J) / denom
@@ -190,7 +211,7 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
     k2 = 2.0 * wc
     b1 = 3.0 * wo
     b2 = 3.0 * wo * wo
-    b3 = wo ** 3
+    b3 = wo**3
     w0n2 = OMEGA0_SQ_NOM
     wq2 = wq * wq
 
@@ -210,7 +231,6 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
     is_pid = controller == "pid"
     is_dob = controller == "pid-dob"
     is_adrc = controller == "adrc"
-    is_sm = controller == "sm-adrc"
     exact_sign = sign == "exact"
     surf_std = surface == "eta_e1_plus_e2"
 
@@ -218,8 +238,8 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
         r = r_list[k]
         dr = dr_list[k]
         # ---- sensors at t_k (ideal)
-        coup = c * (thm / n - tht)          # strain gauge
-        y = thm / n - coup / c              # tip angle from the strain gauge
+        coup = c * (thm / n - tht)  # strain gauge
+        y = thm / n - coup / c  # tip angle from the strain gauge
         kappa = 0.0
         # ---- outer loop
         if is_pid or is_dob:
@@ -253,9 +273,11 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
                 sg = _sign_exact(s) if exact_sign else math.tanh(s / eps)
                 u = (u0 - z3 - kappa * sg) / bhat
             ep = y - z1
-            z1, z2, z3 = (z1 + ts * (z2 + b1 * ep),
-                          z2 + ts * (z3 + b2 * ep + bhat * u),
-                          z3 + ts * b3 * ep)
+            z1, z2, z3 = (
+                z1 + ts * (z2 + b1 * ep),
+                z2 + ts * (z3 + b2 * ep + bhat * u),
+                z3 + ts * b3 * ep,
+            )
         # ---- inner loop
         thr = n * u
         dthr = 0.0 if k == 0 else (thr - thr_prev) / ts
@@ -280,7 +302,7 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
                     wm = wf - lam_f
                 elif wf < -lam_f:
                     wm = wf + lam_f
-                elif wf != wf:          # nan propagates
+                elif wf != wf:  # nan propagates
                     wm = wf
                 else:
                     wm = 0.0
@@ -329,7 +351,7 @@ def simulate_reference(controller, gains, scenario="tracking", mass_ratio=1.0, *
         "iae_6_7": float(ts * abs_e[mask67].sum()),
         "max_abs_error": float(abs_e.max()) if Ng else nan,
         "max_abs_voltage": float(np.abs(v_a).max()) if Ng else nan,
-        "rms_voltage": float(np.sqrt(np.mean(v_a ** 2))) if Ng else nan,
+        "rms_voltage": float(np.sqrt(np.mean(v_a**2))) if Ng else nan,
         "tv_u": float(np.abs(np.diff(u_a)).sum()) if Ng > 1 else 0.0,
         "kappa_final": float(kap_a[-1]) if Ng else nan,
         "diverged": bool(diverged),
@@ -346,20 +368,28 @@ if __name__ == "__main__":
             out = simulate_reference(ctrl, {}, scen)
             dt = time.perf_counter() - t0
             res[ctrl] = out
-            print(f"{scen:9s} {ctrl:8s} IAE={out['iae']:.6g} IAE(6,7)={out['iae_6_7']:.6g} "
-                  f"max|e|={out['max_abs_error']:.4g} max|V|={out['max_abs_voltage']:.4g} "
-                  f"rmsV={out['rms_voltage']:.4g} TV(u)={out['tv_u']:.4g} "
-                  f"kappa_end={out['kappa_final']:.3g} diverged={out['diverged']} "
-                  f"({dt * 1e3:.0f} ms)")
+            print(
+                f"{scen:9s} {ctrl:8s} IAE={out['iae']:.6g} IAE(6,7)={out['iae_6_7']:.6g} "
+                f"max|e|={out['max_abs_error']:.4g} max|V|={out['max_abs_voltage']:.4g} "
+                f"rmsV={out['rms_voltage']:.4g} TV(u)={out['tv_u']:.4g} "
+                f"kappa_end={out['kappa_final']:.3g} diverged={out['diverged']} "
+                f"({dt * 1e3:.0f} ms)"
+            )
         sm = res["sm-adrc"]["iae"]
-        print(f"{scen:9s} IAE ratios to SM-ADRC: "
-              + ", ".join(f"{c}={res[c]['iae'] / sm:.3g}" for c in ctrls[:3]))
+        print(
+            f"{scen:9s} IAE ratios to SM-ADRC: "
+            + ", ".join(f"{c}={res[c]['iae'] / sm:.3g}" for c in ctrls[:3])
+        )
     for ctrl in ("adrc", "sm-adrc"):
         for mr in (0.1, 4.0):
             out = simulate_reference(ctrl, {}, "tracking", mr)
-            print(f"tracking  {ctrl:8s} mass_ratio={mr}: IAE={out['iae']:.6g} "
-                  f"diverged={out['diverged']} t_div={out['t_diverged']}")
+            print(
+                f"tracking  {ctrl:8s} mass_ratio={mr}: IAE={out['iae']:.6g} "
+                f"diverged={out['diverged']} t_div={out['t_diverged']}"
+            )
     for ctrl in ("adrc", "sm-adrc"):
         out = simulate_reference(ctrl, {}, "varying-mass")
-        print(f"varying   {ctrl:8s}: IAE={out['iae']:.6g} max|e|={out['max_abs_error']:.4g} "
-              f"diverged={out['diverged']} t_div={out['t_diverged']}")
+        print(
+            f"varying   {ctrl:8s}: IAE={out['iae']:.6g} max|e|={out['max_abs_error']:.4g} "
+            f"diverged={out['diverged']} t_div={out['t_diverged']}"
+        )

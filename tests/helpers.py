@@ -1,0 +1,49 @@
+"""Shared test helpers: the linearised one-period map of the real simulator."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+import flexarm_jax as fj
+from flexarm_jax.simulate import initial_loop_state, one_period
+
+
+def _started(loop):
+    """The loop state after the first sample: derivative terms active."""
+    one = jnp.ones(())
+    loop = loop._replace(inner=loop.inner._replace(started=one))
+    ctrl = loop.controller
+    if hasattr(ctrl, "started"):
+        ctrl = ctrl._replace(started=one)
+    if hasattr(ctrl, "pid"):
+        ctrl = ctrl._replace(pid=ctrl.pid._replace(started=one))
+    return loop._replace(controller=ctrl)
+
+
+def one_period_jacobian(controller, gains, mass_ratio, config, scenario=None):
+    """Jacobian of the discrete one-period map around rest (reference 0 for t < 1 s)."""
+    scenario = scenario or fj.make_scenario("tracking")
+    x0, unravel = ravel_pytree(_started(initial_loop_state(controller, gains)))
+
+    def step(x):
+        new, _ = one_period(
+            controller,
+            gains,
+            scenario,
+            mass_ratio,
+            fj.PAPER_PLANT,
+            config,
+            unravel(x),
+            jnp.int32(1),
+        )
+        return ravel_pytree(new)[0]
+
+    return np.asarray(jax.jacfwd(step)(x0))
+
+
+def continuous_poles(jacobian, ts):
+    """Continuous-time equivalents log(z)/Ts of the discrete eigenvalues, dropping z = 0 and 1."""
+    z = np.linalg.eigvals(jacobian).astype(complex)
+    keep = (np.abs(z) > 1e-9) & (np.abs(z - 1.0) > 1e-12)
+    return np.log(z[keep]) / ts

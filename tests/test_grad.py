@@ -1,0 +1,82 @@
+"""Gradients of IAE with respect to every gain: reverse mode vs central finite differences."""
+
+import jax
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import flexarm_jax as fj
+
+SMOOTH = fj.SimConfig(friction="smooth")
+TRACKING = fj.make_scenario("tracking")
+
+CASES = [
+    (fj.PID(), ("kp", "ki", "kd")),
+    (fj.PIDDOB(), ("kp", "ki", "kd", "wq")),
+    (fj.ADRC(), ("wc", "wo", "bhat")),
+    (fj.SMADRC(sign="smooth", eps=0.01), ("wc", "wo", "bhat", "eta", "lam")),
+    (fj.SMADRC(sign="smooth", eps=0.01, gain_law="eq31"), ("lam2",)),
+    (fj.SMADRC(sign="smooth", eps=0.01, gain_law="constant"), ("kappa0",)),
+]
+
+
+def _iae(controller):
+    def f(gains):
+        return fj.simulate(controller, gains, TRACKING, 1.0, config=SMOOTH).metrics.iae
+
+    return jax.jit(f)
+
+
+@pytest.mark.parametrize("controller,names", CASES, ids=lambda c: getattr(c, "name", None))
+def test_gradient_matches_central_differences(controller, names):
+    """Full 15 s horizon, float64, smooth sign and friction: relative error < 1e-4."""
+    f = _iae(controller)
+    gains = controller.default_gains()
+    grad = jax.grad(f)(gains)
+    for name in names:
+        g0 = getattr(gains, name)
+        h = 1e-6 * abs(g0)  # |e| has kinks at zero crossings: keep the step small
+        up = float(f(gains._replace(**{name: g0 + h})))
+        down = float(f(gains._replace(**{name: g0 - h})))
+        fd = (up - down) / (2 * h)
+        ad = float(getattr(grad, name))
+        assert abs(ad) > 0, name
+        assert abs(ad - fd) <= 1e-4 * abs(fd), (name, ad, fd)
+
+
+def test_check_grads_short_horizon():
+    """jax.test_util.check_grads (forward and reverse mode) on a 2 s run of SM-ADRC."""
+    controller = fj.SMADRC(sign="smooth", eps=0.05)
+    scenario = fj.make_scenario("tracking", duration=2.0)
+
+    def f(wc, wo, bhat):
+        g = fj.SMADRCGains(wc=wc, wo=wo, bhat=bhat)
+        return fj.simulate(controller, g, scenario, 1.0, config=SMOOTH).metrics.iae
+
+    check_grads(f, (5.0, 40.0, 56.94), order=1, modes=("fwd", "rev"), eps=1e-4, rtol=1e-3)
+
+
+def test_grad_of_other_metrics_and_mass_ratio():
+    controller = fj.ADRC()
+    scenario = fj.make_scenario("tracking", duration=3.0)
+
+    def f(gains, mass_ratio):
+        m = fj.simulate(controller, gains, scenario, mass_ratio, config=SMOOTH).metrics
+        return m.rms_voltage + m.max_abs_error + m.tv_u
+
+    g, dm = jax.grad(f, argnums=(0, 1))(controller.default_gains(), 1.5)
+    assert all(np.isfinite(float(x)) and float(x) != 0 for x in g)
+    h = 1e-6
+    fd = (f(controller.default_gains(), 1.5 + h) - f(controller.default_gains(), 1.5 - h)) / (2 * h)
+    assert float(dm) == pytest.approx(float(fd), rel=1e-4)
+
+
+@pytest.mark.parametrize("name", ["pid", "pid-dob", "adrc", "sm-adrc"])
+def test_exact_modes_differentiate_without_nan(name):
+    controller = fj.make_controller(name)
+
+    def f(gains):
+        return fj.simulate(controller, gains, TRACKING, 1.0).metrics.iae
+
+    grad = jax.grad(f)(controller.default_gains())
+    assert all(np.isfinite(float(x)) for x in grad)

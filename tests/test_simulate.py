@@ -1,0 +1,214 @@
+"""Closed-loop simulation: agreement with the independent NumPy implementation, substep
+convergence, vmap vs loop, divergence handling, scenarios and time stamps."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from reference_numpy import simulate_reference
+
+import flexarm_jax as fj
+from flexarm_jax.scenarios import (
+    FunctionReference,
+    PulseDisturbance,
+    QuinticReference,
+    SampledReference,
+    SampledSignal,
+    Scenario,
+)
+from flexarm_jax.simulate import sample_time
+
+NAMES = ("pid", "pid-dob", "adrc", "sm-adrc")
+
+
+def _jax_run(name, scenario="tracking", mass_ratio=1.0, controller=None, **config):
+    ctrl = controller or fj.make_controller(name)
+    return fj.simulate(ctrl, None, scenario, mass_ratio, config=fj.SimConfig(**config), trace=True)
+
+
+@pytest.mark.parametrize("name", ["pid", "pid-dob", "adrc"])
+@pytest.mark.parametrize("scenario", ["tracking", "sine", "varying-mass"])
+def test_traces_match_numpy_reference(name, scenario):
+    """Linear controllers: tip-angle traces agree with the NumPy loop to 1e-8 rad."""
+    mass_ratio = 1.0 if scenario != "varying-mass" else 0.5
+    res = _jax_run(name, scenario, mass_ratio)
+    ref = simulate_reference(name, {}, scenario, mass_ratio)
+    if ref["diverged"]:  # both must agree on the divergence sample and on the good samples
+        assert bool(res.metrics.diverged)
+        assert float(res.metrics.t_diverged) == pytest.approx(ref["t_diverged"])
+    n = len(ref["theta_t"])
+    np.testing.assert_allclose(np.asarray(res.trace.theta_t)[:n], ref["theta_t"], atol=1e-8, rtol=0)
+    np.testing.assert_allclose(
+        np.asarray(res.trace.voltage)[:n], ref["voltage"], atol=1e-5, rtol=1e-6
+    )
+    assert float(res.metrics.iae) == pytest.approx(ref["iae"], rel=1e-7)
+    assert float(res.metrics.iae_6_7) == pytest.approx(ref["iae_6_7"], rel=1e-6, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"substeps": 4},
+        {"vmax": 10.0},
+        {"friction": "smooth"},
+        {"friction": "off"},
+    ],
+)
+def test_options_match_numpy_reference(options):
+    res = _jax_run("pid-dob", "tracking", 2.0, **options)
+    ref = simulate_reference("pid-dob", {}, "tracking", 2.0, **options)
+    np.testing.assert_allclose(np.asarray(res.trace.theta_t), ref["theta_t"], atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize(
+    "controller",
+    [
+        fj.SMADRC(),
+        fj.SMADRC(sign="smooth", eps=0.05),
+        fj.SMADRC(gain_law="eq31"),
+        fj.SMADRC(gain_law="constant"),
+        fj.SMADRC(surface="e1_plus_eta_e2", sign="smooth"),
+    ],
+)
+def test_sm_adrc_matches_numpy_reference(controller):
+    """SM-ADRC: IAE within 0.5 % (the exact sign makes traces sensitive to rounding)."""
+    res = _jax_run("sm-adrc", "tracking", 1.0, controller=controller)
+    ref = simulate_reference(
+        "sm-adrc",
+        {},
+        "tracking",
+        1.0,
+        sign=controller.sign,
+        eps=controller.eps,
+        gain_law=controller.gain_law,
+        surface=controller.surface,
+    )
+    assert not ref["diverged"] and not bool(res.metrics.diverged)
+    assert float(res.metrics.iae) == pytest.approx(ref["iae"], rel=5e-3)
+    assert float(res.metrics.max_abs_error) == pytest.approx(ref["max_abs_error"], rel=5e-3)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_substep_convergence(name):
+    """S = 1 and S = 20 plant substeps per 1 ms period: IAE within 0.5 %."""
+    iae1 = float(_jax_run(name, substeps=1).metrics.iae)
+    iae20 = float(_jax_run(name, substeps=20).metrics.iae)
+    assert iae20 == pytest.approx(iae1, rel=5e-3)
+
+
+SHORT = fj.make_scenario("tracking", duration=3.0)
+
+
+def test_vmap_over_masses_equals_loop():
+    ratios = np.array([0.3, 1.0, 4.0, 18.0])
+    batch = fj.simulate_batch("adrc", None, SHORT, ratios).metrics
+    for i, r in enumerate(ratios):
+        single = fj.simulate("adrc", None, SHORT, r).metrics
+        for name in fj.METRIC_NAMES:
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-12)
+
+
+def test_vmap_over_gains_equals_loop():
+    wc = np.array([3.0, 5.0, 8.0])
+    gains = fj.SMADRCGains(wc=wc, wo=np.array([30.0, 40.0, 60.0]))
+    gains = gains._replace(
+        **{k: np.full(3, v) for k, v in fj.SMADRCGains()._asdict().items() if k not in ("wc", "wo")}
+    )
+    ratios = np.array([1.0, 2.0, 0.5])
+    batch = fj.simulate_batch("sm-adrc", gains, SHORT, ratios, gains_batched=True).metrics
+    for i in range(3):
+        g = fj.SMADRCGains(*(float(x[i]) for x in gains))
+        single = fj.simulate("sm-adrc", g, SHORT, ratios[i]).metrics
+        np.testing.assert_allclose(batch.iae[i], single.iae, rtol=1e-12)
+        np.testing.assert_allclose(batch.max_abs_voltage[i], single.max_abs_voltage, rtol=1e-12)
+
+
+def test_adrc_diverges_at_light_payload_with_finite_metrics():
+    res = _jax_run("adrc", "tracking", 0.1)
+    m = res.metrics
+    assert bool(m.diverged)
+    assert 0.0 < float(m.t_diverged) < 15.0
+    for name in m._fields:
+        assert np.isfinite(np.asarray(getattr(m, name))).all(), name
+    valid = np.asarray(res.trace.valid)
+    k = int(np.argmin(valid))
+    assert not valid[k:].any() and valid[:k].all()
+    assert float(res.trace.t[k]) == pytest.approx(float(m.t_diverged))
+    assert np.isfinite(np.asarray(res.trace.theta_t)).all()
+    # iae_bounded counts the bound B for every sample from the divergence on
+    assert float(m.iae_bounded) >= (15.0 - float(m.t_diverged)) * 10.0 - 1e-6
+
+
+def test_divergent_run_does_not_spoil_a_batch():
+    batch = fj.simulate_batch("adrc", None, "tracking", np.array([0.1, 1.0])).metrics
+    assert bool(batch.diverged[0]) and not bool(batch.diverged[1])
+    assert np.isfinite(np.asarray(batch.iae)).all()
+    assert float(batch.iae[1]) == pytest.approx(float(fj.simulate("adrc").metrics.iae), rel=1e-12)
+    assert float(batch.t_diverged[1]) == -1.0
+
+
+def test_grad_through_divergent_run_is_finite():
+    def loss(g):
+        return fj.simulate("adrc", g, SHORT, 0.1).metrics.iae_bounded
+
+    g = jax.grad(loss)(fj.ADRCGains())
+    assert all(np.isfinite(float(x)) for x in g)
+
+
+def test_sample_times_from_integers():
+    k = jnp.arange(16000, dtype=jnp.int32)
+    t = np.asarray(sample_time(k, 1e-3))
+    assert t[6000] == 6.0 and t[15000] == 15.0
+    np.testing.assert_allclose(t, np.arange(16000) * 1e-3, rtol=0, atol=1e-12)
+    tt = np.asarray(sample_time(jnp.int32(7), 1e-3, 4, 3))
+    assert tt == pytest.approx(7.75e-3, abs=1e-15)
+
+
+def test_quintic_reference_derivatives():
+    ref = QuinticReference()
+    by_autodiff = FunctionReference(lambda t: ref(t)[0])
+    for t in (0.5, 1.3, 2.0, 2.7, 8.9, 9.99, 12.0):
+        np.testing.assert_allclose(ref(jnp.asarray(t)), by_autodiff(jnp.asarray(t)), atol=1e-9)
+    assert float(ref(jnp.asarray(5.0))[0]) == 0.5 and float(ref(jnp.asarray(11.0))[0]) == 0.0
+
+
+def test_varying_mass_profile_is_log_linear():
+    prof = fj.make_scenario("varying-mass").mass_profile
+    assert float(prof(jnp.asarray(2.25))) == pytest.approx(np.sqrt(0.1))
+    assert float(prof(jnp.asarray(7.0))) == pytest.approx(18.0)
+    assert float(prof(jnp.asarray(20.0))) == pytest.approx(0.1)
+
+
+def test_user_supplied_sampled_signals_match_builtin():
+    t = np.linspace(0.0, 15.0, 30001)
+    q = QuinticReference()
+    r = np.asarray(q(jnp.asarray(t))[0])
+    pulse = np.asarray(PulseDisturbance()(jnp.asarray(t)))
+    sampled = Scenario(
+        reference=SampledReference.from_samples(t, r),
+        disturbance=SampledSignal.from_samples(t, pulse),
+        name="sampled",
+    )
+    a = float(fj.simulate("pid", None, sampled).metrics.iae)
+    b = float(fj.simulate("pid", None, "tracking").metrics.iae)
+    assert a == pytest.approx(b, rel=1e-2)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        SampledSignal.from_samples([0.0, 0.0, 1.0], [1.0, 2.0, 3.0])
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="mass_ratio must be finite and > 0"):
+        fj.simulate("pid", mass_ratio=0.0)
+    with pytest.raises(ValueError, match="mass_ratios must be finite and > 0"):
+        fj.simulate_batch("pid", mass_ratios=[1.0, float("nan")])
+    with pytest.raises(ValueError, match="scenario must be one of tracking, sine, varying-mass"):
+        fj.simulate("pid", scenario="ramp")
+    with pytest.raises(ValueError, match="substeps must be an integer >= 1"):
+        fj.SimConfig(substeps=0)
+    with pytest.raises(ValueError, match="friction must be one of exact, smooth, off"):
+        fj.SimConfig(friction="viscous")
+    with pytest.raises(ValueError, match="vmax must be finite and > 0"):
+        fj.SimConfig(vmax=-1.0)
+    with pytest.raises(ValueError, match="duration must be a finite time"):
+        fj.make_scenario("tracking", duration=0.0)
