@@ -18,7 +18,7 @@ from .params import FRICTION_MODES
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
-SUBCOMMAND_MODULES = ("flexarm_jax.cli",)
+SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce")
 
 TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
 
@@ -262,7 +262,7 @@ def main(argv=None) -> int:
 
             jax.config.update("jax_enable_x64", True)
         args.func(args)
-    except (CLIError, ValueError) as exc:
+    except (CLIError, ValueError, argparse.ArgumentTypeError) as exc:
         print(f"flexarm: error: {exc}", file=sys.stderr)
         return 2
     return 0
