@@ -51,7 +51,9 @@ def positive_int(name):
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1; got {text!r}") from None
+            raise argparse.ArgumentTypeError(
+                f"{name} must be an integer >= 1; got {text!r}"
+            ) from None
         if value < 1:
             raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1; got {text!r}")
         return value
@@ -69,7 +71,9 @@ def parse_gains(text: str) -> dict:
         try:
             gains[name.strip()] = float(value)
         except ValueError:
-            raise CLIError(f"--gains: gain {name.strip()} must be a number; got {value!r}") from None
+            raise CLIError(
+                f"--gains: gain {name.strip()} must be a number; got {value!r}"
+            ) from None
         if not math.isfinite(gains[name.strip()]):
             raise CLIError(f"--gains: gain {name.strip()} must be finite; got {value!r}")
     return gains
@@ -84,7 +88,9 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--sign", choices=("exact", "smooth"), default="exact")
     p.add_argument("--eps", type=positive_float("--eps"), default=0.01, help="tanh width")
     p.add_argument("--gain-law", choices=("eq24", "eq31", "constant"), default="eq24")
-    p.add_argument("--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2")
+    p.add_argument(
+        "--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2"
+    )
     p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
@@ -101,7 +107,12 @@ def build_model(args):
 
     options = {}
     if args.controller == "sm-adrc":
-        options = {"sign": args.sign, "eps": args.eps, "gain_law": args.gain_law, "surface": args.surface}
+        options = {
+            "sign": args.sign,
+            "eps": args.eps,
+            "gain_law": args.gain_law,
+            "surface": args.surface,
+        }
     controller = make_controller(args.controller, **options)
     gains = controller.make_gains(parse_gains(args.gains))
     scenario = make_scenario(getattr(args, "scenario", "tracking"), duration=args.duration)
@@ -140,7 +151,13 @@ def cmd_simulate(args):
 
     controller, gains, scenario, plant, config = build_model(args)
     res = simulate(
-        controller, gains, scenario, args.mass_ratio, plant=plant, config=config, trace=bool(args.trace)
+        controller,
+        gains,
+        scenario,
+        args.mass_ratio,
+        plant=plant,
+        config=config,
+        trace=bool(args.trace),
     )
     if args.trace:
         write_trace_csv(args.trace, res.trace)
@@ -161,7 +178,10 @@ def sweep_mass_ratios(args):
         raise CLIError("give either --mass-ratios or --mass-ratio-range, not both")
     if args.mass_ratio_range:
         lo, hi, count = args.mass_ratio_range
-        lo, hi = positive_float("--mass-ratio-range LO")(lo), positive_float("--mass-ratio-range HI")(hi)
+        lo, hi = (
+            positive_float("--mass-ratio-range LO")(lo),
+            positive_float("--mass-ratio-range HI")(hi),
+        )
         count = positive_int("--mass-ratio-range COUNT")(count)
         if hi < lo:
             raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
@@ -169,36 +189,181 @@ def sweep_mass_ratios(args):
     if args.mass_ratios:
         parse = positive_float("--mass-ratios")
         return np.array([parse(x) for x in args.mass_ratios.split(",") if x.strip()])
-    return np.array([args.mass_ratio])
+    return np.array([1.0 if args.mass_ratio is None else args.mass_ratio])
+
+
+def _split_list(text, option, allowed):
+    items = list(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
+    if not items:
+        raise CLIError(f"{option}: expected a comma-separated list of {', '.join(allowed)}")
+    for item in items:
+        if item not in allowed:
+            raise CLIError(f"{option}: {item!r} is not one of {', '.join(allowed)}")
+    return items
+
+
+def sweep_cases(args):
+    """SweepCases: the model options, or the product --controllers x --signs x --scenarios x
+    --presets (a missing list takes the single-valued option)."""
+    import dataclasses
+
+    from .sweep import PRESETS, make_case, make_cases
+
+    controller, gains, scenario, plant, config = build_model(args)
+    if not any((args.controllers, args.signs, args.scenarios, args.presets)):
+        return [make_case(controller, gains, scenario, plant=plant, config=config)]
+    controllers = (
+        _split_list(args.controllers, "--controllers", tuple(CONTROLLERS))
+        if args.controllers
+        else [args.controller]
+    )
+    signs = _split_list(args.signs, "--signs", ("exact", "smooth")) if args.signs else [args.sign]
+    scenarios = (
+        _split_list(args.scenarios, "--scenarios", SCENARIOS) if args.scenarios else [args.scenario]
+    )
+    if args.presets and args.vmax is not None:
+        raise CLIError("give either --vmax or --presets (paper: no limit, realistic: 10 V)")
+    if args.presets:
+        names = _split_list(args.presets, "--presets", tuple(PRESETS))
+        presets = {n: dataclasses.replace(config, vmax=PRESETS[n].vmax) for n in names}
+    else:
+        presets = {make_case(controller, gains, scenario, config=config).preset: config}
+    user_gains = parse_gains(args.gains)
+    per_controller = {}
+    for name in controllers:
+        per_controller[name] = CONTROLLERS[name]().make_gains(user_gains) if user_gains else None
+    sm_options = {"eps": args.eps, "gain_law": args.gain_law, "surface": args.surface}
+    return make_cases(
+        controllers,
+        scenarios,
+        signs=signs,
+        presets=presets,
+        gains={k: v._asdict() for k, v in per_controller.items() if v is not None},
+        sm_options=sm_options,
+        plant=plant,
+        duration=args.duration,
+    )
+
+
+def _plot_sweep(result, path):
+    from .sweep_plots import plot_metrics_vs_mass, plot_stability_map
+
+    gains = [a for a in result.axis_names if a != "mass_ratio"]
+    if not gains:
+        return [plot_metrics_vs_mass(result, path=path)]
+    stem = path[: -len(".png")]
+    paths = []
+    for i, case in enumerate(result.cases):
+        one = path if len(result.cases) == 1 else f"{stem}_{i}_{case['controller']}.png"
+        paths.append(plot_stability_map(result, gains[0], gains[1], case=i, path=one))
+    return paths
 
 
 def cmd_sweep(args):
-    from .sweep import sweep_rows
+    import jax
 
-    controller, gains, scenario, plant, config = build_model(args)
-    ratios = sweep_mass_ratios(args)
-    rows = sweep_rows(
-        controller, gains, scenario, ratios, plant=plant, config=config, chunk_size=args.chunk_size
+    from .sweep import parse_grid, run_sweep
+
+    if args.out and not args.out.endswith((".npz", ".csv", ".json")):
+        raise CLIError(f"--out must end in .npz, .csv or .json; got {args.out!r}")
+    if args.plot and not args.plot.endswith(".png"):
+        raise CLIError(f"--plot must end in .png; got {args.plot!r}")
+    grid = [parse_grid(text) for text in args.grid or ()]
+    n_gain_axes = sum(a.name != "mass_ratio" for a in grid)
+    if args.plot and n_gain_axes not in (0, 2):
+        raise CLIError(
+            f"--plot needs 0 gain grids (metrics vs mass) or 2 (stability map); got {n_gain_axes}"
+        )
+    mass_grid = any(a.name == "mass_ratio" for a in grid)
+    explicit = args.mass_ratios or args.mass_ratio_range or args.mass_ratio is not None
+    if mass_grid and explicit:
+        raise CLIError(
+            "give the mass ratios either as --grid mass_ratio=... "
+            "or as --mass-ratio/--mass-ratios/--mass-ratio-range"
+        )
+    from .sharding import initialize_distributed, native_stdout_to_stderr
+
+    distributed = bool(
+        args.distributed or args.coordinator or args.num_processes or args.process_id is not None
     )
-    if args.out:
-        write_rows(args.out, rows)
-        print(json.dumps({"out": args.out, "runs": len(rows), "diverged": sum(r["diverged"] for r in rows)}))
-    else:
-        print(json.dumps(rows))
-
-
-def write_rows(path, rows):
-    if path.endswith(".json"):
-        write_json_atomic(path, rows)
+    n_proc = args.num_processes
+    if args.process_id is not None and not 0 <= args.process_id < (n_proc or 2**31):
+        raise CLIError(f"--process-id must be in 0 .. --num-processes - 1; got {args.process_id}")
+    if distributed:
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    cases = sweep_cases(args)
+    ratios = None if mass_grid else sweep_mass_ratios(args)
+    lead = jax.process_index() == 0
+    with native_stdout_to_stderr(distributed):  # keep collectives' messages off the JSON
+        result = run_sweep(
+            cases,
+            ratios,
+            grid,
+            chunk_size=args.chunk_size,
+            mesh=args.devices if args.devices else "auto",
+            progress=lead and not args.no_progress,
+        )
+    if not lead:
         return
-    if not path.endswith(".csv"):
-        raise CLIError(f"--out must end in .csv or .json; got {path!r}")
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
+    if args.plot:
+        _plot_sweep(result, args.plot)
+    if not args.out:
+        print(json.dumps(result.rows()))
+        return
+    result.save(args.out)
+    info = result.info
+    summary = {
+        "out": args.out,
+        "runs": info["runs"],
+        "diverged": int(result.metrics["diverged"].sum()),
+        "axes": {k: len(v) for k, v in result.axes.items()},
+        "cases": [c["label"] for c in result.cases],
+        "wall_s": info["wall_s"],
+        "runs_per_s": info["runs_per_s"],
+        "steady_runs_per_s": info["steady_runs_per_s"],
+        "devices": info["devices"],
+    }
+    print(json.dumps(summary))
+
+
+def cmd_stability(args):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from .controllers import make_controller
+    from .params import PlantParams, SimConfig
+    from .stability import linear_stability
+
+    if args.plot and not args.plot.endswith(".png"):
+        raise CLIError(f"--plot must end in .png; got {args.plot!r}")
+    names = list(CONTROLLERS) if args.controller == "all" else [args.controller]
+    if args.gains and len(names) > 1:
+        raise CLIError("--gains needs a single --controller (not all)")
+    ratios = sweep_mass_ratios(args)
+    plant = PlantParams(gear_ratio=args.gear_ratio)
+    config = SimConfig(substeps=args.substeps)
+    rows, results = [], {}
+    for name in names:
+        options = {}
+        if name == "sm-adrc":
+            options = {
+                "sign": "smooth",
+                "eps": args.eps,
+                "gain_law": args.gain_law,
+                "surface": args.surface,
+            }
+        controller = make_controller(name, **options)
+        gains = controller.make_gains(parse_gains(args.gains))
+        res = linear_stability(controller, gains, ratios, plant=plant, config=config)
+        results[name] = res
+        for m, r, st in zip(res.mass_ratio, res.spectral_radius, res.stable, strict=True):
+            row = {"mass_ratio": float(m), "spectral_radius": float(r), "stable": bool(st)}
+            rows.append({"controller": name, **row} if len(names) > 1 else row)
+    if args.plot:
+        from .sweep_plots import plot_spectral_radius
+
+        plot_spectral_radius(results, path=args.plot)
+    print(json.dumps(rows))
 
 
 def cmd_grad(args):
@@ -209,7 +374,9 @@ def cmd_grad(args):
     controller, gains, scenario, plant, config = build_model(args)
 
     def iae(g):
-        return simulate(controller, g, scenario, args.mass_ratio, plant=plant, config=config).metrics.iae
+        return simulate(
+            controller, g, scenario, args.mass_ratio, plant=plant, config=config
+        ).metrics.iae
 
     value, grad = jax.value_and_grad(iae)(gains)
     out = {
@@ -230,14 +397,82 @@ def register(sub):
     p.add_argument("--trace", metavar="FILE.csv", default=None)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("sweep", help="one vmapped batch over tip-mass ratios")
+    p = sub.add_parser(
+        "sweep",
+        help="chunked, device-sharded sweep over mass ratios x gain grids x cases",
+        description="Evaluate every case (controller x sign x scenario x preset) over the grid "
+        "mass ratios x --grid axes, in chunks, sharded over all visible devices. Progress and "
+        "ETA go to stderr.",
+    )
     add_model_options(p)
-    p.add_argument("--mass-ratio", type=positive_float("--mass-ratio"), default=1.0)
+    p.add_argument(
+        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
+    )
     p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
-    p.add_argument("--mass-ratio-range", nargs=3, metavar=("LO", "HI", "COUNT"), default=None)
-    p.add_argument("--chunk-size", type=positive_int("--chunk-size"), default=4096)
-    p.add_argument("--out", default=None, help="FILE.csv or FILE.json (default: JSON on stdout)")
+    p.add_argument(
+        "--mass-ratio-range",
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=None,
+        help="log-spaced",
+    )
+    p.add_argument(
+        "--grid",
+        action="append",
+        metavar="NAME=LO:HI:COUNT[:log]",
+        help="a gain (or mass_ratio) axis, linear or log-spaced; repeatable",
+    )
+    p.add_argument("--controllers", default=None, help="C1,C2,...: several controllers")
+    p.add_argument("--signs", default=None, help="exact,smooth: SM-ADRC sign laws")
+    p.add_argument("--scenarios", default=None, help="S1,S2,...: several scenarios")
+    p.add_argument("--presets", default=None, help="paper,realistic (no limit / 10 V)")
+    p.add_argument(
+        "--chunk-size", type=positive_int("--chunk-size"), default=4096, help="runs per chunk"
+    )
+    p.add_argument("--devices", type=positive_int("--devices"), default=None, help="default: all")
+    p.add_argument(
+        "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
+    )
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="multi-process")
+    p.add_argument("--num-processes", type=positive_int("--num-processes"), default=None)
+    p.add_argument("--process-id", type=int, default=None, help="0 .. num-processes - 1")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument(
+        "--plot", default=None, metavar="FILE.png", help="metrics vs mass or stability map"
+    )
+    p.add_argument(
+        "--out", default=None, help="FILE.npz, FILE.csv or FILE.json (default: JSON on stdout)"
+    )
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser(
+        "stability",
+        help="spectral radius of the linearised closed loop vs mass ratio (JSON rows)",
+        description="Jacobian of the one-period map at rest (friction off, smooth sign), by "
+        "jax.jacfwd, in float64; stable iff the spectral radius is < 1.",
+    )
+    p.add_argument("--controller", choices=(*CONTROLLERS, "all"), default="sm-adrc")
+    p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
+    p.add_argument("--eps", type=positive_float("--eps"), default=0.01, help="tanh width")
+    p.add_argument("--gain-law", choices=("eq24", "eq31", "constant"), default="eq24")
+    p.add_argument(
+        "--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2"
+    )
+    p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
+    p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
+    p.add_argument(
+        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
+    )
+    p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
+    p.add_argument(
+        "--mass-ratio-range",
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=None,
+        help="log-spaced",
+    )
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="spectral radius vs mass ratio")
+    p.set_defaults(func=cmd_stability)
 
     p = sub.add_parser("grad", help="IAE and its gradient with respect to every gain")
     add_model_options(p)

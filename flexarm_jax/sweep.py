@@ -1,48 +1,781 @@
-"""Batched evaluation over tip-mass ratios, in fixed-size chunks (bounded memory)."""
+"""Vectorised robustness sweeps: tip-mass ratio x gain grids x scenarios x controllers.
+
+A sweep is a list of *cases* (controller with its static options such as the sign law, a
+scenario, a `SimConfig` preset) times a Cartesian grid of *points* (mass ratios first, then any
+gains). Every case is evaluated in fixed-size chunks of points, so memory stays bounded at any
+sweep size: one compiled function per case and chunk shape, the last chunk padded by repeating
+its last point. Each chunk is one vmapped `jax.lax.scan` simulation, sharded along the batch
+axis over all visible devices (see `flexarm_jax.sharding`), and the next chunk is dispatched
+before the previous one is fetched so the devices do not wait for the host.
+
+Main entry points:
+  - `sweep_grid` (one case) and `run_sweep` (several cases) return a `SweepResult` (metric
+    arrays of shape ``(n_cases, n_mass, n_gain1, ...)``, saved as .npz, .csv or .json);
+  - `evaluate_points` evaluates an arbitrary list of (gains, mass ratio) points;
+  - `sweep_metrics` / `sweep_rows`: a plain batch over mass ratios (used by ``flexarm sweep``).
+"""
 
 from __future__ import annotations
 
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import jax
 import numpy as np
 
-from .params import PAPER_CONFIG, PAPER_PLANT
-from .simulate import metrics_to_dict, simulate_batch
+from . import sharding
+from .controllers import check_gain, make_controller
+from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
+from .scenarios import Scenario, make_scenario
+from .simulate import Metrics, _check_mass_ratio, _simulate, metrics_to_dict
+
+GRID_SYNTAX = "NAME=LO:HI:COUNT[:log]"
+MASS_AXIS = "mass_ratio"
+PRESETS = {"paper": PAPER_CONFIG, "realistic": REALISTIC_CONFIG}
+CASE_FIELDS = ("controller", "sign", "scenario", "preset")
+DEFAULT_CHUNK = 4096
+# Per-device chunk lengths are padded to a multiple of this, so that every run goes through the
+# same vectorised machine code: results then do not depend on the chunk size or device count
+# (XLA's scalar remainder loops round differently in the last bits).
+PAD_MULTIPLE = 16
 
 
-def sweep_metrics(controller, gains, scenario, mass_ratios, *, plant=PAPER_PLANT, config=PAPER_CONFIG,
-                  chunk_size=4096):
-    """Metrics (NumPy arrays of shape (B,)) of a batch over mass ratios.
+def _float_dtype():
+    return np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
 
-    The batch is split into chunks of ``chunk_size`` runs; the last chunk is padded to the same
-    size so that every chunk reuses one compiled function.
+
+# ----------------------------------------------------------------------------------- grids
+class GridAxis(NamedTuple):
+    """One axis of a sweep grid: a gain name (or ``"mass_ratio"``) and its values."""
+
+    name: str
+    values: np.ndarray
+
+
+def grid_axis(name: str, lo: float, hi: float, count: int, log: bool = False) -> GridAxis:
+    """``count`` values from ``lo`` to ``hi`` (inclusive), linear or log-spaced."""
+    what = f"grid {name}"
+    for label, v in (("LO", lo), ("HI", hi)):
+        if not (isinstance(v, int | float) and math.isfinite(v)):
+            raise ValueError(f"{what}: {label} must be a finite number; got {v!r}")
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"{what}: COUNT must be an integer >= 1; got {count!r}")
+    if hi < lo:
+        raise ValueError(f"{what}: HI must be >= LO; got LO={lo:g} > HI={hi:g}")
+    if log and lo <= 0:
+        raise ValueError(f"{what}: a log-spaced grid needs LO > 0; got LO={lo:g}")
+    values = np.geomspace(lo, hi, count) if log else np.linspace(lo, hi, count)
+    if count == 1:
+        values = np.array([float(lo)])
+    return GridAxis(name, values)
+
+
+def parse_grid(text: str) -> GridAxis:
+    """Parse ``NAME=LO:HI:COUNT[:log]`` (e.g. ``wc=1:20:16`` or ``mass_ratio=0.05:25:512:log``)."""
+    name, sep, spec = text.partition("=")
+    name = name.strip()
+    parts = [p.strip() for p in spec.split(":")] if sep else []
+    if not name or len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] not in ("log", "lin")):
+        raise ValueError(f"--grid must be {GRID_SYNTAX} (e.g. wc=1:20:16:log); got {text!r}")
+    try:
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"--grid {name}: LO and HI must be numbers; got {text!r}") from None
+    try:
+        count = int(parts[2])
+    except ValueError:
+        raise ValueError(
+            f"--grid {name}: COUNT must be an integer >= 1; got {parts[2]!r}"
+        ) from None
+    return grid_axis(name, lo, hi, count, log=len(parts) == 4 and parts[3] == "log")
+
+
+def _as_axes(grid) -> list[GridAxis]:
+    """Grid given as GridAxis items, ``NAME=LO:HI:COUNT[:log]`` strings or a name->values map."""
+    if grid is None:
+        return []
+    items = grid.items() if isinstance(grid, Mapping) else grid
+    axes = []
+    for item in items:
+        if isinstance(item, str):
+            axis = parse_grid(item)
+        else:
+            name, values = item
+            arr = np.asarray(values, dtype=float).ravel()
+            if arr.size == 0:
+                raise ValueError(f"grid {name}: needs at least one value")
+            axis = GridAxis(str(name), arr)
+        if not np.all(np.isfinite(axis.values)):
+            raise ValueError(f"grid {axis.name}: values must be finite")
+        if axis.name in (a.name for a in axes):
+            raise ValueError(f"grid {axis.name}: given more than once")
+        axes.append(axis)
+    return axes
+
+
+# ----------------------------------------------------------------------------------- cases
+@dataclasses.dataclass(frozen=True)
+class SweepCase:
+    """One static configuration of a sweep: controller (with options), gains, scenario, preset.
+
+    ``gains`` are the base gains; grid axes override some of them point by point.
     """
-    ratios = np.asarray(mass_ratios, dtype=float).ravel()
-    if ratios.size == 0:
-        raise ValueError("mass_ratios must not be empty")
-    size = min(chunk_size, ratios.size)
-    parts = []
-    for start in range(0, ratios.size, size):
-        chunk = ratios[start : start + size]
-        padded = np.concatenate([chunk, np.full(size - chunk.size, chunk[-1])])
-        m = simulate_batch(controller, gains, scenario, padded, plant=plant, config=config).metrics
-        parts.append({k: np.asarray(v)[: chunk.size] for k, v in m._asdict().items()})
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+    controller: Any
+    gains: Any
+    scenario: Scenario
+    config: SimConfig = PAPER_CONFIG
+    plant: PlantParams = PAPER_PLANT
+    preset: str = "paper"
+
+    @property
+    def sign(self) -> str:
+        """The sign law for SM-ADRC ("exact"/"smooth"), "-" for controllers without one."""
+        return getattr(self.controller, "sign", "-")
+
+    @property
+    def label(self) -> str:
+        name = self.controller.name + (f"[{self.sign}]" if self.sign != "-" else "")
+        return f"{name}/{self.scenario.name}/{self.preset}"
+
+    def describe(self) -> dict:
+        return {
+            "controller": self.controller.name,
+            "sign": self.sign,
+            "scenario": self.scenario.name,
+            "preset": self.preset,
+            "label": self.label,
+            "gains": {k: float(v) for k, v in self.gains._asdict().items()},
+            "vmax": self.config.vmax,
+            "friction": self.config.friction,
+            "duration": self.scenario.duration,
+        }
+
+
+def make_case(
+    controller="sm-adrc",
+    gains=None,
+    scenario="tracking",
+    *,
+    plant: PlantParams = PAPER_PLANT,
+    config: SimConfig = PAPER_CONFIG,
+    preset: str | None = None,
+) -> SweepCase:
+    """A `SweepCase` from names or objects (gains: None = paper gains, or a mapping)."""
+    if isinstance(controller, str):
+        controller = make_controller(controller)
+    gains = controller.default_gains() if gains is None else controller.make_gains(gains)
+    if isinstance(scenario, str):
+        scenario = make_scenario(scenario)
+    if preset is None:
+        preset = next((k for k, v in PRESETS.items() if v == config), "custom")
+    return SweepCase(controller, gains, scenario, config, plant, preset)
+
+
+def make_cases(
+    controllers: Sequence[str] = ("sm-adrc",),
+    scenarios: Sequence[str] = ("tracking",),
+    *,
+    signs: Sequence[str] = ("exact",),
+    presets: Sequence[str] | Mapping[str, SimConfig] = ("paper",),
+    gains: Mapping[str, Mapping] | None = None,
+    sm_options: Mapping | None = None,
+    plant: PlantParams = PAPER_PLANT,
+    duration: float = 15.0,
+) -> list[SweepCase]:
+    """The product controllers x signs (SM-ADRC only) x scenarios x presets.
+
+    Args:
+      controllers, scenarios: names; signs: SM-ADRC sign laws ("exact", "smooth").
+      presets: names in `PRESETS` ("paper": no voltage limit, "realistic": 10 V) or a mapping
+        label -> `SimConfig`.
+      gains: optional mapping controller name -> gain mapping (others: paper gains).
+      sm_options: SM-ADRC options other than the sign (eps, gain_law, surface).
+    """
+    if isinstance(presets, Mapping):
+        preset_items = list(presets.items())
+    else:
+        unknown = [p for p in presets if p not in PRESETS]
+        if unknown:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}; got {unknown[0]!r}")
+        preset_items = [(p, PRESETS[p]) for p in presets]
+    gains = dict(gains or {})
+    for name in gains:
+        if name not in controllers:
+            raise ValueError(f"gains given for controller {name!r} which is not swept")
+    cases = []
+    for name in controllers:
+        options = [{}]
+        if name == "sm-adrc":
+            options = [dict(sm_options or {}, sign=s) for s in signs]
+        for opts in options:
+            ctrl = make_controller(name, **opts)
+            for sc in scenarios:
+                scenario = make_scenario(sc, duration=duration)
+                for label, config in preset_items:
+                    cases.append(
+                        make_case(
+                            ctrl,
+                            gains.get(name),
+                            scenario,
+                            plant=plant,
+                            config=config,
+                            preset=label,
+                        )
+                    )
+    if not cases:
+        raise ValueError("a sweep needs at least one controller, scenario and preset")
+    return cases
+
+
+# -------------------------------------------------------------------------------- progress
+class Progress:
+    """A text progress bar with rate and ETA on a stream (stderr by default).
+
+    On a terminal the bar is redrawn in place; otherwise a line is printed at most every
+    ``log_interval`` seconds. The ETA uses the rate after the first update (which usually
+    includes compilation).
+    """
+
+    def __init__(
+        self, total: int, *, stream=None, label="sweep", min_interval=0.2, log_interval=10.0
+    ):
+        self.total = int(total)
+        self.stream = sys.stderr if stream is None else stream
+        self.label = label
+        self.min_interval = min_interval
+        self.log_interval = log_interval
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self._first = None  # (time, done) at the first update
+        self._last_print = -math.inf
+        self.done = 0
+
+    def _rate_eta(self, now):
+        if self._first is None or self.done <= self._first[1] or now <= self._first[0]:
+            return None, None
+        rate = (self.done - self._first[1]) / (now - self._first[0])
+        return rate, (self.total - self.done) / rate if rate > 0 else None
+
+    def format(self, now=None) -> str:
+        now = time.perf_counter() if now is None else now
+        frac = self.done / self.total if self.total else 1.0
+        width = 24
+        filled = round(frac * width)
+        rate, eta = self._rate_eta(now)
+        if rate is None and self.done >= self.total and now > self.t0:
+            rate, eta = self.done / (now - self.t0), 0.0  # finished in one step: overall rate
+        rate_s = f"{rate:,.0f} runs/s" if rate else "-- runs/s"
+        eta_s = _hms(eta) if eta is not None else "--:--:--"
+        return (
+            f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * frac:5.1f}% "
+            f"{self.done}/{self.total} runs  {rate_s}  ETA {eta_s}  elapsed {_hms(now - self.t0)}"
+        )
+
+    def update(self, done: int):
+        now = time.perf_counter()
+        self.done = int(done)
+        if self._first is None:
+            self._first = (now, self.done)
+        interval = self.min_interval if self.tty else self.log_interval
+        if self.done < self.total and now - self._last_print < interval:
+            return
+        self._last_print = now
+        if self.tty:
+            self.stream.write("\r" + self.format(now))
+        else:
+            self.stream.write(self.format(now) + "\n")
+        self.stream.flush()
+
+    def close(self):
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _hms(seconds) -> str:
+    seconds = max(0, round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def _make_progress(progress, total, label="sweep"):
+    if progress is None or progress is False:
+        return None
+    if progress is True:
+        return Progress(total, label=label)
+    if callable(progress) and not hasattr(progress, "update"):
+        return _CallbackProgress(progress, total)
+    return progress
+
+
+class _CallbackProgress:
+    def __init__(self, fn, total):
+        self.fn, self.total = fn, total
+
+    def update(self, done):
+        self.fn(done, self.total)
+
+    def close(self):
+        pass
+
+
+# ------------------------------------------------------------------------------- the engine
+def _chunk_function(config: SimConfig, trace: bool = False):
+    def run(shared, batched):
+        controller, scenario, plant = shared
+        gains, mass = batched
+
+        def one(g, m):
+            return _simulate(controller, g, scenario, m, plant, config, trace).metrics
+
+        return jax.vmap(one)(gains, mass)
+
+    return run
+
+
+@lru_cache(maxsize=64)
+def _evaluator(config: SimConfig, mesh):
+    """The jitted (and, with a mesh, sharded) chunk evaluation for one static config."""
+    return sharding.batch_jit(_chunk_function(config), mesh)
+
+
+@dataclasses.dataclass
+class _Timer:
+    runs: int = 0
+    wall: float = 0.0
+    first_chunk_s: list = dataclasses.field(default_factory=list)
+    steady_runs: int = 0
+    steady_s: float = 0.0
+    chunks: int = 0
+
+
+def _evaluate_case(
+    case: SweepCase,
+    n_points: int,
+    point_fn: Callable,
+    *,
+    chunk_size,
+    mesh,
+    progress=None,
+    done_before=0,
+    timer: _Timer | None = None,
+) -> dict:
+    """Metrics (NumPy, shape (n_points,)) of ``point_fn(indices) -> (gains, mass_ratios)``."""
+    n_dev = sharding.mesh_size(mesh)
+    size = sharding.round_up(min(chunk_size, n_points), PAD_MULTIPLE * n_dev)
+    evaluator = _evaluator(case.config, mesh)
+    shared = sharding.put_replicated(
+        sharding.host_leaves((case.controller, case.scenario, case.plant)), mesh
+    )
+    out: dict[str, np.ndarray] = {}
+    timer = timer if timer is not None else _Timer()
+    t_case = time.perf_counter()
+    t_prev = t_case
+    pending = None
+    first = True
+
+    def collect(item):
+        nonlocal t_prev, first
+        start, stop, result = item
+        host = sharding.to_host(result)
+        now = time.perf_counter()
+        n = stop - start
+        for name, value in host._asdict().items():
+            if name not in out:
+                out[name] = np.empty(n_points, dtype=value.dtype)
+            out[name][start:stop] = value[:n]
+        if first:
+            timer.first_chunk_s.append(now - t_prev)
+            first = False
+        else:
+            timer.steady_runs += n
+            timer.steady_s += now - t_prev
+        timer.chunks += 1
+        t_prev = now
+        if progress is not None:
+            progress.update(done_before + stop)
+
+    for start in range(0, n_points, size):
+        stop = min(start + size, n_points)
+        idx = np.arange(start, start + size)
+        idx[stop - start :] = stop - 1  # pad by repeating the last point
+        gains, mass = point_fn(idx)
+        batched = sharding.put_batched((gains, np.asarray(mass)), mesh)
+        result = evaluator(shared, batched)  # dispatched asynchronously
+        if pending is not None:
+            collect(pending)
+        pending = (start, stop, result)
+    collect(pending)
+    timer.runs += n_points
+    timer.wall += time.perf_counter() - t_case
+    return out
+
+
+def _broadcast_gains(gains, n, overrides: Mapping[str, np.ndarray] | None = None):
+    dtype = _float_dtype()
+    overrides = overrides or {}
+    return type(gains)(
+        **{
+            k: np.asarray(overrides[k], dtype) if k in overrides else np.full(n, float(v), dtype)
+            for k, v in gains._asdict().items()
+        }
+    )
+
+
+def _check_grid_gain(case: SweepCase, axis: GridAxis):
+    names = case.controller.gain_names
+    if axis.name not in names:
+        raise ValueError(
+            f"grid {axis.name}: not a gain of controller {case.controller.name}; "
+            f"allowed: {MASS_AXIS}, {', '.join(names)}"
+        )
+    try:
+        check_gain(axis.name, axis.values)
+    except ValueError as exc:
+        raise ValueError(f"grid {axis.name}: {exc}") from None
+
+
+def _timing_info(timer: _Timer, mesh, chunk_size) -> dict:
+    steady = timer.steady_runs / timer.steady_s if timer.steady_s > 0 else None
+    return {
+        "runs": timer.runs,
+        "wall_s": timer.wall,
+        "runs_per_s": timer.runs / timer.wall if timer.wall > 0 else None,
+        "first_chunk_s": timer.first_chunk_s,
+        "steady_runs_per_s": steady,
+        "chunk_size": chunk_size,
+        "chunks": timer.chunks,
+        "devices": sharding.describe(mesh),
+        "dtype": str(_float_dtype()),
+    }
+
+
+# -------------------------------------------------------------------------------- results
+@dataclasses.dataclass
+class SweepResult:
+    """Metrics of a sweep: ``metrics[name]`` has shape ``(n_cases, *shape)``.
+
+    ``axes`` maps ``"mass_ratio"`` and then each swept gain to its values, in axis order;
+    ``cases[i]`` describes case i (controller, sign, scenario, preset, base gains, vmax, ...);
+    ``info`` holds timing and device information. ``t_diverged`` is -1 for stable runs.
+    """
+
+    cases: list[dict]
+    axes: dict[str, np.ndarray]
+    metrics: dict[str, np.ndarray]
+    info: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(v) for v in self.axes.values())
+
+    @property
+    def axis_names(self) -> tuple[str, ...]:
+        return tuple(self.axes)
+
+    def case_index(self, **match) -> int:
+        """Index of the single case whose fields equal ``match`` (e.g. controller="adrc")."""
+        hits = [i for i, c in enumerate(self.cases) if all(c.get(k) == v for k, v in match.items())]
+        if len(hits) != 1:
+            labels = ", ".join(c["label"] for c in self.cases)
+            raise ValueError(f"{len(hits)} cases match {match}; cases: {labels}")
+        return hits[0]
+
+    def case_metrics(self, index: int = 0) -> dict[str, np.ndarray]:
+        """Metric arrays of one case, shape `shape`."""
+        return {k: v[index] for k, v in self.metrics.items()}
+
+    def gains_at(self, case: int, flat_index: int) -> dict:
+        """The full gains of one grid point of one case."""
+        sub = np.unravel_index(flat_index, self.shape)
+        gains = dict(self.cases[case]["gains"])
+        for axis, (name, values) in zip(sub, self.axes.items(), strict=True):
+            if name != MASS_AXIS:
+                gains[name] = float(values[axis])
+        return gains
+
+    def rows(self) -> list[dict]:
+        """One dict per (case, point): case fields (if several cases), coordinates, metrics.
+
+        ``t_diverged`` is None for stable runs (as in `metrics_to_dict`).
+        """
+        rows = []
+        names = list(self.metrics)
+        grids = np.meshgrid(*self.axes.values(), indexing="ij")
+        coords = {k: g.ravel() for k, g in zip(self.axes, grids, strict=True)}
+        for c, case in enumerate(self.cases):
+            flat = {k: self.metrics[k][c].ravel() for k in names}
+            head = {f: case[f] for f in CASE_FIELDS} if len(self.cases) > 1 else {}
+            for i in range(int(np.prod(self.shape))):
+                row = dict(head)
+                row.update({k: float(v[i]) for k, v in coords.items()})
+                for k in names:
+                    x = flat[k][i]
+                    row[k] = bool(x) if flat[k].dtype == bool else float(x)
+                if not row["diverged"]:
+                    row["t_diverged"] = None
+                rows.append(row)
+        return rows
+
+    # ---- files
+    def save(self, path: str):
+        """Write .npz (all arrays), .csv (one row per case and point) or .json (rows)."""
+        if path.endswith(".npz"):
+            self.to_npz(path)
+        elif path.endswith(".csv"):
+            self.to_csv(path)
+        elif path.endswith(".json"):
+            _atomic_write(path, lambda f: json.dump(self.rows(), f), mode="w")
+        else:
+            raise ValueError(f"--out must end in .npz, .csv or .json; got {path!r}")
+
+    def to_npz(self, path: str):
+        arrays = {f"metric_{k}": v for k, v in self.metrics.items()}
+        arrays.update({f"axis_{k}": v for k, v in self.axes.items()})
+        arrays["axis_names"] = np.array(list(self.axes))
+        for f in (*CASE_FIELDS, "label"):
+            arrays[f"case_{f}"] = np.array([c[f] for c in self.cases])
+        arrays["cases_json"] = np.array(json.dumps(self.cases))
+        arrays["info_json"] = np.array(json.dumps(self.info, default=str))
+        _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+
+    @classmethod
+    def from_npz(cls, path: str) -> SweepResult:
+        with np.load(path, allow_pickle=False) as z:
+            names = [str(n) for n in z["axis_names"]]
+            axes = {n: z[f"axis_{n}"] for n in names}
+            metrics = {k[len("metric_") :]: z[k] for k in z.files if k.startswith("metric_")}
+            cases = json.loads(str(z["cases_json"]))
+            info = json.loads(str(z["info_json"]))
+        return cls(cases, axes, metrics, info)
+
+    def to_csv(self, path: str):
+        names = list(self.metrics)
+        grids = np.meshgrid(*self.axes.values(), indexing="ij")
+        coords = [g.ravel() for g in grids]
+        several = len(self.cases) > 1
+        header = [*(CASE_FIELDS if several else ()), *self.axes, *names]
+
+        def write(f):
+            w = csv.writer(f)
+            w.writerow(header)
+            for c, case in enumerate(self.cases):
+                head = [case[k] for k in CASE_FIELDS] if several else []
+                cols = [self.metrics[k][c].ravel() for k in names]
+                div = self.metrics["diverged"][c].ravel()
+                i_td = names.index("t_diverged")
+                for i in range(div.size):
+                    vals = [repr(float(x[i])) for x in coords]
+                    for j, col in enumerate(cols):
+                        if col.dtype == bool:
+                            vals.append(str(bool(col[i])))
+                        elif j == i_td and not div[i]:
+                            vals.append("")
+                        else:
+                            vals.append(repr(float(col[i])))
+                    w.writerow(head + vals)
+
+        _atomic_write(path, write, mode="w", newline="")
+
+
+def _atomic_write(path, writer, mode="wb", **kw):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, mode, **kw) as f:
+        writer(f)
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------ public API
+def run_sweep(
+    cases: Sequence[SweepCase] | SweepCase,
+    mass_ratios=None,
+    grid=None,
+    *,
+    chunk_size: int = DEFAULT_CHUNK,
+    mesh="auto",
+    progress=None,
+) -> SweepResult:
+    """Evaluate every case over the grid mass_ratios x grid[0] x grid[1] x ...
+
+    Args:
+      cases: `SweepCase` objects (see `make_cases`).
+      mass_ratios: tip mass / m0 values; None: the grid's ``mass_ratio`` axis, else [1.0].
+      grid: gain axes (`GridAxis`, ``"NAME=LO:HI:COUNT[:log]"`` strings, or name -> values);
+        every name must be a gain of every case's controller (or ``mass_ratio``).
+      chunk_size: runs per compiled chunk, over all devices (bounds memory); rounded up to a
+        multiple of `PAD_MULTIPLE` x the number of devices. Results do not depend on it.
+      mesh: "auto" (all devices if several), None (one device), a device count or a `Mesh`.
+      progress: True for a bar with ETA on stderr, a `Progress`-like object, or a callable
+        ``fn(done, total)``.
+    """
+    cases = [cases] if isinstance(cases, SweepCase) else list(cases)
+    if not cases:
+        raise ValueError("cases must not be empty")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
+    axes = _as_axes(grid)
+    mass_axes = [a for a in axes if a.name == MASS_AXIS]
+    gain_axes = [a for a in axes if a.name != MASS_AXIS]
+    if mass_axes and mass_ratios is not None:
+        raise ValueError("give the mass ratios either as mass_ratios or as a mass_ratio grid axis")
+    if mass_axes:
+        ratios = mass_axes[0].values
+    else:
+        ratios = np.atleast_1d(np.asarray(1.0 if mass_ratios is None else mass_ratios, float))
+    if ratios.ndim != 1:
+        raise ValueError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
+    _check_mass_ratio(ratios, "mass_ratios")
+    for case in cases:
+        for axis in gain_axes:
+            _check_grid_gain(case, axis)
+    all_axes = {MASS_AXIS: ratios, **{a.name: a.values for a in gain_axes}}
+    shape = tuple(len(v) for v in all_axes.values())
+    n_points = int(np.prod(shape))
+    mesh = sharding.resolve_mesh(mesh)
+    bar = _make_progress(progress, n_points * len(cases))
+    timer = _Timer()
+    per_case = []
+    dtype = _float_dtype()
+    for c, case in enumerate(cases):
+
+        def point_fn(idx, case=case):
+            sub = np.unravel_index(idx, shape)
+            over = {a.name: a.values[s] for a, s in zip(gain_axes, sub[1:], strict=True)}
+            return _broadcast_gains(case.gains, idx.size, over), ratios[sub[0]].astype(dtype)
+
+        out = _evaluate_case(
+            case,
+            n_points,
+            point_fn,
+            chunk_size=chunk_size,
+            mesh=mesh,
+            progress=bar,
+            done_before=c * n_points,
+            timer=timer,
+        )
+        per_case.append({k: v.reshape(shape) for k, v in out.items()})
+    if bar is not None:
+        bar.close()
+    metrics = {k: np.stack([p[k] for p in per_case]) for k in Metrics._fields}
+    info = _timing_info(timer, mesh, chunk_size)
+    return SweepResult([c.describe() for c in cases], all_axes, metrics, info)
+
+
+def sweep_grid(
+    controller="sm-adrc",
+    gains=None,
+    scenario="tracking",
+    mass_ratios=None,
+    grid=None,
+    *,
+    plant: PlantParams = PAPER_PLANT,
+    config: SimConfig = PAPER_CONFIG,
+    chunk_size: int = DEFAULT_CHUNK,
+    mesh="auto",
+    progress=None,
+) -> SweepResult:
+    """`run_sweep` for one controller / scenario / config (names or objects)."""
+    case = make_case(controller, gains, scenario, plant=plant, config=config)
+    return run_sweep(case, mass_ratios, grid, chunk_size=chunk_size, mesh=mesh, progress=progress)
+
+
+def evaluate_points(
+    controller,
+    gains,
+    scenario,
+    mass_ratios,
+    *,
+    gains_batched: bool = False,
+    plant: PlantParams = PAPER_PLANT,
+    config: SimConfig = PAPER_CONFIG,
+    chunk_size: int = DEFAULT_CHUNK,
+    mesh="auto",
+    progress=None,
+    return_info: bool = False,
+):
+    """Metrics (dict of NumPy arrays, shape (B,)) of B independent runs.
+
+    Run i uses ``mass_ratios[i]`` and, with ``gains_batched``, gains whose every leaf has a
+    leading axis B (``gains[.][i]``); otherwise the same gains for every run.
+    """
+    case = make_case(
+        controller, None if gains_batched else gains, scenario, plant=plant, config=config
+    )
+    ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
+    if ratios.ndim != 1:
+        raise ValueError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
+    _check_mass_ratio(ratios, "mass_ratios")
+    n = ratios.size
+    if gains_batched:
+        if isinstance(gains, Mapping):
+            gains = case.controller.gains_type(**{**case.gains._asdict(), **gains})
+        table = {}
+        for k, v in gains._asdict().items():
+            arr = np.broadcast_to(np.asarray(v, dtype=float), (n,))
+            check_gain(k, arr)
+            table[k] = arr
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
+    mesh = sharding.resolve_mesh(mesh)
+    dtype = _float_dtype()
+
+    def point_fn(idx):
+        over = {k: v[idx] for k, v in table.items()} if gains_batched else None
+        return _broadcast_gains(case.gains, idx.size, over), ratios[idx].astype(dtype)
+
+    bar = _make_progress(progress, n)
+    timer = _Timer()
+    out = _evaluate_case(
+        case, n, point_fn, chunk_size=chunk_size, mesh=mesh, progress=bar, timer=timer
+    )
+    if bar is not None:
+        bar.close()
+    if return_info:
+        return out, _timing_info(timer, mesh, chunk_size)
+    return out
+
+
+def sweep_metrics(
+    controller,
+    gains,
+    scenario,
+    mass_ratios,
+    *,
+    plant=PAPER_PLANT,
+    config=PAPER_CONFIG,
+    chunk_size=DEFAULT_CHUNK,
+    mesh="auto",
+    progress=None,
+):
+    """Metrics (NumPy arrays of shape (B,)) of a batch over mass ratios, in chunks."""
+    return evaluate_points(
+        controller,
+        gains,
+        scenario,
+        mass_ratios,
+        plant=plant,
+        config=config,
+        chunk_size=chunk_size,
+        mesh=mesh,
+        progress=progress,
+    )
 
 
 def sweep_rows(controller, gains, scenario, mass_ratios, **kwargs) -> list[dict]:
     """One dict per run: ``mass_ratio`` plus every metric (t_diverged None for stable runs)."""
     metrics = sweep_metrics(controller, gains, scenario, mass_ratios, **kwargs)
-    ratios = np.asarray(mass_ratios, dtype=float).ravel()
+    ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
     rows = []
     for i, r in enumerate(ratios):
         row = {"mass_ratio": float(r)}
-        row.update(metrics_to_dict(_Row(metrics, i)))
+        row.update(metrics_to_dict(Metrics(**{k: v[i] for k, v in metrics.items()})))
         rows.append(row)
     return rows
-
-
-class _Row:
-    def __init__(self, metrics, i):
-        self._d = {k: v[i] for k, v in metrics.items()}
-
-    def _asdict(self):
-        return self._d

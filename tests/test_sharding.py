@@ -1,0 +1,184 @@
+"""Sharding: the batch axis split over 2 forced CPU devices, and over 2 processes
+(jax.distributed on localhost), gives the same results as one device.
+
+The device count is fixed when JAX starts, so these checks run in small subprocesses
+(short horizons); the main pytest process keeps its single device.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from flexarm_jax import sharding
+from flexarm_jax.scenarios import make_scenario
+from flexarm_jax.sweep import SweepResult, sweep_grid
+
+TIMEOUT = 240
+
+
+def _env(n_devices=None):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    key = "--xla_force_host_platform_device_count"
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(key)]
+    if n_devices:
+        flags.append(f"{key}={n_devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
+TWO_DEVICES = textwrap.dedent(
+    """
+    import json
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from flexarm_jax import sharding
+    from flexarm_jax.controllers import make_controller
+    from flexarm_jax.scenarios import make_scenario
+    from flexarm_jax.sweep import evaluate_points, sweep_grid
+
+    sc = make_scenario("tracking", duration=2.0)
+    out = {"devices": jax.device_count()}
+    masses = np.geomspace(0.05, 25.0, 13)  # 13 x 3 = 39 points: 2 chunks of 2 x 16, padded
+    for name, options in (("adrc", {}), ("sm-adrc", {"sign": "exact"})):
+        ctrl = make_controller(name, **options)
+        a = sweep_grid(ctrl, None, sc, masses, ["wc=3:8:3"], chunk_size=16, mesh="auto")
+        b = sweep_grid(ctrl, None, sc, masses, ["wc=3:8:3"], chunk_size=16, mesh=None)
+        out[name] = {
+            "equal": all(np.array_equal(a.metrics[k], b.metrics[k]) for k in a.metrics),
+            "sharded": a.info["devices"], "unsharded": b.info["devices"],
+            "diverged": int(a.metrics["diverged"].sum()), "chunks": a.info["chunks"],
+        }
+    one = evaluate_points("pid", None, sc, masses, mesh=1)
+    two = evaluate_points("pid", None, sc, masses, mesh=2)
+    out["evaluate_points_equal"] = all(np.array_equal(one[k], two[k]) for k in one)
+    mesh = sharding.batch_mesh()
+    f = sharding.batch_jit(lambda shared, b: b * shared, mesh)
+    y = f(np.float64(2.0), sharding.put_batched(np.arange(32.0), mesh))
+    out["output_devices"] = len(y.sharding.device_set)
+    out["shard_shapes"] = [list(s.data.shape) for s in y.addressable_shards]
+    out["values_ok"] = bool(np.array_equal(sharding.to_host(y), 2 * np.arange(32.0)))
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def _result(proc):
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
+
+
+def test_sharded_equals_unsharded_on_two_cpu_devices():
+    proc = subprocess.run(
+        [sys.executable, "-c", TWO_DEVICES],
+        env=_env(2),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    out = _result(proc)
+    assert out["devices"] == 2
+    for name in ("adrc", "sm-adrc"):
+        r = out[name]
+        assert r["equal"], r
+        assert r["sharded"]["sharded"] and r["sharded"]["n_devices"] == 2
+        assert not r["unsharded"]["sharded"] and r["chunks"] == 2
+    assert out["adrc"]["diverged"] > 0  # diverged runs are sharded like the others
+    assert out["evaluate_points_equal"]
+    assert out["output_devices"] == 2 and out["shard_shapes"] == [[16], [16]]
+    assert out["values_ok"]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_jax_distributed_cli(tmp_path):
+    """The documented multi-host path: every process runs the same `flexarm sweep`."""
+    port = _free_port()
+    out = tmp_path / "mp.npz"
+    args = [
+        "sweep",
+        "--controller",
+        "adrc",
+        "--duration",
+        "2",
+        "--x64",
+        "--grid",
+        "wc=3:8:3",
+        "--mass-ratio-range",
+        "0.05",
+        "25",
+        "5",
+        "--chunk-size",
+        "16",
+        "--no-progress",
+        "--coordinator",
+        f"127.0.0.1:{port}",
+        "--num-processes",
+        "2",
+        "--out",
+        str(out),
+    ]
+    code = "import sys; from flexarm_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, *args, "--process-id", str(i)],
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    results = []
+    try:
+        for p in procs:
+            results.append(p.communicate(timeout=TIMEOUT))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, (so, se) in zip(procs, results, strict=True):
+        assert p.returncode == 0, so + se[-3000:]
+    summary = json.loads(results[0][0])
+    assert summary["devices"]["n_processes"] == 2 and summary["devices"]["n_devices"] == 2
+    assert results[1][0].strip() == ""  # only process 0 writes and prints
+    got = SweepResult.from_npz(str(out))
+    ref = sweep_grid(
+        "adrc",
+        None,
+        make_scenario("tracking", duration=2.0),
+        np.geomspace(0.05, 25, 5),
+        ["wc=3:8:3"],
+        chunk_size=16,
+        mesh=None,
+    )
+    for k in ref.metrics:
+        np.testing.assert_array_equal(got.metrics[k], ref.metrics[k])
+
+
+def test_mesh_helpers_single_device():
+    assert jax.device_count() == 1  # the main test process is not affected by the subprocesses
+    assert sharding.resolve_mesh("auto") is None
+    assert sharding.resolve_mesh(None) is None
+    assert sharding.mesh_size(sharding.resolve_mesh(1)) == 1
+    assert sharding.round_up(17, 16) == 32 and sharding.round_up(16, 16) == 16
+    with pytest.raises(ValueError, match="devices must be between 1 and the 1 visible"):
+        sharding.batch_mesh(3)
+    with pytest.raises(ValueError, match="mesh must be 'auto'"):
+        sharding.resolve_mesh("all")
+    mesh = sharding.batch_mesh()
+    assert sharding.describe(mesh)["n_devices"] == 1
+    y = sharding.batch_jit(lambda s, b: b + s, mesh)(np.float64(1.0), np.zeros(3))
+    np.testing.assert_array_equal(sharding.to_host(y), np.ones(3))
