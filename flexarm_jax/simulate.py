@@ -164,6 +164,21 @@ def one_period(
     return LoopState(pstate, ctrl_state, inner), outputs
 
 
+def _region(fn, k, *args):
+    """fn(*args) computed as its own XLA region, so that XLA cannot fuse it into (and duplicate
+    it in) each of its ~20 consumers: an always-taken `lax.cond` on CPU (XLA:CPU drops
+    optimization barriers), an optimization barrier elsewhere (a cond would sync on GPU).
+    See docs/performance.md (O3)."""
+    if jax.default_backend() == "cpu":
+        shapes = jax.eval_shape(fn, *args)
+
+        def never(*_):
+            return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        return jax.lax.cond(k >= 0, fn, never, *args)
+    return jax.lax.optimization_barrier(fn(*args))
+
+
 def _window_bounds(ts, lo, hi):
     """Integer sample indices k with lo < k Ts <= hi."""
     tol = 1e-9
@@ -189,26 +204,36 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
 
     def body(carry, k):
         loop, acc = carry
-        new_loop, out = one_period(controller, gains, scenario, mass_ratio, plant, config, loop, k)
+
+        def period(lp):
+            return one_period(controller, gains, scenario, mass_ratio, plant, config, lp, k)
+
+        new_loop, out = _region(period, k, loop)
         k1 = k + 1
-        t1 = sample_time(k1, ts)
-        r1 = scenario.reference(t1)[0]
-        tip = new_loop.plant.tht
-        e = r1 - tip
-        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new_loop)]))
-        bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
-        good = ~acc.diverged & ~bad
-        newly = ~acc.diverged & bad
-        e_safe = jnp.where(good, e, 0.0)
+
+        def check(new_loop, out, diverged, u_prev):
+            t1 = sample_time(k1, ts)
+            r1 = scenario.reference(t1)[0]
+            e = r1 - new_loop.plant.tht
+            leaves = jax.tree.leaves(new_loop)
+            finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in leaves]))
+            bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
+            good = ~diverged & ~bad
+            newly = ~diverged & bad
+            e_safe = jnp.where(good, e, 0.0)
+            u = jnp.where(good, out["u"], u_prev)
+            v = jnp.where(good, out["voltage"], 0.0)
+            saturated = (
+                jnp.zeros((), bool)
+                if config.vmax is None
+                else jnp.abs(out["voltage_raw"]) >= config.vmax
+            )
+            return t1, r1, bad, good, newly, e_safe, u, v, saturated
+
+        flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev)
+        t1, r1, bad, good, newly, e_safe, u, v, saturated = flags
         ae = jnp.abs(e_safe)
-        u = jnp.where(good, out["u"], acc.u_prev)
-        v = jnp.where(good, out["voltage"], 0.0)
         in_window = (k1 >= k_lo) & (k1 <= k_hi)
-        saturated = (
-            jnp.zeros((), bool)
-            if config.vmax is None
-            else jnp.abs(out["voltage_raw"]) >= config.vmax
-        )
         acc = _Acc(
             iae=acc.iae + ts * ae,
             iae_6_7=acc.iae_6_7 + jnp.where(in_window, ts * ae, 0.0),
@@ -244,7 +269,16 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         return (loop, acc), rec
 
     loop0 = initial_loop_state(controller, gains)
-    (_, acc), rec = jax.lax.scan(body, (loop0, acc0), jnp.arange(n_steps, dtype=jnp.int32))
+
+    def step(carry, _):
+        # The step index is carried, not scanned over: an index array in the loop state
+        # makes XLA:CPU run the while loop on its slow path (~4x slower for small batches).
+        state, k = carry
+        state, rec = body(state, k)
+        return (state, k + 1), rec
+
+    init = ((loop0, acc0), jnp.zeros((), jnp.int32))
+    ((_, acc), _), rec = jax.lax.scan(step, init, None, length=n_steps)
     metrics = Metrics(
         iae=acc.iae,
         iae_6_7=acc.iae_6_7,
@@ -275,6 +309,9 @@ def _resolve(controller, gains, scenario):
     if isinstance(controller, str):
         controller = make_controller(controller)
     gains = controller.default_gains() if gains is None else controller.make_gains(gains)
+    # One dtype and weak type for every gain, whatever the caller passed (Python float, NumPy
+    # or JAX scalar): otherwise each kind of scalar compiles its own jit entry.
+    gains = jax.tree.map(lambda g: jnp.asarray(g, _float_dtype()), gains)
     if isinstance(scenario, str):
         scenario = make_scenario(scenario)
     return controller, gains, scenario
@@ -312,6 +349,7 @@ def simulate(
     """
     controller, gains, scenario = _resolve(controller, gains, scenario)
     _check_mass_ratio(mass_ratio)
+    mass_ratio = jnp.asarray(mass_ratio, _float_dtype())
     return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
 
 

@@ -52,13 +52,25 @@ TWO_DEVICES = textwrap.dedent(
         a = sweep_grid(ctrl, None, sc, masses, ["wc=3:8:3"], chunk_size=16, mesh="auto")
         b = sweep_grid(ctrl, None, sc, masses, ["wc=3:8:3"], chunk_size=16, mesh=None)
         out[name] = {
-            "equal": all(np.array_equal(a.metrics[k], b.metrics[k]) for k in a.metrics),
+            # same runs, same flags; values equal to floating-point rounding (the sharded
+            # program is compiled separately and may fuse differently: last-bit differences)
+            "equal": all(
+                np.array_equal(a.metrics[k], b.metrics[k])
+                if a.metrics[k].dtype == bool
+                else np.allclose(a.metrics[k], b.metrics[k], rtol=1e-6, atol=1e-9)
+                for k in a.metrics
+            ),
             "sharded": a.info["devices"], "unsharded": b.info["devices"],
             "diverged": int(a.metrics["diverged"].sum()), "chunks": a.info["chunks"],
         }
     one = evaluate_points("pid", None, sc, masses, mesh=1)
     two = evaluate_points("pid", None, sc, masses, mesh=2)
-    out["evaluate_points_equal"] = all(np.array_equal(one[k], two[k]) for k in one)
+    out["evaluate_points_equal"] = all(
+        np.array_equal(one[k], two[k])
+        if one[k].dtype == bool
+        else np.allclose(one[k], two[k], rtol=1e-6, atol=1e-9)
+        for k in one
+    )
     mesh = sharding.batch_mesh()
     f = sharding.batch_jit(lambda shared, b: b * shared, mesh)
     y = f(np.float64(2.0), sharding.put_batched(np.arange(32.0), mesh))
@@ -164,8 +176,11 @@ def test_two_processes_jax_distributed_cli(tmp_path):
         chunk_size=16,
         mesh=None,
     )
-    for k in ref.metrics:
-        np.testing.assert_array_equal(got.metrics[k], ref.metrics[k])
+    for k in ref.metrics:  # equal to rounding: the sharded program fuses differently
+        if ref.metrics[k].dtype == bool:
+            np.testing.assert_array_equal(got.metrics[k], ref.metrics[k])
+        else:
+            np.testing.assert_allclose(got.metrics[k], ref.metrics[k], rtol=1e-6, atol=1e-9)
 
 
 def test_mesh_helpers_single_device():

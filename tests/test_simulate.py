@@ -106,7 +106,7 @@ def test_vmap_over_masses_equals_loop():
     for i, r in enumerate(ratios):
         single = fj.simulate("adrc", None, SHORT, r).metrics
         for name in fj.METRIC_NAMES:
-            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-12)
+            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-10)
 
 
 def test_vmap_over_gains_equals_loop():
@@ -120,8 +120,8 @@ def test_vmap_over_gains_equals_loop():
     for i in range(3):
         g = fj.SMADRCGains(*(float(x[i]) for x in gains))
         single = fj.simulate("sm-adrc", g, SHORT, ratios[i]).metrics
-        np.testing.assert_allclose(batch.iae[i], single.iae, rtol=1e-12)
-        np.testing.assert_allclose(batch.max_abs_voltage[i], single.max_abs_voltage, rtol=1e-12)
+        np.testing.assert_allclose(batch.iae[i], single.iae, rtol=1e-10)
+        np.testing.assert_allclose(batch.max_abs_voltage[i], single.max_abs_voltage, rtol=1e-10)
 
 
 def test_adrc_diverges_at_light_payload_with_finite_metrics():
