@@ -99,6 +99,21 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--x64", action="store_true", help="simulate in float64")
 
 
+def add_mass_ratio_options(p: argparse.ArgumentParser):
+    """--mass-ratio, --mass-ratios or --mass-ratio-range (read by `sweep_mass_ratios`)."""
+    p.add_argument(
+        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
+    )
+    p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
+    p.add_argument(
+        "--mass-ratio-range",
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=None,
+        help="log-spaced",
+    )
+
+
 def build_model(args):
     """(controller, gains, scenario, plant, config) from parsed model options."""
     from .controllers import make_controller
@@ -405,17 +420,7 @@ def register(sub):
         "ETA go to stderr.",
     )
     add_model_options(p)
-    p.add_argument(
-        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
-    )
-    p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="log-spaced",
-    )
+    add_mass_ratio_options(p)
     p.add_argument(
         "--grid",
         action="append",
@@ -460,17 +465,7 @@ def register(sub):
     )
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
-    p.add_argument(
-        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
-    )
-    p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="log-spaced",
-    )
+    add_mass_ratio_options(p)
     p.add_argument("--plot", default=None, metavar="FILE.png", help="spectral radius vs mass ratio")
     p.set_defaults(func=cmd_stability)
 
