@@ -595,18 +595,6 @@ def make_multi_controller(members: Sequence[tuple], eps: float) -> MultiControll
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class _CombinedDisturbance:
-    """d(t) = impact pulse + sine (rad): one pytree shape for every SPEC 7 scenario."""
-
-    pulse: Any
-    sine: Any
-
-    def __call__(self, t):
-        return self.pulse(t) + self.sine(t)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
 class _WeightedMassProfile:
     """exp(weight * log-profile(t)): the varying-mass profile (weight 1) or exactly 1 (weight 0)."""
 
@@ -648,10 +636,11 @@ def unified_scenario(params: ScenarioParams, duration: float):
         QuinticReference,
         Scenario,
         SineDisturbance,
+        SumSignal,
     )
 
     profile = LogLinearMassProfile.from_knots(VARYING_MASS_TIMES, VARYING_MASS_RATIOS)
-    disturbance = _CombinedDisturbance(
+    disturbance = SumSignal(
         PulseDisturbance(amplitude=params.pulse), SineDisturbance(amplitude=params.sine)
     )
     return Scenario(

@@ -165,6 +165,19 @@ class FunctionSignal:
         return self.fn(t)
 
 
+@jax.tree_util.register_dataclass
+@_dc
+class SumSignal:
+    """d(t) = first(t) + second(t): e.g. one pytree structure for pulse and sine disturbances
+    (zero amplitude where unused), so that different scenarios batch together."""
+
+    first: Any
+    second: Any
+
+    def __call__(self, t):
+        return self.first(t) + self.second(t)
+
+
 # ------------------------------------------------------------------------------ mass profile
 @jax.tree_util.register_dataclass
 @_dc

@@ -33,6 +33,7 @@ from ..scenarios import (
     PulseDisturbance,
     Scenario,
     SineDisturbance,
+    SumSignal,
     make_scenario,
 )
 from ..simulate import Metrics, _simulate
@@ -40,18 +41,6 @@ from .config import AGGREGATIONS, GainConfig, ObjectiveConfig
 
 
 # --------------------------------------------------------------------------- scenario set
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class SumSignal:
-    """d(t) = first(t) + second(t): a common structure for pulse and sine disturbances."""
-
-    first: Any
-    second: Any
-
-    def __call__(self, t):
-        return self.first(t) + self.second(t)
-
-
 class ScenarioEntry(NamedTuple):
     """One run of a benchmark: SPEC 7 scenario name and tip-mass ratio (x m0)."""
 
