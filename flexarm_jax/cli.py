@@ -46,19 +46,25 @@ def positive_float(name):
     return parse
 
 
-def positive_int(name):
+def int_at_least(name, lowest):
+    """argparse type: an integer >= lowest, else an error naming the option and the range."""
+
     def parse(text):
         try:
             value = int(text)
         except ValueError:
+            value = None
+        if value is None or value < lowest:
             raise argparse.ArgumentTypeError(
-                f"{name} must be an integer >= 1; got {text!r}"
+                f"{name} must be an integer >= {lowest}; got {text!r}"
             ) from None
-        if value < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1; got {text!r}")
         return value
 
     return parse
+
+
+def positive_int(name):
+    return int_at_least(name, 1)
 
 
 def parse_gains(text: str) -> dict:

@@ -31,6 +31,7 @@ def _use_all_cores():
 
 
 def parse_args(argv):
+    from flexarm_jax.cli import int_at_least
     from flexarm_jax.controllers import CONTROLLERS
 
     p = argparse.ArgumentParser(prog="tune_gains.py", description=__doc__.splitlines()[0])
@@ -44,50 +45,23 @@ def parse_args(argv):
         help="tune only this controller (repeatable; default: all four)",
     )
     p.add_argument(
-        "--steps", type=_positive_int("--steps"), default=None, help="gradient steps per controller"
+        "--steps",
+        type=int_at_least("--steps", 1),
+        default=None,
+        help="gradient steps per controller",
     )
     p.add_argument(
         "--starts",
-        type=_positive_int("--starts"),
+        type=int_at_least("--starts", 1),
         default=None,
         help="parallel starts of the gradient search",
     )
-    p.add_argument("--seed", type=_nonnegative_int("--seed"), default=None)
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
     p.add_argument("--duration", type=float, default=None, help="scenario length, s")
     p.add_argument("--no-baseline", action="store_true", help="skip the CMA-ES baseline")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pkl")
     p.add_argument("--x64", action="store_true", help="search in float64 (default float32)")
     return p.parse_args(argv)
-
-
-def _positive_int(name):
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{name} must be an integer >= 1; got {text!r}"
-            ) from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1; got {text!r}")
-        return v
-
-    return parse
-
-
-def _nonnegative_int(name):
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{name} must be an integer >= 0; got {text!r}"
-            ) from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 0; got {text!r}")
-        return v
-
-    return parse
 
 
 def overrides_from_args(args) -> dict:
