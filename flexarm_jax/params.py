@@ -13,6 +13,7 @@ import jax
 
 FRICTION_MODES = ("exact", "smooth", "off")
 INNER_LOOPS = ("pd", "ideal")
+SIGNAL_MODES = ("recurrence", "exact")
 
 
 @jax.tree_util.register_dataclass
@@ -65,6 +66,10 @@ class SimConfig:
       inner_loop: "pd" (SPEC 5) or "ideal" (gearbox angle follows u exactly; motor not simulated).
       divergence_threshold: |e| in rad above which a run is flagged diverged.
       error_bound: B in rad of the bounded error B tanh(|e|/B) used by `iae_bounded`.
+      signals: how the tip mass and disturbance are sampled at the substeps of a period:
+        "recurrence" (default; cheap recurrences between the period's edges, equal to the
+        exact values to rounding when mass-profile knots lie on the sample grid) or "exact"
+        (each signal evaluated at every substep time; ~10x slower at 50 substeps).
     """
 
     ts: float = 1e-3
@@ -74,6 +79,7 @@ class SimConfig:
     inner_loop: str = "pd"
     divergence_threshold: float = 10.0
     error_bound: float = 10.0
+    signals: str = "recurrence"
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")
@@ -90,6 +96,10 @@ class SimConfig:
         if self.inner_loop not in INNER_LOOPS:
             raise ValueError(
                 f"inner_loop must be one of {', '.join(INNER_LOOPS)}; got {self.inner_loop!r}"
+            )
+        if self.signals not in SIGNAL_MODES:
+            raise ValueError(
+                f"signals must be one of {', '.join(SIGNAL_MODES)}; got {self.signals!r}"
             )
         if self.vmax is not None:
             _check_positive("vmax", self.vmax, "a voltage limit in V, > 0, or None")

@@ -113,6 +113,11 @@ class PulseDisturbance:
     def __call__(self, t):
         return jnp.where((t >= self.t_on) & (t < self.t_off), self.amplitude, 0.0)
 
+    def substep_sampler(self, t0, t1, n):
+        """Constant over the period at its value at t0 (exact for edges on the sample grid)."""
+        v = self(t0)
+        return (), lambda c, tt: (v, c)
+
 
 @jax.tree_util.register_dataclass
 @_dc
@@ -124,6 +129,18 @@ class SineDisturbance:
 
     def __call__(self, t):
         return self.amplitude * jnp.sin(self.angular_frequency * t)
+
+    def substep_sampler(self, t0, t1, n):
+        """Rotation recurrence for sin(w t) on the n substeps of [t0, t1) (one sin/cos pair
+        per period instead of one per substep)."""
+        w, h = self.angular_frequency, (t1 - t0) / n
+        c2 = 2.0 * jnp.cos(w * h)
+
+        def step(carry, tt):  # Chebyshev: sin(x + wh) = 2 cos(wh) sin(x) - sin(x - wh)
+            s_prev, s_cur = carry
+            return self.amplitude * s_cur, (s_cur, c2 * s_cur - s_prev)
+
+        return (jnp.sin(w * (t0 - h)), jnp.sin(w * t0)), step
 
 
 @jax.tree_util.register_dataclass
@@ -177,6 +194,17 @@ class SumSignal:
     def __call__(self, t):
         return self.first(t) + self.second(t)
 
+    def substep_sampler(self, t0, t1, n):
+        c1, f1 = substep_sampler(self.first, t0, t1, n)
+        c2, f2 = substep_sampler(self.second, t0, t1, n)
+
+        def step(carry, tt):
+            a, n1 = f1(carry[0], tt)
+            b, n2 = f2(carry[1], tt)
+            return a + b, (n1, n2)
+
+        return (c1, c2), step
+
 
 # ------------------------------------------------------------------------------ mass profile
 @jax.tree_util.register_dataclass
@@ -197,9 +225,28 @@ class LogLinearMassProfile:
     def __call__(self, t):
         return jnp.exp(jnp.interp(t, self.times, self.log_ratios))
 
+    def substep_sampler(self, t0, t1, n):
+        """Geometric recurrence m_{j+1} = q m_j between the values at the period's edges:
+        exact (to rounding) when no knot lies strictly inside (t0, t1), as for every knot on
+        the sample grid; otherwise log-linear between the period's edges."""
+        m0 = self(t0)
+        q = (self(t1) / m0) ** (1.0 / n)
+        return m0, lambda m, tt: (m, m * q)
+
 
 VARYING_MASS_TIMES = (0.0, 2.0, 2.5, 5.0, 5.5, 9.0, 9.5, 12.0, 12.5, 15.0)
 VARYING_MASS_RATIOS = (1.0, 1.0, 0.1, 0.1, 18.0, 18.0, 4.0, 4.0, 0.1, 0.1)
+
+
+def substep_sampler(signal, t0, t1, n):
+    """(carry, step) giving signal(tt) at the n substep times tt of the period [t0, t1):
+    ``value, carry = step(carry, tt)``. Signals with a ``substep_sampler`` method supply a
+    cheap recurrence (the per-substep exp/sin/interp was ~90 % of the cost at 50 substeps);
+    the rest are evaluated at tt."""
+    method = getattr(signal, "substep_sampler", None)
+    if method is not None:
+        return method(t0, t1, n)
+    return (), lambda carry, tt: (signal(tt), carry)
 
 
 # ---------------------------------------------------------------------------------- scenario

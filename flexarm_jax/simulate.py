@@ -26,7 +26,7 @@ from .plant import (
     measure,
     plant_substep,
 )
-from .scenarios import Scenario, make_scenario
+from .scenarios import Scenario, make_scenario, substep_sampler
 
 METRIC_NAMES = (
     "iae",
@@ -148,18 +148,38 @@ def one_period(
         inner = loop.inner
     h = ts / n_sub
 
-    def substep(state, j):
-        tt = sample_time(k, ts, n_sub, j)
-        w0sq = plant.omega0_squared(mass_ratio * scenario.mass_profile(tt))
-        d = scenario.disturbance(tt)
-        if config.inner_loop == "pd":
-            return plant_substep(plant, config, state, v, w0sq, d, h), None
-        return ideal_substep(plant, state, u, w0sq, d, h), None
+    if config.signals == "recurrence" and n_sub > 1:
+        t_next = sample_time(k + 1, ts)
+        mass0, mass_step = substep_sampler(scenario.mass_profile, t_k, t_next, n_sub)
+        dist0, dist_step = substep_sampler(scenario.disturbance, t_k, t_next, n_sub)
+    else:  # "exact": every signal evaluated at every substep time (SPEC 3 as written)
+        mass0 = dist0 = ()
 
+        def mass_step(c, tt):
+            return scenario.mass_profile(tt), c
+
+        def dist_step(c, tt):
+            return scenario.disturbance(tt), c
+
+    def substep(carry, j):
+        state, mass_c, dist_c = carry
+        tt = sample_time(k, ts, n_sub, j)
+        m, mass_c = mass_step(mass_c, tt)
+        d, dist_c = dist_step(dist_c, tt)
+        w0sq = plant.omega0_squared(mass_ratio * m)
+        if config.inner_loop == "pd":
+            state = plant_substep(plant, config, state, v, w0sq, d, h)
+        else:
+            state = ideal_substep(plant, state, u, w0sq, d, h)
+        return (state, mass_c, dist_c), None
+
+    carry0 = (loop.plant, mass0, dist0)
     if n_sub == 1:
-        pstate, _ = substep(loop.plant, jnp.zeros((), jnp.int32))
+        (pstate, _, _), _ = substep(carry0, jnp.zeros((), jnp.int32))
     else:
-        pstate, _ = jax.lax.scan(substep, loop.plant, jnp.arange(n_sub, dtype=jnp.int32))
+        (pstate, _, _), _ = jax.lax.scan(
+            substep, carry0, jnp.arange(n_sub, dtype=jnp.int32), unroll=min(n_sub, 5)
+        )
     outputs = {"u": u, "voltage": v, "voltage_raw": v_raw, "kappa": info["kappa"]}
     return LoopState(pstate, ctrl_state, inner), outputs
 
