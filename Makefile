@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint format tune reproduce bench clean
+.PHONY: venv test lint format tune tune-compare reproduce bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,9 @@ clean:
 
 tune: $(STAMP)
 	$(PY) optimize/tune_gains.py
+
+tune-compare: $(STAMP)
+	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --out results/tune-compare --doc docs/tuning_results.md
 
 reproduce: $(STAMP)
 	$(VENV)/bin/flexarm reproduce --out docs --preset both

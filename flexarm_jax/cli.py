@@ -18,7 +18,7 @@ from .params import FRICTION_MODES
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
-SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce")
+SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce", "flexarm_jax.tune_cli")
 
 TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -135,7 +135,18 @@ def check_gain(name, value):
 
 class _Base:
     name: str = ""
+    label: str = ""
     gains_type: type = NamedTuple
+    # Default tuning box of each gain (absolute values; tuning works on log-gains).
+    default_bounds: ClassVar[dict] = {}
+    # Gains the tuner leaves at their initial values unless asked (unused by the default law).
+    frozen_by_default: tuple = ()
+    # Whether the controller has a discontinuous switching law with a tanh(s/eps) variant.
+    has_switching_law: bool = False
+
+    def smoothed(self, eps):
+        """The same controller with its switching law replaced by tanh(s / eps)."""
+        raise TypeError(f"controller {self.name} has no switching law to smooth")
 
     @property
     def gain_names(self) -> tuple[str, ...]:
@@ -191,7 +202,9 @@ class PID(_Base):
     """PID on the tip error, backward-difference derivative (D = 0 at k = 0)."""
 
     name = "pid"
+    label = "PID"
     gains_type = PIDGains
+    default_bounds: ClassVar[dict] = {"kp": (0.01, 50.0), "ki": (0.01, 200.0), "kd": (1e-3, 10.0)}
 
     def init(self, gains) -> PIDState:
         return PIDState(*_zeros(3))
@@ -211,7 +224,9 @@ class PIDDOB(_Base):
 
     omega0_nominal: float = dataclasses.field(default_factory=nominal_omega0)
     name = "pid-dob"
+    label = "PID+DOB"
     gains_type = PIDDOBGains
+    default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (1.0, 400.0)}
 
     def init(self, gains) -> DOBState:
         return DOBState(PIDState(*_zeros(3)), *_zeros(4))
@@ -238,7 +253,9 @@ class ADRC(_Base):
     """Linear ADRC with the bandwidth-parameterised ESO (k1 = wc^2, k2 = 2 wc)."""
 
     name = "adrc"
+    label = "ADRC"
     gains_type = ADRCGains
+    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 400.0), "bhat": (0.5, 2000.0)}
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))
@@ -267,7 +284,21 @@ class SMADRC(_Base):
     gain_law: str = _static("eq24")
     surface: str = _static("eta_e1_plus_e2")
     name = "sm-adrc"
+    label = "SM-ADRC"
     gains_type = SMADRCGains
+    default_bounds: ClassVar[dict] = {
+        **ADRC.default_bounds,
+        "eta": (0.05, 100.0),
+        "lam": (1e-5, 1.0),
+        "lam2": (1e-5, 1.0),
+        "kappa0": (1e-4, 100.0),
+    }
+    frozen_by_default = ("lam2", "kappa0")
+    has_switching_law = True
+    eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s
+
+    def smoothed(self, eps):
+        return dataclasses.replace(self, sign="smooth", eps=eps)
 
     def __post_init__(self):
         for field, allowed in (

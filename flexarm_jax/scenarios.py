@@ -294,3 +294,35 @@ def _check_samples(name, times, values):
     if np.any(np.diff(times) <= 0):
         raise ValueError(f"{name}: times must be strictly increasing")
     return times, values
+
+
+def batchable_scenario(name: str, duration: float = 15.0) -> Scenario:
+    """`make_scenario(name)` in the one pytree structure every built-in scenario shares (pulse +
+    sine disturbance with zero amplitude where unused, log-linear mass profile on the
+    varying-mass knots), so that different scenarios stack into one batch (same signals)."""
+    base = make_scenario(name, duration=duration)
+    dist = base.disturbance
+    if isinstance(dist, PulseDisturbance):
+        dist = SumSignal(dist, SineDisturbance(amplitude=0.0))
+    else:
+        dist = SumSignal(PulseDisturbance(amplitude=0.0), dist)
+    times = np.asarray(VARYING_MASS_TIMES, dtype=float)
+    mass = base.mass_profile
+    if isinstance(mass, ConstantSignal):
+        mass = LogLinearMassProfile(times, np.full(times.shape, math.log(float(mass.value))))
+    else:
+        mass = LogLinearMassProfile(np.asarray(mass.times), np.asarray(mass.log_ratios))
+    ref = jax.tree.map(np.asarray, base.reference)
+    dist = jax.tree.map(np.asarray, dist)
+    return Scenario(ref, dist, mass, duration=duration, name="batch")
+
+
+def stack_scenarios(names, duration: float = 15.0) -> Scenario:
+    """One Scenario whose leaves have a leading axis, entry i being `batchable_scenario(names[i])`
+    (NumPy leaves; cast to JAX's precision when used)."""
+    names = list(names)
+    unique = list(dict.fromkeys(names))
+    index = np.array([unique.index(n) for n in names], int)
+    scenarios = [batchable_scenario(n, duration) for n in unique]
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]), *scenarios)
+    return jax.tree.map(lambda x: x[index], stacked)

@@ -601,26 +601,23 @@ with respect to the controller gains goes through every 1 ms period of the run. 
 
 1. computes $\partial\,\mathrm{IAE} / \partial\,\mathrm{gains}$ for SM-ADRC by reverse mode
    and checks it against central finite differences;
-2. tunes the SM-ADRC gains for the whole tip-mass range with optax (multi-start Adam on
-   log-gains, `flexarm_jax.tuning`), on the smoothed model;
-3. re-verifies the tuned gains on the exact model (exact sign, stick/slip friction, float64)
-   and shows the smooth-vs-exact gap;
-4. compares the tuned gains with the paper gains over the masses.
+2. tunes the SM-ADRC gains for the whole tip-mass range with the gradient pipeline of
+   `flexarm_jax.tuning` (screen, margin, smoothed minimax gradient polish, judge);
+3. shows what the SPEC 10 judge (float64, exact laws, S = 50 and 100) says of the result,
+   against the paper gains, over the masses.
 
-`make tune` (`optimize/tune_gains.py`) runs the same machinery at full size for all four
-controllers, with a CMA-ES baseline.
+`make tune` runs the same pipeline at full size for every target; `make tune-compare` compares
+it with random search and CMA-ES at equal runs.
 
 **FAST mode.** With `FLEXARM_FAST=1` (what `make test` sets) the gradient check uses a 5 s
-horizon, and the tuning a 5 s benchmark of four masses plus the varying mass, 4 starts x 20
-steps, and a 16-point verification grid with one plant step per period. The full version (15 s,
-the SPEC 10 benchmark, 8 starts x 120 steps, verification with 10 plant steps per period)
-takes one to two minutes on two CPU cores.
+horizon and the tuning a 3 s benchmark with few candidates and small substep counts (so its
+numbers only show the mechanics). The full version (15 s, the SPEC 10 benchmark and judge,
+2000 candidates, 8 polish steps) takes a few minutes on two CPU cores.
 """
     ),
     code(
         r"""
 import os
-import tempfile
 import time
 
 import jax
@@ -629,12 +626,11 @@ jax.config.update("jax_enable_x64", True)  # float64: finite differences need it
 
 import matplotlib.pyplot as plt
 import numpy as np
-from IPython.display import Image, Markdown, display
+from IPython.display import Markdown, display
 
 import flexarm_jax as fj
 from flexarm_jax import tuning
 from flexarm_jax.plotting import CONTROLLER_COLORS
-from flexarm_jax.tuning import report as tuning_report
 
 %matplotlib inline
 
@@ -783,182 +779,74 @@ plt.show()
 ## 2. Robust tuning across tip masses
 
 The benchmark (SPEC 10) is `tracking` at tip-mass ratios 0.1, 0.3, 1, 4 and 18 plus the
-`varying-mass` scenario, under the realistic preset ($|V| \le 10$ V). The per-run loss is the
-bounded IAE $T_s \sum B \tanh(|e_k| / B)$, finite and smooth even for a run that diverges (it
-counts $B$ for every sample after the divergence), and the runs of one gain set are
-aggregated by a soft maximum $T \log \mathrm{mean}\,\exp(\ell_i / T)$, a differentiable
-stand-in for the worst case.
+`varying-mass` scenario, under the realistic preset ($|V| \le 10$ V). `tuning.run_method`
+runs the gradient pipeline as a sequence of stages, each batch-wide:
 
-`tuning.run_tuning`:
+* **screen**: scrambled Sobol candidates in the log-gain box, exact sign and friction;
+* **margin**: the best ones scored on the benchmark at S = 10 and S = 50 plus jittered plant
+  copies (mass, stiffness, inertia, friction within 10 %);
+* **polish**: gradients of the smoothed model (tanh sign, smooth friction) averaged over
+  perturbed copies, a log-sum-exp minimax direction over the runs, and a line search on the
+  exact margin score;
+* **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
 
-* parameterises the free gains by their logarithms (they stay positive; a box per gain);
-* screens random candidates around the paper gains on the exact model and starts from the
-  best few;
-* runs Adam (`optax`, clipped, cosine-decayed step) on all starts at once: one jitted
-  function computes the objective, its gradient through every run and the update, as a
-  vmapped batch of starts x runs; $\varepsilon$ of the $\tanh$ sign is annealed from 0.1 to
-  0.001 rad/s, an argument of the step, so annealing never recompiles;
-* scores every start on the exact model every few steps and keeps the best exactly-scored
-  gains.
+Here a small version of `make tune` on SM-ADRC (FAST: a short horizon and few candidates).
 """
     ),
     code(
         r"""
 if FAST:
     overrides = {
-        "benchmark": {"duration": 5.0, "mass_ratios": [0.1, 1.0, 4.0, 18.0], "substeps": 1},
-        "search": {"steps": 20, "starts": 4, "screen": 16, "eval_every": 5},
-        "verify": {"substeps": 1, "grid_points": 16},
+        "benchmark": {"duration": 3.0, "mass_ratios": [0.3, 4.0]},
+        "screen": {"candidates": 64, "keep": 8, "substeps": 1},
+        "margin": {"copies": 1, "substeps": 2, "fine_substeps": 5},
+        "polish": {"starts": 2, "steps": 3, "copies": 2, "substeps": 2},
+        "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8, "grid_substeps": 5},
     }
 else:
-    overrides = {
-        "benchmark": {"substeps": 1},  # `make tune`: 10 plant steps per period
-        "search": {"steps": 120, "starts": 8, "screen": 64},
-        "verify": {"substeps": 10, "grid_points": 48},
-    }
-overrides["controllers"] = ["sm-adrc"]
-overrides["baseline"] = {"enabled": False}  # `make tune` adds a CMA-ES baseline
+    overrides = {"screen": {"candidates": 2000}, "polish": {"steps": 8}}
 config = tuning.load_config(overrides=overrides)
-b, s = config.benchmark, config.search
-print(
-    f"benchmark: tracking at {list(b.mass_ratios)} m0 + varying mass, {b.duration:g} s, "
-    f"|V| <= {b.vmax:g} V, {b.substeps} plant step(s) per period\n"
-    f"search: {s.screen} screened candidates, {s.starts} starts x {s.steps} Adam steps, "
-    f"eps {s.eps_start:g} -> {s.eps_end:g} rad/s, free gains {config.gains['sm-adrc'].free}"
-)
-workdir = tempfile.TemporaryDirectory(prefix="flexarm_nb02_")  # removed with the kernel
-out_dir = workdir.name
 t0 = time.perf_counter()
-result = tuning.run_tuning(config, out_dir, log=print, progress_every=10)["sm-adrc"]
-print(f"tuning and verification took {time.perf_counter() - t0:.1f} s")
-"""
-    ),
-    code(
-        r"""
-display(Image(filename=os.path.join(out_dir, tuning_report.FIGURES[0])))
+result = tuning.run_method(config, "sm-adrc", "gradient", seed=0, log=print)
+print(f"tuning and judging took {time.perf_counter() - t0:.1f} s")
 """
     ),
     md(
         r"""
-## 3. Re-verification: smooth model versus exact model
+## 3. What the judge says
 
-The tuned gains were found on the smooth model. `verify_gains` re-simulates them (and the
-paper gains) in float64 on the genuine SPEC scenarios with the exact sign and exact stick/slip
-friction, and also with the smooth search model at the last $\varepsilon$, so the gap between
-the model that was optimised and the one that is judged is visible per scenario. A diverged
-exact run fails the gain set: it is reported, never dropped.
+The picked gains and their judged scores (float64, exact sign and friction) per benchmark run
+and substep count; then the IAE over the mass grid, against the paper gains.
 """
     ),
     code(
         r"""
-def iae_cell(m):
-    return f"{m['iae']:.4g}" + (f" (diverged at {m['t_diverged']:.2f} s)" if m["diverged"] else "")
-
-
-lines = [
-    "| scenario | gains | smooth model IAE | exact model IAE | gap (smooth - exact) |",
-    "|---|---|---|---|---|",
-]
-for key in ("paper", "tuned"):
-    v = result["verification"][key]
-    for label, sm, ex, gap in zip(v["labels"], v["smooth"], v["exact"], v["gap_iae"], strict=True):
-        lines.append(f"| {label} | {key} | {iae_cell(sm)} | {iae_cell(ex)} | {gap:+.3g} |")
+j = result["judge"]
+lines = ["| run | " + " | ".join(f"IAE at S = {s}" for s in j["iae"]) + " |",
+         "|---|" + "---|" * len(j["iae"])]
+for label in next(iter(j["iae"].values())):
+    lines.append(f"| {label} | " + " | ".join(f"{v[label]:.4g}" for v in j["iae"].values()) + " |")
 display(Markdown("\n".join(lines)))
-for key in ("paper", "tuned"):
-    v = result["verification"][key]
-    print(
-        f"{key:5s} gains: tuning objective smooth {v['smooth_objective']:.4g}, exact "
-        f"{v['exact_objective']:.4g} rad s; exact worst-case IAE {v['worst_iae']:.4g} rad s "
-        f"({v['worst_entry']}); diverged: {', '.join(v['diverged']) or 'none'}"
-    )
-"""
-    ),
-    md(
-        r"""
-## 4. Tuned gains versus the paper gains
+print("gains:", {k: round(v, 4) for k, v in result["gains"].items() if k in result["free"]})
+print("passed:", j["passed"], " diverged:", j["diverged"] or "none",
+      " grid diverged at:", j["grid_diverged"] or "none")
+print("runs per stage:", result["budget"]["runs"])
 
-The gains, the exact worst-case IAE on the benchmark, and the exact IAE of `tracking` over a
-fine grid of tip masses (x: diverged runs); then the trajectories and voltages of the
-scenario where the tuned gains do worst.
-"""
-    ),
-    code(
-        r"""
-paper, tuned = result["verification"]["paper"], result["verification"]["tuned"]
-lines = ["| gain | paper | tuned | free |", "|---|---|---|---|"]
-for name, value in result["paper_gains"].items():
-    free = "yes" if name in result["free"] else "frozen"
-    lines.append(f"| {name} | {value:.4g} | {result['gains'][name]:.4g} | {free} |")
-lines += [
-    "",
-    "| | paper gains | tuned gains |",
-    "|---|---|---|",
-    f"| exact worst-case IAE on the benchmark (rad s) | {paper['worst_iae']:.4g} | "
-    f"{tuned['worst_iae']:.4g} |",
-    f"| diverged benchmark runs | {len(paper['diverged'])} | {len(tuned['diverged'])} |",
-    f"| diverged runs on the {len(tuned['grid']['mass_ratios'])}-mass grid | "
-    f"{paper['grid_failures']} | {tuned['grid_failures']} |",
-    f"| simulated runs of the search | - | {result['search']['runs']} |",
-]
-display(Markdown("\n".join(lines)))
-for name in tuning_report.FIGURES[1:]:
-    display(Image(filename=os.path.join(out_dir, name)))
-"""
-    ),
-    md(
-        r"""
-What this run shows (computed from the numbers above, so it holds for the FAST run too):
-"""
-    ),
-    code(
-        r"""
-n_runs = len(tuned["labels"])
-history = result["history"]
-screened = bool(history["eval_step"]) and history["eval_step"][0] == -1
-notes = [
-    f"paper gains: {len(paper['diverged'])} of {n_runs} exact benchmark runs diverge "
-    f"({', '.join(paper['diverged']) or 'none'}); tuned gains: {len(tuned['diverged'])} "
-    f"({', '.join(tuned['diverged']) or 'none'}); exact worst-case IAE {paper['worst_iae']:.4g}"
-    f" -> {tuned['worst_iae']:.4g} rad s",
-]
-if "tracking m=1" in tuned["labels"]:
-    k = tuned["labels"].index("tracking m=1")
-    nominal_paper, nominal_tuned = paper["exact"][k]["iae"], tuned["exact"][k]["iae"]
-    notes.append(
-        f"at nominal mass the tuned gains give an exact IAE of {nominal_tuned:.4g} rad s against "
-        f"{nominal_paper:.4g} with the paper gains ({nominal_tuned / nominal_paper:.2g}x): the "
-        "worst-case objective buys stability over the whole range"
-        + (" at the price of nominal tracking" if nominal_tuned > nominal_paper else "")
-    )
-if screened and history["best"][-1] >= history["best"][0]:
-    notes.append(
-        "the best exactly-scored gains are a screened candidate: the Adam steps did not improve "
-        "on it within this budget (a longer search, or `make tune`, is needed)"
-    )
-elif screened:
-    notes.append(
-        f"the Adam steps lowered the best exact objective from {history['best'][0]:.4g} "
-        f"(best screened candidate) to {history['best'][-1]:.4g} rad s"
-    )
-far = [
-    label
-    for label, sm, ex in zip(tuned["labels"], tuned["smooth"], tuned["exact"], strict=True)
-    if sm["diverged"] != ex["diverged"] or abs(sm["iae"] - ex["iae"]) > 0.1 * ex["iae"]
-]
-if far:
-    notes.append(
-        "the smooth search model and the exact model disagree by more than 10 % (or on "
-        f"divergence) for the tuned gains on: {', '.join(far)}: the smoothed objective "
-        f"({tuned['smooth_objective']:.4g} rad s) is then a poor proxy for the exact one "
-        f"({tuned['exact_objective']:.4g} rad s), which is why candidates are always re-scored "
-        "on the exact model"
-    )
-else:
-    notes.append(
-        "for the tuned gains the smooth and exact IAE agree within 10 % on every benchmark run: "
-        "what was optimised is what is judged"
-    )
-display(Markdown("\n".join(f"- {note}" for note in notes)))
+space = config.gains["sm-adrc"]
+paper = tuning.judge(space, space.encode()[None], tuning.benchmark_cases(
+    config.benchmark.mass_ratios), config.judge, vmax=10.0, duration=config.benchmark.duration,
+    mesh=None, budget=tuning.Budget())[0]
+fig, ax = plt.subplots(figsize=(6, 3.5))
+for name, jj, style in (("paper", paper, "--"), ("tuned", j, "-")):
+    m, v = np.asarray(jj["grid_mass_ratios"]), np.asarray(jj["grid_iae"])
+    ax.loglog(m, v, style, color=COLOR, label=f"{name} gains")
+    bad = np.isin(m, jj["grid_diverged"])
+    ax.plot(m[bad], v[bad], "kx")
+ax.set_xlabel("tip-mass ratio m / m0")
+ax.set_ylabel("IAE (rad s)")
+ax.legend()
+ax.set_title("tracking IAE over the mass grid (x: diverged)")
+plt.show()
 """
     ),
 ]

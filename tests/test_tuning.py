@@ -1,389 +1,298 @@
-"""Robust gain tuning (flexarm_jax.tuning, optimize/tune_gains.py).
+"""Robust gain tuning (flexarm_jax.tuning, optimize/tune_gains.py, flexarm tune).
 
-Short horizons, few runs and one substep keep the compile and run times small; the test
-session runs in float64 (conftest).
+Short horizons and small batches keep compile and run times small; the session runs in
+float64 (conftest).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
-import pickle
 import subprocess
 import sys
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from flexarm_jax.simulate import simulate_batch
-from flexarm_jax.tuning import gradient as G
-from flexarm_jax.tuning.config import ConfigError, ObjectiveConfig, config_from_dict, load_config
-from flexarm_jax.tuning.problem import (
-    GainSpace,
-    Problem,
-    ScenarioEntry,
-    aggregate,
-    batch_metrics,
-    exact_fn,
-    search_model,
-    update_pool,
+import flexarm_jax as fj
+from flexarm_jax.params import PlantParams, SimConfig
+from flexarm_jax.tuning import pipeline
+from flexarm_jax.tuning.config import ConfigError, config_from_dict, load_config
+from flexarm_jax.tuning.evaluate import (
+    DIVERGED_PENALTY,
+    Budget,
+    Case,
+    Model,
+    evaluate,
+    worst_score,
 )
-from flexarm_jax.tuning.run import TuningInterrupted, run_tuning
+from flexarm_jax.tuning.judge import judge
+from flexarm_jax.tuning.polish import minimax_direction, smoothed_gradients
+from flexarm_jax.tuning.run import CHECKPOINT, TuningInterrupted, run_tuning
+from flexarm_jax.tuning.screen import sobol_candidates
+from flexarm_jax.tuning.targets import GainSpace, target_names
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SHORT = 2.5  # s: covers the start of the move (1 s) and the first mass change (2 s)
+CASES = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
 
-# A 2.5 s horizon covers the start of the move (t = 1 s) and the first mass change of the
-# varying-mass profile (t = 2 s).
-DURATION = 2.5
-ENTRIES = (
-    ScenarioEntry("tracking", 0.5),
-    ScenarioEntry("tracking", 4.0),
-    ScenarioEntry("varying-mass", 1.0),
-)
-
-
-def make_problem(
-    controller,
-    *,
-    entries=ENTRIES,
-    duration=DURATION,
-    vmax=10.0,
-    objective=None,
-    friction="smooth",
-    sign="smooth",
-    gains=None,
-):
-    config = config_from_dict({"gains": {controller: gains or {}}})
-    return Problem(
-        controller=controller,
-        space=GainSpace.from_config(controller, config.gains[controller]),
-        entries=entries,
-        duration=duration,
-        vmax=vmax,
-        objective=objective or ObjectiveConfig(),
-        friction=friction,
-        sign=sign,
-        substeps=1,
-    )
-
-
-# ----------------------------------------------------------------------------- objective
-def test_scenario_set_reproduces_the_core_scenarios():
-    """The common-structure batch gives the same metrics as simulate_batch on the real ones."""
-    problem = make_problem("pid")
-    scen = problem.scenario_set()
-    theta = problem.space.encode()[None, :]
-    ctrl, cfg = search_model("pid", 0.1, "exact", 10.0, 1)
-    m = batch_metrics(ctrl, problem.space.full_vector(jnp.asarray(theta)), scen, problem.plant, cfg)
-    ref_t = simulate_batch(
-        "pid", None, make_scenario_set_name("tracking"), [0.5, 4.0], config=cfg
-    ).metrics
-    ref_v = simulate_batch(
-        "pid", None, make_scenario_set_name("varying-mass"), [1.0], config=cfg
-    ).metrics
-    for field in ("iae", "max_abs_error", "rms_voltage"):
-        got = np.asarray(getattr(m, field))[0]
-        want = np.concatenate(
-            [np.asarray(getattr(ref_t, field)), np.asarray(getattr(ref_v, field))]
-        )
-        np.testing.assert_allclose(got, want, rtol=1e-12)  # same signals, other XLA program
-    assert np.all(np.asarray(ref_t.iae) > 1e-3)  # the move has started: a real comparison
-    assert float(ref_v.iae[0]) != pytest.approx(float(ref_t.iae[0]), rel=1e-3)  # mass varies
-
-
-def make_scenario_set_name(name):
-    from flexarm_jax.scenarios import make_scenario
-
-    return make_scenario(name, duration=DURATION)
-
-
-def test_aggregations():
-    losses = jnp.array([[1.0, 2.0, 4.0, 3.0]])
-    agg = {
-        a: float(
-            aggregate(losses, ObjectiveConfig(aggregation=a, temperature=0.5, cvar_alpha=0.5))[0]
-        )
-        for a in ("mean", "max", "softmax", "cvar")
-    }
-    assert agg["mean"] == pytest.approx(2.5)
-    assert agg["max"] == 4.0
-    assert agg["cvar"] == pytest.approx(3.5)  # mean of the worst half
-    assert agg["mean"] < agg["softmax"] < agg["max"]
-    cold = float(aggregate(losses, ObjectiveConfig(aggregation="softmax", temperature=1e-3))[0])
-    assert cold == pytest.approx(4.0 - 1e-3 * math.log(4), abs=1e-6)
-
-
-@pytest.mark.parametrize("controller", ["adrc", "sm-adrc"])
-def test_objective_gradient_matches_central_differences(controller):
-    """d objective / d log-gains by reverse mode through the loop equals central differences."""
-    objective = ObjectiveConfig(aggregation="softmax", temperature=0.05)
-    # No voltage limit (its kinks would spoil finite differences); smooth friction and sign.
-    problem = make_problem(
-        controller,
-        entries=ENTRIES[:2],
-        vmax=1e4,
-        objective=objective,
-        gains={"initial": {"bhat": 100.0}},
-    )
-    scen = problem.scenario_set()
-    eps = 0.05
-    theta = jnp.asarray(problem.space.encode())
-
-    def f(th):
-        return problem.smooth_losses(th, eps, scen)[0]
-
-    grad = jax.grad(lambda th: f(th[None])[0])(theta)
-    h = 1e-5
-    eye = np.eye(theta.size)
-    plus_minus = jnp.concatenate([theta + h * eye, theta - h * eye])
-    values = np.asarray(f(plus_minus))
-    fd = (values[: theta.size] - values[theta.size :]) / (2 * h)
-    np.testing.assert_allclose(np.asarray(grad), fd, rtol=2e-4, atol=1e-9)
-    assert np.all(np.abs(fd) > 1e-7)  # every gain matters: a real check
-
-
-def test_unstable_gains_give_finite_loss_and_gradient():
-    """A diverging run gives a large, finite loss and finite gradients, and is flagged."""
-    problem = make_problem("adrc", entries=ENTRIES[:2], objective=ObjectiveConfig("max"))
-    scen = problem.scenario_set()
-    good = problem.space.encode()
-    bad = problem.space.encode({"wc": 60.0, "wo": 5.0, "bhat": 0.5})
-    thetas = jnp.asarray(np.stack([good, bad]))
-    losses, metrics = problem.smooth_losses(thetas, 0.01, scen)
-    assert bool(np.all(np.asarray(metrics.diverged)[1]))
-    assert not bool(np.any(np.asarray(metrics.diverged)[0]))
-    losses = np.asarray(losses)
-    assert np.all(np.isfinite(losses)) and losses[1] > 10 * losses[0]
-    grad = jax.grad(lambda th: problem.smooth_losses(th, 0.01, scen)[0].sum())(thetas)
-    assert np.all(np.isfinite(np.asarray(grad)))
-
-
-def test_non_finite_step_is_skipped_per_start():
-    """A start whose candidate gives a non-finite loss returns to its last good point (with a
-    halved step); the other start is not affected."""
-    problem = make_problem("pid", entries=ENTRIES[:1])
-    config = load_config(overrides={"search": {"starts": 2, "steps": 3, "screen": 0}}).search
-    state = G.init_search(problem, config, seed=0)
-    good = state.theta.copy()
-    state.theta = good.copy()
-    state.theta[1, 0] = np.nan  # as if the last update had produced a NaN
-    G.run_search(problem, config, state, stop_after=1)
-    assert state.skipped.tolist() == [0, 1]
-    assert state.scale.tolist() == [1.0, 0.5]
-    np.testing.assert_array_equal(state.theta[1], good[1])  # back at its anchor
-    assert np.all(np.isfinite(state.theta)) and not np.array_equal(state.theta[0], good[0])
-    assert math.isfinite(state.best_value)
-
-
-def test_surrogate_sign_simulates_the_exact_law():
-    """sign='surrogate' simulates the exact sign law (up to rounding: another XLA program) and
-    has a finite, non-zero gradient (the smooth law would differ by far more)."""
-    problem = make_problem("sm-adrc", entries=ENTRIES[:2], friction="exact", sign="surrogate")
-    scen = problem.scenario_set()
-    theta = jnp.asarray(problem.space.encode({"bhat": 300.0, "wo": 100.0}))[None]
-    sur, m_sur = problem.smooth_losses(theta, 0.01, scen)
-    ex, m_ex = problem.exact_losses(theta, scen)
-    np.testing.assert_allclose(np.asarray(m_sur.iae), np.asarray(m_ex.iae), rtol=1e-12)
-    assert float(sur[0]) == pytest.approx(float(ex[0]), rel=1e-12)
-    smooth = make_problem("sm-adrc", entries=ENTRIES[:2], friction="exact")
-    tanh_loss = float(smooth.smooth_losses(theta, 0.01, scen)[0][0])
-    assert abs(tanh_loss - float(ex[0])) > 1e-6 * float(ex[0])
-    grad = jax.grad(lambda th: problem.smooth_losses(th, 0.01, scen)[0].sum())(theta)
-    assert np.all(np.isfinite(np.asarray(grad))) and np.any(np.asarray(grad) != 0)
-
-
-def test_pool_keeps_the_best_distinct_gain_sets():
-    pool = update_pool(
-        [], [[0.0, 0.0], [0.005, 0.0], [1.0, 1.0], [2.0, 2.0]], [3.0, 1.0, 2.0, math.nan], 2
-    )
-    assert pool == [(1.0, (0.005, 0.0), None), (2.0, (1.0, 1.0), None)]  # (0, 0): neighbour
-    pool = update_pool(pool, [[3.0, 3.0]], [0.5], 2, tag=7)
-    assert [(v, tag) for v, _, tag in pool] == [(0.5, 7), (1.0, None)]
-
-
-# --------------------------------------------------------------------------- optimisation
-def test_short_optimisation_lowers_the_objective_from_the_paper_gains():
-    problem = make_problem("pid", entries=ENTRIES[:2], objective=ObjectiveConfig("max"))
-    config = load_config(
-        overrides={"search": {"starts": 2, "steps": 10, "screen": 0, "eval_every": 5}}
-    ).search
-    state = G.init_search(problem, config, seed=0)
-    scen = problem.scenario_set()
-    paper = float(exact_fn(problem)(jnp.asarray(problem.space.encode())[None], scen)[0])
-    G.run_search(problem, config, state)
-    assert state.history["eval_loss"][0][0] == pytest.approx(paper)  # start 0 = paper gains
-    assert state.best_value < 0.8 * paper
-    # the kept best really has that exact objective
-    again = float(exact_fn(problem)(jnp.asarray(state.best_theta)[None], scen)[0])
-    assert again == pytest.approx(state.best_value, rel=1e-12)
-
-
-# ------------------------------------------------------------------------ resume / script
+# A small, fast configuration of the whole pipeline (every stage runs).
 TINY = {
-    "controllers": ["pid"],
-    "benchmark": {"duration": 2.0, "mass_ratios": [1.0, 4.0], "varying_mass": False, "substeps": 1},
-    "search": {"steps": 6, "starts": 2, "screen": 4, "eval_every": 2},
-    "baseline": {"popsize": 2},
-    "verify": {"substeps": 1, "grid_points": 3},
+    "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0]},
+    "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
+    "margin": {"copies": 1, "substeps": 2, "fine_substeps": 4},
+    "polish": {"starts": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
+    "baseline": {"popsize": 4},
+    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "grid_substeps": 4},
 }
 
 
-class StopAfter:
-    """should_stop that turns true at its n-th call."""
+def test_targets_include_a_boundary_layer_variant_with_eps_tuned():
+    assert target_names() == ("pid", "pid-dob", "adrc", "sm-adrc", "sm-adrc-bl")
+    bl = GainSpace.default("sm-adrc-bl")
+    assert bl.names[-1] == "eps" and "eps" in bl.free
+    assert "eps" not in GainSpace.default("sm-adrc").names
 
-    def __init__(self, n):
-        self.n, self.calls = n, 0
 
-    def __call__(self):
-        self.calls += 1
-        return self.calls >= self.n
+def test_evaluate_equals_simulate_with_plant_scales_and_boundary_layer_law():
+    """The tuner's batch path against the public `simulate` (an independent code path)."""
+    space = GainSpace.default("sm-adrc-bl")
+    theta = space.encode({"wc": 4.0, "eps": 0.05})
+    cases = (Case("tracking", 0.7, stiffness=1.1, inertia=0.9, friction=1.05), Case("varying-mass"))
+    m = evaluate(space, theta[None], cases, Model(substeps=3), duration=SHORT)
+    base = PlantParams()
+    plant = PlantParams(
+        link_stiffness=1.1 * base.link_stiffness,
+        motor_inertia=0.9 * base.motor_inertia,
+        coulomb_friction=1.05 * base.coulomb_friction,
+    )
+    gains = {k: v for k, v in space.gains_dict(theta).items() if k != "eps"}
+    ctrl = fj.SMADRC(sign="smooth", eps=0.05)
+    cfg = SimConfig(substeps=3, vmax=10.0)
+    ref = [
+        fj.simulate(ctrl, gains, fj.Scenario(duration=SHORT), 0.7, plant=plant, config=cfg),
+        fj.simulate(ctrl, gains, fj.make_scenario("varying-mass", SHORT), 1.0, config=cfg),
+    ]
+    np.testing.assert_allclose(m.iae[0], [float(r.metrics.iae) for r in ref], rtol=1e-10)
+
+
+def test_signal_recurrences_equal_exact_evaluation_at_every_substep():
+    for name in ("sine", "varying-mass"):
+        out = [
+            fj.simulate(
+                "pid",
+                None,
+                fj.make_scenario(name, 4.0),
+                1.0,
+                config=SimConfig(substeps=20, vmax=10.0, signals=mode),
+            ).metrics.iae
+            for mode in ("recurrence", "exact")
+        ]
+        np.testing.assert_allclose(float(out[0]), float(out[1]), rtol=1e-12)
+
+
+def test_sobol_candidates_fill_the_box_and_start_with_the_initial_gains():
+    space = GainSpace.default("adrc")
+    th = sobol_candidates(space, 1000, seed=3)
+    assert th.shape == (1000, 3)
+    np.testing.assert_allclose(th[0], space.encode())
+    assert np.all(th >= space.log_lower - 1e-12) and np.all(th <= space.log_upper + 1e-12)
+    # quasi-random: every one of 10 bins of every coordinate holds ~100 points
+    u = (th[1:] - space.log_lower) / (space.log_upper - space.log_lower)
+    counts = np.stack([np.histogram(u[:, i], bins=10, range=(0, 1))[0] for i in range(3)])
+    assert counts.min() >= 90 and counts.max() <= 110
+    assert not np.allclose(sobol_candidates(space, 100, seed=4)[1:], th[1:100])
+
+
+def test_forward_mode_gradient_matches_central_differences():
+    space = GainSpace.default("pid")
+    cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2}}).polish
+    theta = space.encode()[None]
+    kw = {"seed": 0, "step": 0, "vmax": 10.0, "duration": SHORT, "mesh": None}
+    _, grad = smoothed_gradients(space, theta, CASES, cfg, budget=Budget(), **kw)
+    model = Model(law="smooth", friction="smooth", substeps=2)
+    h = 1e-5
+    for i in range(space.dim):
+        e = np.zeros(space.dim)
+        e[i] = h
+        plus = evaluate(space, theta + e, CASES, model, duration=SHORT).iae_bounded[0]
+        minus = evaluate(space, theta - e, CASES, model, duration=SHORT).iae_bounded[0]
+        np.testing.assert_allclose(grad[0, :, i], (plus - minus) / (2 * h), rtol=2e-4, atol=1e-9)
+
+
+def test_minimax_direction_weights_the_worst_run():
+    losses = np.array([[1.0, 2.0, 10.0]])
+    grads = np.array([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]])
+    d, w = minimax_direction(losses, grads, tau=0.05)
+    assert w[0, 2] > 0.999
+    np.testing.assert_allclose(d[0], -np.array([1.0, 1.0]) / np.sqrt(2), atol=1e-6)
+    _, w_hot = minimax_direction(losses, grads, tau=100.0)
+    assert np.ptp(w_hot) < 0.01  # high temperature: about the mean
+
+
+def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():
+    """A step along the minimax direction lowers T logsumexp(L/T) of the smoothed runs."""
+    space = GainSpace.default("adrc")
+    cfg = load_config(overrides={"polish": {"copies": 2, "substeps": 2}}).polish
+    theta = space.encode({"wc": 3.0, "wo": 30.0, "bhat": 40.0})[None]
+    kw = {"seed": 1, "step": 0, "vmax": 10.0, "duration": SHORT, "mesh": None}
+
+    def objective(th):
+        loss, grad = smoothed_gradients(space, th, CASES, cfg, budget=Budget(), **kw)
+        t = 0.3 * loss.mean()
+        return t * np.log(np.mean(np.exp(loss / t))), loss, grad
+
+    f0, loss, grad = objective(theta)
+    d, _ = minimax_direction(loss, grad, tau=0.3)
+    f1, _, _ = objective(theta + 0.02 * d)
+    assert f1 < f0 * 0.999
+
+
+def test_judge_uses_float64_at_both_substep_counts():
+    space = GainSpace.default("pid")
+    cfg = load_config(overrides={"judge": {"substeps": [50, 100], "grid_points": 0}}).judge
+    cases = (Case("tracking", 1.0),)
+    out = judge(
+        space, space.encode()[None], cases, cfg, vmax=10.0, duration=1.5, mesh=None, budget=Budget()
+    )[0]
+    assert set(out["worst_iae_per_substeps"]) == {"50", "100"}
+    for s in (50, 100):
+        ref = fj.simulate(
+            "pid", None, fj.Scenario(duration=1.5), 1.0, config=SimConfig(substeps=s, vmax=10.0)
+        )
+        np.testing.assert_allclose(
+            out["worst_iae_per_substeps"][str(s)], float(ref.metrics.iae), rtol=1e-12
+        )
+    assert out["worst_iae_per_substeps"]["50"] != out["worst_iae_per_substeps"]["100"]
+
+
+def test_judge_rejects_a_gain_set_stable_at_10_substeps_but_not_at_50():
+    # Found by screening 4096 Sobol PID gain sets at mass ratio 0.1 over 3 s: IAE 0.0034 rad s
+    # at S = 10, diverged at t = 2.97 s at S = 50.
+    space = GainSpace.default("pid")
+    theta = space.encode(
+        {"kp": 1.0331557471633117, "ki": 149.15099129884945, "kd": 1.18050612359177}
+    )[None]
+    cases = (Case("tracking", 0.1),)
+    coarse = evaluate(space, theta, cases, Model(substeps=10, x64=True), duration=3.0)
+    assert not coarse.diverged[0, 0] and coarse.iae[0, 0] < 0.01
+    cfg = load_config(overrides={"judge": {"grid_points": 0}}).judge
+    out = judge(space, theta, cases, cfg, vmax=10.0, duration=3.0, mesh=None, budget=Budget())[0]
+    assert not out["passed"] and out["score"] >= DIVERGED_PENALTY
+    assert any("S=50" in d for d in out["diverged"])
+
+
+def test_diverged_gain_sets_rank_after_every_passing_one_with_finite_scores():
+    space = GainSpace.default("pid")
+    tuned = space.encode({"kp": 30.07, "ki": 18.34, "kd": 0.2169})
+    m = evaluate(
+        space,
+        np.stack([space.encode(), tuned]),
+        (Case("tracking", 18.0),),
+        Model(substeps=1),
+        duration=15.0,
+    )
+    s = worst_score(m)
+    assert m.diverged[0, 0] and not m.diverged[1, 0]  # the paper PID diverges at 18 m0, 10 V
+    assert np.all(np.isfinite(s)) and s[0] > s[1]
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory):
-    out = tmp_path_factory.mktemp("straight")
-    results = run_tuning(
-        load_config(overrides=TINY), str(out), log=lambda s: None, write_report=False
-    )
-    return out, results
-
-
-def test_resume_gives_the_same_result_as_an_uninterrupted_run(uninterrupted, tmp_path):
-    _, straight = uninterrupted
-    config = load_config(overrides=TINY)
-    with pytest.raises(TuningInterrupted):  # stopped in the gradient search
-        run_tuning(
-            config, str(tmp_path), log=lambda s: None, should_stop=StopAfter(3), write_report=False
+def tiny_methods():
+    config = config_from_dict({**TINY, "targets": ["sm-adrc-bl"]})
+    grad = pipeline.run_method(config, "sm-adrc-bl", "gradient", seed=0, log=lambda s: None)
+    others = {
+        m: pipeline.run_method(
+            config, "sm-adrc-bl", m, seed=0, log=lambda s: None, total_runs=grad["runs"]
         )
-    ckpt = tmp_path / "checkpoint.pkl"
-    with open(ckpt, "rb") as f:
-        assert pickle.load(f)["current"]["search"].step == 2
-    with pytest.raises(TuningInterrupted):  # stopped again, now inside CMA-ES
+        for m in ("random", "cma")
+    }
+    return config, grad, others
+
+
+def test_equal_run_accounting_across_methods(tiny_methods):
+    _, grad, others = tiny_methods
+    per_set = 3 * (1 + 1) + 3  # benchmark + 1 jittered copy at S=2, benchmark at S=4
+    for r in (grad, *others.values()):
+        assert r["budget"]["total_runs"] == sum(r["budget"]["runs"].values()) == r["runs"]
+        assert r["budget"]["runs"]["judge"] == 2 * (3 * 2 + 3)  # pool x (runs x S's + grid)
+    for r in others.values():
+        assert grad["runs"] - per_set < r["runs"] <= grad["runs"]
+    stages = grad["budget"]["runs"]
+    assert stages["screen"] == 40 * 3  # all three runs are "hard" here: no second round
+    assert stages["polish-gradient"] == 2 * 2 * 2 * 3  # steps x starts x copies x runs
+    assert set(grad["gains"]) == {"wc", "wo", "bhat", "eta", "lam", "lam2", "kappa0", "eps"}
+
+
+def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_path):
+    config, grad, _ = tiny_methods
+    calls = {"n": 0}
+
+    def stop_after_two_saves():
+        calls["n"] += 1
+        return calls["n"] == 2
+
+    with pytest.raises(TuningInterrupted):
         run_tuning(
             config,
             str(tmp_path),
-            resume=True,
             log=lambda s: None,
-            should_stop=StopAfter(6),
+            should_stop=stop_after_two_saves,
             write_report=False,
         )
-    with open(ckpt, "rb") as f:
-        cur = pickle.load(f)["current"]
-    assert cur["phase"] == "baseline" and 0 < cur["cma"].generation
-    resumed = run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, write_report=False)
-    a, b = straight["pid"], resumed["pid"]
-    assert a["gains"] == b["gains"]
-    assert a["baseline"]["gains"] == b["baseline"]["gains"]
-    assert a["history"] == b["history"]
-    assert a["search"]["runs"] == b["search"]["runs"] >= b["baseline"]["runs"]
-    assert not ckpt.exists()  # removed after a complete run
-    on_disk = json.loads((tmp_path / "tuned_pid.json").read_text())
-    assert on_disk["controller"] == "pid" and on_disk["gains"] == b["gains"]
+    with open(tmp_path / CHECKPOINT) as f:
+        json.load(f)  # the checkpoint is plain JSON
+    res = run_tuning(config, str(tmp_path), resume=True, log=lambda s: None)["sm-adrc-bl"]
+    assert res["gains"] == grad["gains"] and res["runs"] == grad["runs"]
+    with open(tmp_path / "tuned_sm-adrc-bl.json") as f:
+        saved = json.load(f)
+    assert saved["gains"]["eps"] == grad["gains"]["eps"]
+    assert (tmp_path / "report.md").exists() and not (tmp_path / CHECKPOINT).exists()
 
 
-def test_result_file_and_report(uninterrupted):
-    out, results = uninterrupted
-    r = json.loads((out / "tuned_pid.json").read_text())
-    assert set(r["gains"]) == {"kp", "ki", "kd"}
-    assert r["search"]["runs"] >= r["baseline"]["runs"] > 0
-    ver = r["verification"]
-    assert set(ver) == {"paper", "tuned", "baseline"}
-    assert len(ver["tuned"]["exact"]) == 2 and len(ver["tuned"]["grid"]["iae"]) == 3
-    assert ver["tuned"]["worst_iae"] == max(m["iae"] for m in ver["tuned"]["exact"])
-    from flexarm_jax.tuning.report import write_report
-
-    files = write_report(str(out), results, load_config(overrides=TINY))
-    for name in files:
-        assert (out / name).stat().st_size > 0
-    text = (out / "report.md").read_text()
-    assert "| PID |" in text and "CMA-ES" in text
-
-
-def test_resume_refuses_a_checkpoint_with_other_settings(tmp_path):
-    config = load_config(overrides=TINY)
-    with pytest.raises(TuningInterrupted):
-        run_tuning(
-            config, str(tmp_path), log=lambda s: None, should_stop=StopAfter(2), write_report=False
-        )
-    other = load_config(overrides={**TINY, "seed": 5})
-    with pytest.raises(ConfigError, match="first difference: seed"):
-        run_tuning(other, str(tmp_path), resume=True, log=lambda s: None, write_report=False)
-
-
-# ------------------------------------------------------------------------------- configs
 @pytest.mark.parametrize(
     ("data", "message"),
     [
-        ({"serach": {}}, "unknown key 'serach'"),
-        ({"search": {"stpes": 3}}, r"\[search\]: unknown key 'stpes'"),
-        ({"search": {"steps": 0}}, r"\[search\] steps must be an integer in \[1, 100000\]"),
-        ({"search": {"steps": 2.5}}, r"\[search\] steps must be an integer"),
-        ({"search": {"learning_rate": -1.0}}, r"learning_rate must be a number in \(0, 10\]"),
-        ({"objective": {"aggregation": "median"}}, "aggregation must be one of mean, max"),
-        ({"benchmark": {"mass_ratios": [1.0, -2.0]}}, "mass_ratios must be a number"),
-        ({"benchmark": {"varying_mass": "yes"}}, "varying_mass must be true or false"),
-        ({"controllers": ["pid", "lqr"]}, "each must be one of pid, pid-dob, adrc, sm-adrc"),
-        ({"gains": {"pid": {"free": ["kp", "wc"]}}}, r"\[gains.pid\] free: unknown gain 'wc'"),
-        ({"gains": {"adrc": {"bounds": {"wo": [50.0, 10.0]}}}}, "bounds.wo must be"),
-        ({"gains": {"lqr": {}}}, "unknown controller 'lqr'"),
-        ({"verify": {"grid_min": 5.0, "grid_max": 1.0}}, "grid_max must be >= grid_min"),
+        ({"screen": {"candidates": 0}}, "[screen] candidates must be an integer in [1"),
+        ({"polish": {"sigma": -1.0}}, "[polish] sigma must be a number in [0"),
+        ({"judge": {"substeps": [50, "x"]}}, "[judge] substeps must be"),
+        ({"targets": ["pid", "lqr"]}, "targets: each must be one of"),
+        ({"gains": {"sm-adrc": {"free": ["eps"]}}}, "unknown gain 'eps'"),
+        ({"gains": {"pid": {"bounds": {"kp": [2.0, 1.0]}}}}, "bounds.kp must be [lo, hi]"),
+        ({"search": {}}, "unknown key 'search'"),
     ],
 )
 def test_bad_configs_give_clear_errors(data, message):
-    with pytest.raises(ConfigError, match=message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("(", r"\(")):
         config_from_dict(data)
 
 
-def test_bad_toml_files(tmp_path):
-    with pytest.raises(ConfigError, match="no such file"):
-        load_config(str(tmp_path / "missing.toml"))
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[search\nsteps = 3\n")
-    with pytest.raises(ConfigError, match="not valid TOML"):
-        load_config(str(bad))
-    good = tmp_path / "good.toml"
-    good.write_text('seed = 3\n[search]\nsteps = 7\n[gains.pid]\nfree = ["kp", "kd"]\n')
-    cfg = load_config(str(good), {"search": {"starts": 3}})
-    assert (cfg.seed, cfg.search.steps, cfg.search.starts) == (3, 7, 3)
-    assert cfg.gains["pid"].free == ("kp", "kd")
-    assert cfg.gains["sm-adrc"].free == ("wc", "wo", "bhat", "eta", "lam")
-
-
 def test_default_toml_matches_the_defaults():
-    cfg = load_config(os.path.join(ROOT, "optimize", "default.toml"))
-    assert cfg.to_dict() == load_config().to_dict()
+    assert load_config(os.path.join(ROOT, "optimize", "default.toml")).to_dict() == (
+        load_config().to_dict()
+    )
 
 
 def test_script_reports_a_bad_config_in_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text("[search]\nsteps = -3\n")
-    proc = subprocess.run(
-        [
-            sys.executable,
-            os.path.join(ROOT, "optimize", "tune_gains.py"),
-            "--config",
-            str(bad),
-            "--out",
-            str(tmp_path / "out"),
-        ],
+    bad.write_text("[polish]\nsteps = -3\n")
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "optimize", "tune_gains.py"), "--config", str(bad)],
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == [
-        "tune_gains.py: error: [search] steps must be an integer in [1, 100000]; got -3"
-    ]
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "[polish] steps" in out.stderr
 
 
-def test_frozen_gains_keep_their_values():
-    problem = make_problem("sm-adrc", gains={"free": ["wc", "wo"], "initial": {"eta": 2.0}})
-    assert problem.space.free == ("wc", "wo")
-    vec = np.asarray(problem.space.full_vector(jnp.asarray([np.log(3.0), np.log(50.0)])))
-    names = problem.space.names
-    assert vec[names.index("wc")] == pytest.approx(3.0)
-    assert vec[names.index("eta")] == 2.0 and vec[names.index("bhat")] == 56.94
-    assert problem.space.encode({"wc": 1e6})[0] == pytest.approx(np.log(60.0))  # clipped
+def test_cli_tune_has_the_script_options():
+    out = subprocess.run(
+        [sys.executable, "-m", "flexarm_jax.cli", "tune", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0
+    for opt in ("--target", "--steps", "--candidates", "--resume", "--compare", "--devices"):
+        assert opt in out.stdout

@@ -1,51 +1,39 @@
-"""Robust gain tuning by gradient (with a CMA-ES baseline) and exact re-verification.
+"""Robust gain tuning: the gradient pipeline, its baselines, and the SPEC 10 judge.
 
-* `config`: settings, TOML loading and validation (`load_config`, `TuneConfig`).
-* `problem`: the benchmark as one vmapped batch, log-gain space, robust objective.
-* `gradient`: multi-start Adam through the smoothed closed loop (`init_search`, `run_search`).
-* `baseline`: CMA-ES on the exact objective with the same number of runs.
-* `verify`: float64 exact re-simulation on the benchmark and a fine mass grid.
-* `run`: the whole job with checkpoints (`run_tuning`); `report`: report.md and figures.
+Stages, each a module of functions over explicit state, with the configuration flowing one
+way (`config.TuneConfig` -> `pipeline.run_method`):
+
+* `targets`: what is tuned (each controller; ``<name>-bl`` for a switching law with eps
+  tuned) and its log-gain box.
+* `evaluate`: P gain sets x R runs as one sharded batch, with run accounting (`Budget`).
+* `screen`: scrambled Sobol candidates on the exact law (global stage).
+* `margin`: the robustness score (S = 10 and 50, jittered plant copies) every stage ranks by.
+* `polish`: smoothed forward-mode gradients, log-sum-exp minimax steps, exact line search.
+* `judge`: float64, exact laws, worse of S = 50 and 100, 64-ratio grid (SPEC 10).
+* `pipeline`: the methods (gradient, random, cma) at equal runs; `run`: `make tune`;
+  `compare`: `make tune-compare`; `report`: markdown and figures.
 """
 
 from .config import ConfigError, TuneConfig, config_from_dict, load_config
-from .gradient import SearchState, eps_schedule, init_search, run_search
-from .problem import (
-    GainSpace,
-    Problem,
-    ScenarioEntry,
-    ScenarioSet,
-    SurrogateSignSMADRC,
-    aggregate,
-    benchmark_entries,
-    make_scenario_set,
-    sample_losses,
-)
-from .run import TuningInterrupted, build_problem, run_tuning
-from .verify import VerifySettings, verify_gain_sets, verify_gains
+from .evaluate import Budget, Case, Model, benchmark_cases, evaluate, worst_score
+from .judge import judge
+from .pipeline import METHODS, run_method
+from .targets import GainSpace, target_names
 
 __all__ = [
+    "METHODS",
+    "Budget",
+    "Case",
     "ConfigError",
     "GainSpace",
-    "Problem",
-    "ScenarioEntry",
-    "ScenarioSet",
-    "SearchState",
-    "SurrogateSignSMADRC",
+    "Model",
     "TuneConfig",
-    "TuningInterrupted",
-    "VerifySettings",
-    "aggregate",
-    "benchmark_entries",
-    "build_problem",
+    "benchmark_cases",
     "config_from_dict",
-    "eps_schedule",
-    "init_search",
+    "evaluate",
+    "judge",
     "load_config",
-    "make_scenario_set",
-    "run_search",
-    "run_tuning",
-    "sample_losses",
-    "verify_gain_sets",
-    "verify_gains",
+    "run_method",
+    "target_names",
+    "worst_score",
 ]

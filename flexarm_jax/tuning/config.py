@@ -13,28 +13,8 @@ from typing import Any
 
 import tomllib
 
-from ..controllers import CONTROLLERS, GAIN_RANGES, make_controller
-
-AGGREGATIONS = ("mean", "max", "softmax", "cvar")
-SEARCH_FRICTION = ("smooth", "exact", "off")
-SEARCH_SIGNS = ("smooth", "surrogate")
-
-# Default search box for each gain (absolute values; log-space optimisation keeps them > 0).
-DEFAULT_BOUNDS = {
-    "kp": (0.01, 50.0),
-    "ki": (0.01, 200.0),
-    "kd": (1e-3, 10.0),
-    "wq": (1.0, 400.0),
-    "wc": (0.1, 60.0),
-    "wo": (1.0, 400.0),
-    "bhat": (0.5, 2000.0),
-    "eta": (0.05, 100.0),
-    "lam": (1e-5, 1.0),
-    "lam2": (1e-5, 1.0),
-    "kappa0": (1e-4, 100.0),
-}
-# Gains that the default SM-ADRC law (eq. 24) does not use: frozen unless asked for.
-UNUSED_BY_DEFAULT = {"sm-adrc": ("lam2", "kappa0")}
+from ..controllers import GAIN_RANGES
+from .targets import GainSpace, target_names
 
 
 class ConfigError(ValueError):
@@ -56,116 +36,109 @@ class BenchmarkConfig:
     duration: float = _f(15.0, 0.0, 600.0, lo_open=True, doc="scenario length, s")
     mass_ratios: tuple = _f((0.1, 0.3, 1.0, 4.0, 18.0), 1e-3, 1e3, lo_open=True, kind="floats")
     varying_mass: bool = _f(True, kind="bool")
-    sine: bool = _f(False, kind="bool", doc="also the sine-disturbance scenario at ratio 1")
     vmax: float = _f(10.0, 0.0, 1e6, lo_open=True, doc="voltage limit, V")
-    substeps: int = _f(5, 1, 1000, kind="int", doc="plant substeps per 1 ms while tuning")
 
 
 @dataclasses.dataclass(frozen=True)
-class ObjectiveConfig:
-    """Per-run loss = iae_bounded + weights x penalties; runs aggregated per gain set."""
+class ScreenConfig:
+    """Global stage: scrambled Sobol candidates in the log box, exact law, two rounds."""
 
-    aggregation: str = _f("softmax", kind="str", choices=AGGREGATIONS)
-    temperature: float = _f(0.005, 0.0, 1e3, lo_open=True, doc="soft-max temperature, rad s")
-    cvar_alpha: float = _f(0.34, 0.0, 1.0, lo_open=True, doc="CVaR: worst fraction of runs")
-    rms_voltage: float = _f(0.0, 0.0, 1e3, doc="weight of RMS voltage, rad s / V")
-    time_saturated: float = _f(0.0, 0.0, 1e3, doc="weight of time at the limit, rad s / s")
-    tv_u: float = _f(0.0, 0.0, 1e3, doc="weight of total variation of u, rad s / rad")
-    error_bound: float = _f(10.0, 0.0, 1e3, lo_open=True, doc="B of B tanh(|e|/B), rad")
+    candidates: int = _f(10000, 1, 10**7, kind="int", doc="candidates screened (incl. initial)")
+    substeps: int = _f(2, 1, 1000, kind="int", doc="plant substeps while screening")
+    second_round: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="fraction re-scored on all runs")
+    keep: int = _f(128, 1, 100000, kind="int", doc="best distinct candidates passed on")
 
 
 @dataclasses.dataclass(frozen=True)
-class SearchConfig:
-    """Multi-start Adam on log-gains with the smoothed model."""
+class MarginConfig:
+    """Robustness score: benchmark at S = 10 and 50, plus jittered copies at S = 10."""
 
-    steps: int = _f(80, 1, 100000, kind="int")
-    starts: int = _f(8, 1, 4096, kind="int")
-    learning_rate: float = _f(0.2, 0.0, 10.0, lo_open=True, doc="Adam step, log-gain units")
-    final_learning_rate: float = _f(0.02, 0.0, 10.0, lo_open=True)
-    clip_norm: float = _f(1.0, 0.0, 1e6, lo_open=True, doc="gradient clipping (global norm)")
-    eps_start: float = _f(0.1, 0.0, 1e3, lo_open=True, doc="tanh width at step 0, rad/s")
-    eps_end: float = _f(1e-3, 0.0, 1e3, lo_open=True, doc="tanh width at the last step")
-    eps_stages: int = _f(8, 1, 100000, kind="int", doc="eps is constant within each stage")
-    friction: str = _f("smooth", kind="str", choices=SEARCH_FRICTION)
-    sign: str = _f("smooth", kind="str", choices=SEARCH_SIGNS, doc="SM-ADRC sign while searching")
-    init_spread: float = _f(0.5, 0.0, 5.0, doc="std of random starts around the initial gains, log")
-    eval_every: int = _f(10, 1, 100000, kind="int", doc="steps between exact evaluations")
-    reject_tol: float = _f(0.1, 0.0, 1e6, doc="reject a step if the loss rises by this fraction")
-    reject_divergence: bool = _f(False, kind="bool", doc="reject a step that makes a run diverge")
-    max_step_scale: float = _f(
-        1.0, 1.0, 1e3, doc="step factor grows x1.25 per accepted step to this"
-    )
-    screen: int = _f(64, 0, 100000, kind="int", doc="candidates scored to pick the starts; 0: none")
-    pool: int = _f(8, 1, 4096, kind="int", doc="best gain sets re-scored in float64 at the end")
+    copies: int = _f(2, 0, 1000, kind="int", doc="jittered copies of the benchmark")
+    spread: float = _f(0.1, 0.0, 0.9, doc="jitter of mass, c, J, Coulomb friction (fraction)")
+    substeps: int = _f(10, 1, 1000, kind="int")
+    fine_substeps: int = _f(50, 1, 1000, kind="int")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolishConfig:
+    """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
+
+    starts: int = _f(8, 1, 4096, kind="int", doc="best margin candidates polished")
+    steps: int = _f(15, 0, 100000, kind="int")
+    copies: int = _f(8, 1, 4096, kind="int", doc="perturbed copies per gradient")
+    sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
+    mass_spread: float = _f(0.1, 0.0, 0.9, doc="mass jitter of the copies (fraction)")
+    eps: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="tanh width of the smoothed sign, rad/s")
+    temperature_start: float = _f(0.3, 0.0, 10.0, lo_open=True, doc="LSE T / mean loss")
+    temperature_end: float = _f(0.02, 0.0, 10.0, lo_open=True)
+    radius: float = _f(0.3, 0.0, 5.0, lo_open=True, doc="initial step, log units")
+    min_radius: float = _f(0.002, 0.0, 5.0, lo_open=True)
+    trials: int = _f(4, 1, 64, kind="int", doc="step lengths tried per line search")
+    substeps: int = _f(10, 1, 1000, kind="int", doc="plant substeps of the gradient model")
 
 
 @dataclasses.dataclass(frozen=True)
 class BaselineConfig:
-    """Gradient-free baseline (CMA-ES, pycma) on the exact objective, same number of runs."""
+    """CMA-ES (pycma) on the margin score, at the gradient pipeline's runs."""
 
-    enabled: bool = _f(True, kind="bool")
-    popsize: int = _f(8, 2, 4096, kind="int")
-    sigma0: float = _f(0.5, 0.0, 10.0, lo_open=True, doc="initial step, log-gain units")
+    popsize: int = _f(16, 2, 4096, kind="int")
+    sigma0: float = _f(0.3, 0.0, 10.0, lo_open=True, doc="initial step / box width")
 
 
 @dataclasses.dataclass(frozen=True)
-class VerifyConfig:
-    """Exact float64 re-simulation of the final gains."""
+class JudgeConfig:
+    """SPEC 10 judge: float64, exact laws, worse of two substep counts, plus a mass grid."""
 
-    substeps: int = _f(10, 1, 1000, kind="int")
-    grid_points: int = _f(64, 2, 100000, kind="int")
+    pool: int = _f(8, 1, 4096, kind="int", doc="best distinct candidates judged")
+    substeps: tuple = _f((50, 100), 1, 10000, kind="ints")
+    grid_points: int = _f(64, 0, 100000, kind="int")
+    grid_substeps: int = _f(50, 1, 10000, kind="int")
     grid_min: float = _f(0.1, 0.0, 1e3, lo_open=True)
     grid_max: float = _f(18.0, 0.0, 1e3, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
-class GainConfig:
-    """Per controller: which gains are tuned, their box, and initial/frozen values."""
-
-    free: tuple
-    bounds: dict
-    initial: dict
-
-
-@dataclasses.dataclass(frozen=True)
 class TuneConfig:
     seed: int = _f(0, 0, 2**31 - 1, kind="int")
-    controllers: tuple = _f(tuple(CONTROLLERS), kind="strs", choices=tuple(CONTROLLERS))
+    targets: tuple = _f(target_names(), kind="strs", choices=target_names())
     benchmark: BenchmarkConfig = dataclasses.field(default_factory=BenchmarkConfig)
-    objective: ObjectiveConfig = dataclasses.field(default_factory=ObjectiveConfig)
-    search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
+    screen: ScreenConfig = dataclasses.field(default_factory=ScreenConfig)
+    margin: MarginConfig = dataclasses.field(default_factory=MarginConfig)
+    polish: PolishConfig = dataclasses.field(default_factory=PolishConfig)
     baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
-    verify: VerifyConfig = dataclasses.field(default_factory=VerifyConfig)
+    judge: JudgeConfig = dataclasses.field(default_factory=JudgeConfig)
     gains: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        if self.verify.grid_max < self.verify.grid_min:
+        if self.judge.grid_max < self.judge.grid_min:
             raise ConfigError(
-                f"[verify] grid_max must be >= grid_min ({self.verify.grid_min:g}); "
-                f"got {self.verify.grid_max:g}"
+                f"[judge] grid_max must be >= grid_min ({self.judge.grid_min:g}); "
+                f"got {self.judge.grid_max:g}"
             )
-        if not self.controllers:
-            raise ConfigError("controllers must name at least one of " + ", ".join(CONTROLLERS))
+        if not self.targets:
+            raise ConfigError("targets must name at least one of " + ", ".join(target_names()))
         if not self.benchmark.mass_ratios and not self.benchmark.varying_mass:
             raise ConfigError("[benchmark] needs at least one mass ratio or varying_mass = true")
-        full = {c: gain_config(c, self.gains.get(c)) for c in CONTROLLERS}
+        if not self.judge.substeps:
+            raise ConfigError("[judge] substeps must list at least one substep count")
+        full = {t: gain_space(t, self.gains.get(t)) for t in target_names()}
         object.__setattr__(self, "gains", full)
 
     def to_dict(self) -> dict:
         """Plain JSON-able settings (stored in results and checkpoints)."""
-        out = {"seed": self.seed, "controllers": list(self.controllers)}
-        for name in ("benchmark", "objective", "search", "baseline", "verify"):
+        out = {"seed": self.seed, "targets": list(self.targets)}
+        for name in SECTIONS:
             out[name] = {
                 k: list(v) if isinstance(v, tuple) else v
                 for k, v in dataclasses.asdict(getattr(self, name)).items()
             }
         out["gains"] = {
-            c: {
+            t: {
                 "free": list(g.free),
-                "bounds": {k: list(v) for k, v in g.bounds.items()},
-                "initial": dict(g.initial),
+                "bounds": {n: [lo, hi] for n, lo, hi in zip(g.free, g.lower, g.upper, strict=True)},
+                "initial": dict(zip(g.names, g.initial, strict=True)),
             }
-            for c, g in self.gains.items()
+            for t, g in self.gains.items()
         }
         return out
 
@@ -206,6 +179,10 @@ def _check_value(where, key, value, meta):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where} {key} must be a list of numbers{rng()}; got {value!r}")
         return tuple(number(v, False) for v in value)
+    if kind == "ints":
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where} {key} must be a list of integers{rng()}; got {value!r}")
+        return tuple(number(v, True) for v in value)
     if kind == "strs":
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where} {key} must be a list from {', '.join(choices)}")
@@ -231,48 +208,41 @@ def _section(cls, data, where):
     return cls(**values)
 
 
-def gain_config(controller: str, data: dict | None = None) -> GainConfig:
-    """Validated per-controller gain settings (``[gains.<controller>]``)."""
-    where = f"[gains.{controller}]"
+def gain_space(target: str, data: dict | None = None) -> GainSpace:
+    """Validated per-target gain settings (``[gains.<target>]``: free, bounds, initial)."""
+    where = f"[gains.{target}]"
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(f"{where} must be a table; got {data!r}")
     unknown = sorted(set(data) - {"free", "bounds", "initial"})
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: free, bounds, initial")
-    names = make_controller(controller).gain_names
-    defaults = dict(make_controller(controller).default_gains()._asdict())
+    names = GainSpace.default(target).names
 
     def check_names(key, items):
         for n in items:
             if n not in names:
                 raise ConfigError(f"{where} {key}: unknown gain {n!r}; allowed: {', '.join(names)}")
 
-    initial = dict(defaults)
-    raw_initial = data.get("initial", {})
-    if not isinstance(raw_initial, dict):
-        raise ConfigError(f"{where} initial must be a table name = value; got {raw_initial!r}")
-    check_names("initial", raw_initial)
-    for n, v in raw_initial.items():
+    initial = data.get("initial", {})
+    if not isinstance(initial, dict):
+        raise ConfigError(f"{where} initial must be a table name = value; got {initial!r}")
+    check_names("initial", initial)
+    for n, v in initial.items():
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
             raise ConfigError(f"{where} initial.{n} must be a finite number > 0; got {v!r}")
-        initial[n] = float(v)
-
-    unused = UNUSED_BY_DEFAULT.get(controller, ())
-    free = data.get("free", [n for n in names if n not in unused])
-    if not isinstance(free, list | tuple) or not free:
-        raise ConfigError(f"{where} free must be a non-empty list of gain names; got {free!r}")
-    check_names("free", free)
-    if len(set(free)) != len(free):
-        raise ConfigError(f"{where} free must not repeat a gain; got {list(free)!r}")
-    free = tuple(n for n in names if n in free)  # canonical order
-
-    bounds = {n: DEFAULT_BOUNDS[n] for n in free}
-    raw_bounds = data.get("bounds", {})
-    if not isinstance(raw_bounds, dict):
-        raise ConfigError(f"{where} bounds must be a table name = [lo, hi]; got {raw_bounds!r}")
-    check_names("bounds", raw_bounds)
-    for n, b in raw_bounds.items():
+    free = data.get("free")
+    if free is not None:
+        if not isinstance(free, list | tuple) or not free:
+            raise ConfigError(f"{where} free must be a non-empty list of gain names; got {free!r}")
+        check_names("free", free)
+        if len(set(free)) != len(free):
+            raise ConfigError(f"{where} free must not repeat a gain; got {list(free)!r}")
+    bounds = data.get("bounds", {})
+    if not isinstance(bounds, dict):
+        raise ConfigError(f"{where} bounds must be a table name = [lo, hi]; got {bounds!r}")
+    check_names("bounds", bounds)
+    for n, b in bounds.items():
         ok = (
             isinstance(b, list | tuple)
             and len(b) == 2
@@ -282,21 +252,24 @@ def gain_config(controller: str, data: dict | None = None) -> GainConfig:
         )
         if not ok:
             raise ConfigError(f"{where} bounds.{n} must be [lo, hi] with 0 < lo < hi; got {b!r}")
-        if n in free:
-            bounds[n] = (float(b[0]), float(b[1]))
-    for n in free:
         lo, _ = GAIN_RANGES.get(n, (0.0, False))
-        if bounds[n][0] < lo:
+        if b[0] < lo:
             raise ConfigError(f"{where} bounds.{n}: lower bound must be >= {lo:g}")
-    return GainConfig(free=free, bounds=bounds, initial=initial)
+    return GainSpace.default(
+        target,
+        free=free,
+        bounds={n: (float(b[0]), float(b[1])) for n, b in bounds.items()},
+        initial={n: float(v) for n, v in initial.items()},
+    )
 
 
 SECTIONS = {
     "benchmark": BenchmarkConfig,
-    "objective": ObjectiveConfig,
-    "search": SearchConfig,
+    "screen": ScreenConfig,
+    "margin": MarginConfig,
+    "polish": PolishConfig,
     "baseline": BaselineConfig,
-    "verify": VerifyConfig,
+    "judge": JudgeConfig,
 }
 
 
@@ -309,7 +282,7 @@ def config_from_dict(data: dict[str, Any]) -> TuneConfig:
     if unknown:
         raise ConfigError(f"config: unknown key {unknown[0]!r}; allowed: {', '.join(top)}")
     kwargs = {}
-    for key in ("seed", "controllers"):
+    for key in ("seed", "targets"):
         if key in data:
             kwargs[key] = _check_value("config", key, data[key], top[key].metadata)
     for key, cls in SECTIONS.items():
@@ -320,9 +293,9 @@ def config_from_dict(data: dict[str, Any]) -> TuneConfig:
         if not isinstance(gains, dict):
             raise ConfigError(f"[gains] must be a table of controllers; got {gains!r}")
         for c in gains:
-            if c not in CONTROLLERS:
+            if c not in target_names():
                 raise ConfigError(
-                    f"[gains]: unknown controller {c!r}; allowed: {', '.join(CONTROLLERS)}"
+                    f"[gains]: unknown target {c!r}; allowed: {', '.join(target_names())}"
                 )
         kwargs["gains"] = dict(gains)
     return TuneConfig(**kwargs)

@@ -1,0 +1,49 @@
+"""Atomic file output: a temporary file in the same folder, then `os.replace` (never half
+written, even if the process is killed)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+
+def write_bytes_atomic(path: str, data: bytes):
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_text_atomic(path: str, text: str):
+    write_bytes_atomic(path, text.encode())
+
+
+def json_safe(obj):
+    """Non-finite floats become None (strict JSON); NumPy values become Python values."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json_atomic(path: str, obj):
+    write_text_atomic(path, json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
+
+
+def savefig_atomic(fig, path: str, **kwargs):
+    root, ext = os.path.splitext(path)
+    tmp = f"{root}.tmp{os.getpid()}{ext}"
+    fig.savefig(tmp, **kwargs)
+    os.replace(tmp, path)

@@ -1,0 +1,186 @@
+"""Command line of the tuner: ``flexarm tune``, ``optimize/tune_gains.py`` (``make tune``) and
+``--compare`` (``make tune-compare``).
+
+The host-device flag (one XLA CPU device per core, so the batch is split over the cores) is
+set before JAX starts its backend; ``--devices 1`` turns it off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import time
+
+
+def use_all_cores(n: int | None = None):
+    """One XLA CPU device per core (or ``n``); only effective before JAX's backend starts."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    n = n or max(1, min(os.cpu_count() or 1, 8))
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def add_arguments(p: argparse.ArgumentParser):
+    from .cli import int_at_least
+    from .tuning.targets import target_names
+
+    p.add_argument("--out", default=None, help="output folder (default results/tune)")
+    p.add_argument("--config", default=None, metavar="FILE.toml", help="settings to override")
+    p.add_argument(
+        "--target",
+        "--controller",
+        dest="target",
+        action="append",
+        default=None,
+        choices=target_names(),
+        help="tune only this target (repeatable)",
+    )
+    p.add_argument(
+        "--steps",
+        type=int_at_least("--steps", 0),
+        default=None,
+        help="gradient polish steps per target",
+    )
+    p.add_argument(
+        "--candidates",
+        type=int_at_least("--candidates", 1),
+        default=None,
+        help="screened candidates per target",
+    )
+    p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
+    p.add_argument("--duration", type=float, default=None, help="scenario length, s")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument(
+        "--devices",
+        type=int_at_least("--devices", 1),
+        default=None,
+        help="XLA CPU devices (default: one per core)",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="gradient vs random search vs CMA-ES at equal runs, 3 seeds",
+    )
+    p.add_argument("--seeds", type=int_at_least("--seeds", 1), default=3)
+    p.add_argument("--doc", default="docs/tuning_results.md", help="--compare: markdown out")
+
+
+def overrides_from_args(args) -> dict:
+    over: dict = {}
+    if args.target:
+        over["targets"] = list(dict.fromkeys(args.target))
+    if args.seed is not None:
+        over["seed"] = args.seed
+    if args.steps is not None:
+        over["polish"] = {"steps": args.steps}
+    if args.candidates is not None:
+        over["screen"] = {"candidates": args.candidates}
+    if args.duration is not None:
+        over["benchmark"] = {"duration": args.duration}
+    return over
+
+
+class StopFlag:
+    """First Ctrl-C/SIGTERM: stop after the current step; second Ctrl-C: stop now."""
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self):
+        return self.requested
+
+    def handler(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after the current step "
+            "(Ctrl-C again to abort at once)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def run(args, prog="flexarm tune") -> int:
+    use_all_cores(args.devices)
+    import jax
+
+    from .sharding import resolve_mesh
+    from .tuning.config import ConfigError, load_config
+
+    try:
+        config = load_config(args.config, overrides_from_args(args))
+        if args.duration is not None and not args.duration > 0:
+            raise ConfigError("--duration must be > 0 s")
+    except ConfigError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    mesh = resolve_mesh("auto")
+    t0 = time.perf_counter()
+
+    def log(s):
+        print(s, flush=True)
+
+    if args.compare:
+        from .tuning.compare import run_compare, write_compare_docs
+
+        out = args.out or "results/tune-compare"
+        log(f"comparing on {jax.device_count()} XLA device(s); results in {out}")
+        results = run_compare(config, out, tuple(range(args.seeds)), mesh=mesh, log=log)
+        cmd = f"{prog} --compare" + (f" --config {args.config}" if args.config else "")
+        files = write_compare_docs(
+            results, args.doc, os.path.join(os.path.dirname(args.doc) or ".", "figures"), cmd
+        )
+        log(f"wrote {', '.join(files)} ({time.perf_counter() - t0:.0f} s)")
+        return 0
+
+    from .tuning.report import tune_table
+    from .tuning.run import TuningInterrupted, run_tuning
+
+    out = args.out or "results/tune"
+    stop = StopFlag()
+    signal.signal(signal.SIGINT, stop.handler)
+    signal.signal(signal.SIGTERM, stop.handler)
+    log(
+        f"tuning {', '.join(config.targets)} on {jax.device_count()} XLA device(s); "
+        f"results in {out}"
+    )
+    try:
+        results = run_tuning(config, out, resume=args.resume, log=log, mesh=mesh, should_stop=stop)
+    except TuningInterrupted as exc:
+        print(
+            f"interrupted: {exc}; continue with: {prog} --resume --out {out} "
+            "(and the same options)",
+            file=sys.stderr,
+        )
+        return 130
+    except ConfigError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    print("\njudged (SPEC 10: float64, exact laws, worse of S = 50 and 100, 64-ratio grid):")
+    print(tune_table(results))
+    print(f"\nwrote {out}/report.md, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def main(argv=None, prog="tune_gains.py") -> int:
+    p = argparse.ArgumentParser(prog=prog, description="Robust gain tuning (SPEC 10 judge).")
+    add_arguments(p)
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    return run(args, prog)
+
+
+def register(sub):
+    """``flexarm tune`` (same options as optimize/tune_gains.py)."""
+    p = sub.add_parser("tune", help="robust gain tuning (gradient pipeline; --compare)")
+    add_arguments(p)
+
+    def func(args):
+        code = run(args)
+        if code:
+            raise SystemExit(code)
+
+    p.set_defaults(func=func)

@@ -1,0 +1,135 @@
+"""`make tune-compare`: the gradient pipeline vs random search vs CMA-ES, at equal runs.
+
+For each target and seed the gradient pipeline runs first; random search and CMA-ES then get
+exactly its number of runs (to within one gain set's runs) and the same final pick and judge.
+Each (method, target, seed) result is written as JSON when done (a rerun skips finished ones),
+then ``docs/tuning_results.md`` (tables: median and range over seeds, runs, wall time) and
+``docs/figures/tuning_*.png`` are written from all the results found.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from ..io import savefig_atomic, write_json_atomic, write_text_atomic
+from .pipeline import METHODS, run_method
+from .report import METHOD_LABELS, plot_judged_vs_runs
+from .run import result_name
+from .targets import target_label
+
+
+def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) -> dict:
+    os.makedirs(out_dir, exist_ok=True)
+    for target in config.targets:
+        for seed in seeds:
+            grad = None
+            for method in METHODS:
+                path = os.path.join(out_dir, result_name(target, method, seed))
+                if os.path.exists(path):
+                    with open(path) as f:
+                        r = json.load(f)
+                else:
+                    total = None if grad is None else grad["runs"]
+                    log(f"== {target} seed {seed}: {METHOD_LABELS[method]}")
+                    r = run_method(
+                        config, target, method, seed=seed, mesh=mesh, log=log, total_runs=total
+                    )
+                    write_json_atomic(path, r)
+                if method == "gradient":
+                    grad = r
+    return load_results(out_dir)
+
+
+def load_results(out_dir: str) -> dict:
+    """{target: {method: [result per seed]}} of every finished result file."""
+    out: dict = {}
+    for name in sorted(os.listdir(out_dir)):
+        if name.endswith(".json") and "_seed" in name:
+            with open(os.path.join(out_dir, name)) as f:
+                r = json.load(f)
+            out.setdefault(r["target"], {}).setdefault(r["method"], []).append(r)
+    return out
+
+
+def _stats(values):
+    v = np.asarray(values, float)
+    return float(np.median(v)), float(v.min()), float(v.max())
+
+
+def comparison_table(results: dict) -> str:
+    rows = [
+        "| target | method | seeds | judged worst IAE: median [min, max] (rad s) | "
+        "spread (max/min - 1) | passed | runs (median) | wall s (median) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for target, by_method in results.items():
+        for method in METHODS:
+            rs = by_method.get(method, [])
+            if not rs:
+                continue
+            scores = [r["judge"]["score"] for r in rs]
+            med, lo, hi = _stats(scores)
+            passed = sum(r["judge"]["passed"] for r in rs)
+            spread = f"{hi / lo - 1:.0%}" if lo > 0 else "-"
+            rows.append(
+                f"| {target_label(target)} | {METHOD_LABELS[method]} | {len(rs)} | "
+                f"{med:.4g} [{lo:.4g}, {hi:.4g}] | {spread} | {passed}/{len(rs)} | "
+                f"{int(np.median([r['runs'] for r in rs]))} | "
+                f"{np.median([r['wall_s'] for r in rs]):.0f} |"
+            )
+    return "\n".join(rows)
+
+
+def gains_table(results: dict) -> str:
+    rows = ["| target | seed | judged worst IAE | gains |", "|---|---|---|---|"]
+    for target, by_method in results.items():
+        for r in sorted(by_method.get("gradient", []), key=lambda r: r["seed"]):
+            g = ", ".join(f"{k} = {r['gains'][k]:.4g}" for k in r["free"])
+            rows.append(
+                f"| {target_label(target)} | {r['seed']} | {r['judge']['score']:.4g} | {g} |"
+            )
+    return "\n".join(rows)
+
+
+def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) -> list[str]:
+    os.makedirs(fig_dir, exist_ok=True)
+    targets = list(results)
+    fig, axes = plt.subplots(1, len(targets), figsize=(3.2 * len(targets), 3.2), squeeze=False)
+    for ax, t in zip(axes[0], targets, strict=True):
+        plot_judged_vs_runs(results[t], t, ax)
+    axes[0][0].set_ylabel("judged worst IAE of the incumbent (rad s)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Best judged IAE vs runs (SPEC 10 judge; failed points omitted)", fontsize=10)
+    fig.tight_layout()
+    fig_path = os.path.join(fig_dir, "tuning_judged_vs_runs.png")
+    savefig_atomic(fig, fig_path, dpi=100)
+    plt.close(fig)
+    rel = os.path.relpath(fig_path, os.path.dirname(md_path))
+    text = [
+        "<!-- written by `make tune-compare`; do not edit by hand -->",
+        "# Gradient pipeline vs random search vs CMA-ES (equal runs, SPEC 10 judge)",
+        "",
+        f"Command: `{command}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        "Each seed: the gradient pipeline first, then random search and CMA-ES with its run",
+        "count; all three end with the same final pick (the 8 best distinct gain sets by margin",
+        "score, judged) and the same judge. Failed = a judged run diverged (score shown + 100).",
+        "",
+        comparison_table(results),
+        "",
+        f"![judged IAE vs runs]({rel})",
+        "",
+        "## Gradient-pipeline gains per seed",
+        "",
+        gains_table(results),
+        "",
+    ]
+    write_text_atomic(md_path, "\n".join(text))
+    return [md_path, fig_path]

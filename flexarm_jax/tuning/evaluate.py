@@ -1,0 +1,248 @@
+"""Batch-wide evaluation of gain sets on a set of runs, with run accounting.
+
+Every stage of the tuner (screen, margin, polish, judge) and every baseline scores gain sets
+through `evaluate`: P gain sets x R runs become one flat batch (in chunks), sharded over the
+devices, jitted once per (target, model, chunk size). A run is one closed-loop simulation of
+the whole horizon; `Budget` counts them per stage, so that methods compare at equal runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..params import PAPER_PLANT, PlantParams, SimConfig
+from ..scenarios import stack_scenarios
+from ..sharding import batch_jit, mesh_size, round_up
+from ..simulate import Metrics, _simulate
+from .targets import GainSpace, build_controller
+
+# Added to the worst IAE of a gain set with a diverged run: it ranks after every passing set.
+DIVERGED_PENALTY = 100.0
+
+
+class Case(NamedTuple):
+    """One run: a scenario at a tip-mass ratio, on a plant whose stiffness c, motor inertia J
+    and Coulomb friction are scaled (1 = nominal; the inner loop sees the same plant)."""
+
+    scenario: str
+    mass_ratio: float = 1.0
+    stiffness: float = 1.0
+    inertia: float = 1.0
+    friction: float = 1.0
+
+    @property
+    def label(self) -> str:
+        base = f"tracking m={self.mass_ratio:g}" if self.scenario == "tracking" else self.scenario
+        if self.scenario != "tracking" and self.mass_ratio != 1.0:
+            base += f" x{self.mass_ratio:.3g}"
+        scales = (self.stiffness, self.inertia, self.friction)
+        if scales != (1.0, 1.0, 1.0):
+            base += " (c x{:.3g}, J x{:.3g}, Fc x{:.3g})".format(*scales)
+        return base
+
+
+def benchmark_cases(mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True):
+    """SPEC 10: `tracking` at each mass ratio, then `varying-mass`."""
+    cases = [Case("tracking", float(m)) for m in mass_ratios]
+    if varying_mass:
+        cases.append(Case("varying-mass"))
+    return tuple(cases)
+
+
+def jittered_cases(cases, copies: int, spread: float, seed: int):
+    """``copies`` jittered copies of each case: mass ratio, c, J and Coulomb friction each
+    scaled by an independent factor uniform in [1 - spread, 1 + spread] (fixed by the seed, so
+    every gain set meets the same copies: common random numbers)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(copies):
+        for c in cases:
+            f = 1.0 + spread * rng.uniform(-1.0, 1.0, 4)
+            out.append(Case(c.scenario, c.mass_ratio * f[0], f[1], f[2], f[3]))
+    return tuple(out)
+
+
+def grid_cases(lo=0.1, hi=18.0, n=64):
+    return tuple(Case("tracking", float(m)) for m in np.geomspace(lo, hi, n))
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """How runs are simulated (static: part of the jit key).
+
+    law: "deployed" (exact sign, or the boundary-layer target's own tanh) or "smooth" (tanh
+    with a width passed at call time); friction: "exact" or "smooth"; substeps S per 1 ms;
+    x64: float64; vmax: voltage limit, V.
+    """
+
+    law: str = "deployed"
+    friction: str = "exact"
+    substeps: int = 10
+    x64: bool = False
+    vmax: float = 10.0
+
+    def sim_config(self) -> SimConfig:
+        return SimConfig(friction=self.friction, vmax=self.vmax, substeps=self.substeps)
+
+    @property
+    def label(self) -> str:
+        return (
+            f"{self.law} law, {self.friction} friction, S={self.substeps}, "
+            f"{'float64' if self.x64 else 'float32'}"
+        )
+
+
+class Budget:
+    """Runs simulated, per stage, and wall time per stage."""
+
+    def __init__(self, runs=None, wall=None):
+        self.runs = dict(runs or {})
+        self.wall = dict(wall or {})
+
+    def add(self, stage: str, runs: int, wall: float = 0.0):
+        self.runs[stage] = self.runs.get(stage, 0) + int(runs)
+        self.wall[stage] = self.wall.get(stage, 0.0) + float(wall)
+
+    @property
+    def total(self) -> int:
+        return int(sum(self.runs.values()))
+
+    def to_dict(self) -> dict:
+        return {"runs": dict(self.runs), "wall_s": dict(self.wall), "total_runs": self.total}
+
+
+def case_arrays(cases, duration: float, plant: PlantParams = PAPER_PLANT):
+    """(scenario pytree (R,), mass ratios (R,), PlantParams with leaves (R,)) as NumPy."""
+    scen = stack_scenarios([c.scenario for c in cases], duration)
+    ratios = np.array([c.mass_ratio for c in cases], float)
+    scale = {
+        "link_stiffness": np.array([c.stiffness for c in cases], float),
+        "motor_inertia": np.array([c.inertia for c in cases], float),
+        "coulomb_friction": np.array([c.friction for c in cases], float),
+    }
+    fields = {f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)}
+    leaves = {k: np.full(len(cases), float(v)) * scale.get(k, 1.0) for k, v in fields.items()}
+    return scen, ratios, PlantParams(**leaves)
+
+
+@contextlib.contextmanager
+def precision(x64: bool):
+    if x64:
+        with jax.enable_x64(True):
+            yield
+    else:
+        yield
+
+
+@functools.lru_cache(maxsize=64)
+def _flat_fn(space: GainSpace, model: Model, mesh):
+    """Jitted (smooth_eps, (theta (N, d), scenario (N,), ratio (N,), plant (N,))) -> Metrics."""
+    config = model.sim_config()
+
+    def flat(shared, batched):
+        (smooth_eps,) = shared
+        theta, scen, ratio, plant = batched
+
+        def one(th, sc, m, pl):
+            ctrl, gains = build_controller(
+                space.target, space.full_vector(th), model.law, smooth_eps
+            )
+            return _simulate(ctrl, gains, sc, m, pl, config, False).metrics
+
+        return jax.vmap(one)(theta, scen, ratio, plant)
+
+    return batch_jit(flat, mesh)
+
+
+def evaluate(
+    space: GainSpace,
+    thetas,
+    cases,
+    model: Model,
+    *,
+    duration: float = 15.0,
+    mesh=None,
+    budget: Budget | None = None,
+    stage: str = "eval",
+    chunk: int = 4096,
+    smooth_eps: float = 0.01,
+    progress=None,
+) -> Metrics:
+    """Metrics (NumPy, shape (P, R)) of P gain sets (theta rows) on every case.
+
+    The P x R runs are simulated in chunks of ``chunk`` runs (rounded to the device count);
+    ``progress(done, total)`` is called after each chunk; ``budget`` counts the runs.
+    """
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    n_sets, n_cases = thetas.shape[0], len(cases)
+    scen, ratios, plant = case_arrays(cases, duration)
+    n = n_sets * n_cases
+    t0 = time.perf_counter()
+    with precision(model.x64):
+        dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
+        fn = _flat_fn(space, model, mesh)
+        size = round_up(min(chunk, round_up(n, mesh_size(mesh))), mesh_size(mesh))
+        set_idx = np.repeat(np.arange(n_sets), n_cases)
+        case_idx = np.tile(np.arange(n_cases), n_sets)
+        parts = []
+        for start in range(0, n, size):
+            idx = np.arange(start, min(start + size, n))
+            pad = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
+            batched = jax.tree.map(
+                lambda x: jnp.asarray(x, dtype),
+                (
+                    thetas[set_idx[pad]],
+                    jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], scen),
+                    ratios[case_idx[pad]],
+                    jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], plant),
+                ),
+            )
+            out = fn((jnp.asarray(smooth_eps, dtype),), batched)
+            parts.append(jax.tree.map(lambda x, k=idx.size: np.asarray(x)[:k], out))
+            if progress is not None:
+                progress(min(start + size, n), n)
+    metrics = jax.tree.map(lambda *xs: np.concatenate(xs).reshape(n_sets, n_cases), *parts)
+    if budget is not None:
+        budget.add(stage, n, time.perf_counter() - t0)
+    return metrics
+
+
+def worst_score(metrics: Metrics) -> np.ndarray:
+    """(P,) worst IAE over the runs, + DIVERGED_PENALTY if any run diverged (finite)."""
+    iae = np.where(np.isfinite(metrics.iae), metrics.iae, DIVERGED_PENALTY)
+    worst = np.max(iae, axis=-1)
+    return worst + DIVERGED_PENALTY * np.any(metrics.diverged, axis=-1)
+
+
+def passed(score) -> np.ndarray:
+    return np.asarray(score) < DIVERGED_PENALTY
+
+
+def distinct_best(thetas, scores, k: int, spacing: float = 0.01):
+    """Indices of the ``k`` best rows, skipping rows within ``spacing`` (log units, max norm) of
+    a better kept row."""
+    order = np.argsort(np.where(np.isfinite(scores), scores, np.inf), kind="stable")
+    kept: list[int] = []
+    for i in order:
+        if all(np.max(np.abs(thetas[i] - thetas[j])) >= spacing for j in kept):
+            kept.append(int(i))
+            if len(kept) == k:
+                break
+    return np.array(kept, int)
+
+
+def fmt(v: float) -> str:
+    if not math.isfinite(v):
+        return "inf"
+    if v >= DIVERGED_PENALTY:
+        return f"FAIL({v - DIVERGED_PENALTY:.4g})"
+    return f"{v:.4g}"

@@ -1,0 +1,230 @@
+"""The tuning methods as visible sequences of stages, all under one budget and one judge.
+
+* ``gradient`` (the tuner): screen -> margin -> gradient polish -> judge.
+* ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
+* ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
+
+Every method counts its runs in a `Budget`; the baselines are given the gradient pipeline's
+total (to within one gain set's runs) and end with the same final pick: the ``pool`` best
+distinct gain sets by margin score are judged (SPEC 10) and the best judged one is the result.
+Along the way the incumbent (best margin score so far) is judged on the benchmark at run
+milestones (``monitor``: not counted in the budget) for the judged-IAE-vs-runs curves.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .evaluate import Budget, benchmark_cases, distinct_best, fmt
+from .judge import judge, judge_runs
+from .margin import MarginObjective
+from .polish import PolishState, init_polish, polish_step
+from .screen import hard_cases, screen, screen_runs, sobol_candidates
+
+METHODS = ("gradient", "random", "cma")
+
+
+class Context:
+    """What every stage of one (target, method, seed) run shares."""
+
+    def __init__(self, config, target, seed, mesh, log):
+        self.config, self.target, self.seed, self.mesh, self.log = config, target, seed, mesh, log
+        self.space = config.gains[target]
+        b = config.benchmark
+        self.cases = benchmark_cases(b.mass_ratios, b.varying_mass)
+        self.kw = {"vmax": b.vmax, "duration": b.duration, "mesh": mesh}
+        self.budget = Budget()
+        self.margin = MarginObjective(self.space, self.cases, config.margin, seed=seed, **self.kw)
+        self.visited: list = []  # (margin score, theta) of every margin-scored gain set
+        self.curve: list = []  # judged incumbent at run milestones
+        self.t0 = time.perf_counter()
+
+    def score(self, thetas, stage):
+        s = self.margin(thetas, self.budget, stage)
+        self.visited += [(float(v), list(map(float, t))) for v, t in zip(s, thetas, strict=True)]
+        return s
+
+    def incumbent(self):
+        return min(self.visited, key=lambda e: e[0])
+
+    def monitor(self, label):
+        """Judge the incumbent on the benchmark (no grid; not counted in the budget)."""
+        if not self.visited:
+            return
+        cfg = self.config.judge.__class__(**{**self.config.judge.__dict__, "grid_points": 0})
+        best = self.incumbent()
+        j = judge(self.space, np.array([best[1]]), self.cases, cfg, budget=Budget(), **self.kw)
+        self.curve.append(
+            {"runs": self.budget.total, "label": label, "margin": best[0], "judged": j[0]["score"]}
+        )
+        self.log(
+            f"[{self.target}] {label}: runs {self.budget.total}, best margin {fmt(best[0])}, "
+            f"judged {fmt(j[0]['score'])}, {time.perf_counter() - self.t0:.0f} s"
+        )
+
+    def final_pick(self):
+        cfg = self.config.judge
+        thetas = np.array([t for _, t in self.visited])
+        scores = np.array([v for v, _ in self.visited])
+        pool = distinct_best(thetas, scores, cfg.pool)
+        judged = judge(self.space, thetas[pool], self.cases, cfg, budget=self.budget, **self.kw)
+        best = min(range(len(judged)), key=lambda i: judged[i]["score"])
+        return judged, best
+
+
+def _screen(ctx: Context, n: int, seed_offset: int):
+    cfg = ctx.config.screen
+    thetas = sobol_candidates(ctx.space, n, ctx.seed * 7919 + seed_offset)
+    kept, _ = screen(ctx.space, thetas, ctx.cases, cfg, budget=ctx.budget, log=ctx.log, **ctx.kw)
+    return kept
+
+
+def run_gradient(ctx: Context, state: dict, save):
+    """The tuner. ``state`` holds the finished stages (JSON-able); ``save()`` checkpoints."""
+    cfg = ctx.config
+    if "kept" not in state:
+        kept = _screen(ctx, cfg.screen.candidates, 0)
+        scores = ctx.score(kept, "margin")
+        starts = distinct_best(kept, scores, cfg.polish.starts)
+        state["kept"] = kept.tolist()
+        state["polish"] = init_polish(kept[starts], scores[starts], cfg.polish).to_json()
+        state["budget"] = ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        ctx.monitor("screen + margin")
+        save()
+    polish = PolishState.from_json(state["polish"])
+    while polish.step < cfg.polish.steps and np.any(polish.radius >= cfg.polish.min_radius):
+        polish_step(
+            polish,
+            ctx.space,
+            ctx.cases,
+            cfg.polish,
+            ctx.score,
+            seed=ctx.seed,
+            budget=ctx.budget,
+            **ctx.kw,
+        )
+        if polish.step % 5 == 0 or polish.step == cfg.polish.steps:
+            ctx.monitor(f"polish step {polish.step}")
+        state["polish"], state["budget"] = polish.to_json(), ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        save()
+    if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
+        ctx.monitor("polish done")
+
+
+def run_random(ctx: Context, total_runs: int):
+    """Random search at ``total_runs``: as many screened candidates as the budget allows."""
+    cfg = ctx.config
+    n_cases, n_hard = len(ctx.cases), len(hard_cases(ctx.cases))
+    fixed = cfg.screen.keep * ctx.margin.runs_per_set + judge_runs(
+        cfg.judge.pool, cfg.judge, n_cases
+    )
+    lo, hi = 1, 1
+    while screen_runs(hi, cfg.screen, n_cases, n_hard) + fixed <= total_runs:
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        ok = screen_runs(mid, cfg.screen, n_cases, n_hard) + fixed <= total_runs
+        lo, hi = (mid, hi) if ok else (lo, mid)
+    kept = _screen(ctx, lo, 1)
+    ctx.score(kept, "margin")
+    ctx.monitor("screen + margin")
+
+
+def run_cma(ctx: Context, total_runs: int):
+    """CMA-ES in the unit box (log-gains scaled), until the budget (less the final pick)."""
+    import cma
+
+    cfg = ctx.config
+    space, per_set = ctx.space, ctx.margin.runs_per_set
+    reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
+    width = space.log_upper - space.log_lower
+    x0 = (space.encode() - space.log_lower) / width
+    es = cma.CMAEvolutionStrategy(
+        x0,
+        cfg.baseline.sigma0,
+        {
+            "bounds": [0.0, 1.0],
+            "popsize": cfg.baseline.popsize,
+            "seed": ctx.seed + 1,
+            "verbose": -9,
+            "tolx": 0.0,
+            "tolfun": 0.0,
+            "tolstagnation": 10**9,
+        },
+    )
+    gen, next_milestone = 0, 0.25
+    while True:
+        left = total_runs - reserve - ctx.budget.total
+        if left < per_set:
+            break
+        xs = es.ask()
+        n = min(len(xs), left // per_set)
+        thetas = space.log_lower + np.asarray(xs[:n]) * width
+        scores = ctx.score(thetas, "cma")
+        if n < len(xs):
+            break
+        es.tell(xs, scores.tolist())
+        gen += 1
+        if ctx.budget.total >= next_milestone * total_runs:
+            ctx.monitor(f"CMA-ES generation {gen}")
+            next_milestone += 0.25
+    ctx.monitor(f"CMA-ES done ({gen} generations)")
+
+
+def run_method(
+    config,
+    target,
+    method,
+    *,
+    seed,
+    mesh=None,
+    log=print,
+    total_runs=None,
+    state=None,
+    save=lambda: None,
+) -> dict:
+    """Run one method on one target; returns the result (JSON-able)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    if method != "gradient" and total_runs is None:
+        raise ValueError(f"method {method!r} needs total_runs (the gradient pipeline's runs)")
+    ctx = Context(config, target, seed, mesh, log)
+    state = {} if state is None else state
+    if method == "gradient":
+        if "budget" in state:  # resume
+            ctx.budget = Budget(state["budget"]["runs"], state["budget"]["wall_s"])
+            ctx.visited = [tuple(v) for v in state["visited"]]
+            ctx.curve = list(state["curve"])
+        run_gradient(ctx, state, save)
+    elif method == "random":
+        run_random(ctx, total_runs)
+    else:
+        run_cma(ctx, total_runs)
+    judged, best = ctx.final_pick()
+    pick = judged[best]
+    ctx.curve.append(
+        {"runs": ctx.budget.total, "label": "final pick", "judged": pick["score"], "margin": None}
+    )
+    log(
+        f"[{target}] {method}: judged worst IAE {fmt(pick['score'])} "
+        f"({'passed' if pick['passed'] else 'FAILED'}), {ctx.budget.total} runs, "
+        f"{time.perf_counter() - ctx.t0:.0f} s"
+    )
+    return {
+        "target": target,
+        "method": method,
+        "seed": seed,
+        "gains": pick["gains"],
+        "free": list(ctx.space.free),
+        "judge": pick,
+        "pool": judged,
+        "budget": ctx.budget.to_dict(),
+        "runs": ctx.budget.total,
+        "wall_s": time.perf_counter() - ctx.t0,
+        "curve": ctx.curve,
+        "polish_history": (state.get("polish") or {}).get("history", []),
+    }

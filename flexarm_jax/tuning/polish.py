@@ -1,0 +1,195 @@
+"""Gradient stage: polish the best candidates with smoothed, minimax-aware, line-searched steps.
+
+Per step and candidate k:
+
+1. Randomized smoothing: ``copies`` perturbed copies of theta_k (log-gains jittered by
+   ``sigma``, every benchmark mass ratio by +-``mass_spread``), all in one batch. Each run's
+   loss is the bounded IAE of the smoothed model (tanh sign of width ``eps``, smooth friction,
+   S = ``substeps``); its gradient w.r.t. theta is taken in forward mode (`jax.jacfwd`, 3-7
+   gains: one pass with the tangents, no stored trajectory). Averaging over the copies gives a
+   per-run loss L_r and gradient g_r.
+2. Minimax direction: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
+   with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
+   ``temperature_end``: early steps lower every bad run, late steps the worst one.
+3. Line search on the exact objective: ``trials`` step lengths radius x 2^-j along the
+   normalised direction, all candidates and lengths scored as one batch by the margin score
+   (`margin.MarginObjective`, exact laws). The best trial is accepted if it beats the current
+   score (radius x 1.5), otherwise the candidate stays and its radius shrinks (x 0.3); a
+   candidate whose radius falls under ``min_radius`` has converged and leaves the batch.
+
+The state is plain NumPy (`PolishState`), checkpointed as JSON after every step; the random
+numbers of step i come from (seed, i), so a resumed run repeats an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..sharding import batch_jit, mesh_size, round_up
+from ..simulate import _simulate
+from .evaluate import Budget, Case, Model, case_arrays
+from .targets import GainSpace, build_controller
+
+
+@functools.lru_cache(maxsize=16)
+def _loss_and_grad_fn(space: GainSpace, model: Model, mesh):
+    """Jitted (eps, (theta (N, d), scen, ratio, plant)) -> (loss (N,), dloss/dtheta (N, d))."""
+    config = model.sim_config()
+
+    def flat(shared, batched):
+        (eps,) = shared
+
+        def one(th, sc, m, pl):
+            def loss(t):
+                ctrl, gains = build_controller(space.target, space.full_vector(t), "smooth", eps)
+                value = _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
+                return value, value
+
+            jac, value = jax.jacfwd(loss, has_aux=True)(th)
+            return value, jac
+
+        return jax.vmap(one)(*batched)
+
+    return batch_jit(flat, mesh)
+
+
+def smoothed_gradients(space, thetas, cases, cfg, *, seed, step, vmax, duration, mesh, budget):
+    """Per candidate and run: mean loss L (K, R) and mean gradient G (K, R, d) over the copies."""
+    rng = np.random.default_rng([seed, step])
+    k, c, r = thetas.shape[0], cfg.copies, len(cases)
+    jitter = rng.standard_normal((k, c, space.dim)) * cfg.sigma
+    jitter[:, 0] = 0.0  # the first copy is the candidate itself
+    theta = space.clip(thetas[:, None, :] + jitter).reshape(k * c, space.dim)
+    theta = np.repeat(theta, r, axis=0)
+    mass = 1.0 + cfg.mass_spread * rng.uniform(-1.0, 1.0, (k * c, r))
+    mass[::c] = 1.0
+    runs = [
+        Case(cs.scenario, cs.mass_ratio * mass[i, j])
+        for i in range(k * c)
+        for j, cs in enumerate(cases)
+    ]
+    scen, ratios, plant = case_arrays(runs, duration)
+    model = Model(law="smooth", friction="smooth", substeps=cfg.substeps, vmax=vmax)
+    fn = _loss_and_grad_fn(space, model, mesh)
+    n = theta.shape[0]
+    size = round_up(n, mesh_size(mesh))
+    pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+    dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
+    batched = jax.tree.map(
+        lambda x: jnp.asarray(np.asarray(x)[pad], dtype), (theta, scen, ratios, plant)
+    )
+    t0 = time.perf_counter()
+    loss, grad = fn((jnp.asarray(cfg.eps, dtype),), batched)
+    loss = np.asarray(loss, float)[:n].reshape(k, c, r)
+    grad = np.asarray(grad, float)[:n].reshape(k, c, r, space.dim)
+    budget.add("polish-gradient", n, time.perf_counter() - t0)
+    finite = np.isfinite(loss) & np.all(np.isfinite(grad), axis=-1)
+    w = finite / np.maximum(finite.sum(axis=1, keepdims=True), 1)
+    mean_loss = np.sum(np.where(finite, loss, 0.0) * w, axis=1)
+    mean_grad = np.sum(np.where(finite[..., None], grad, 0.0) * w[..., None], axis=1)
+    return mean_loss, mean_grad
+
+
+def minimax_direction(losses, grads, tau):
+    """Unit descent direction (K, d) of T logsumexp(L/T) with T = tau mean(L), and weights."""
+    t = tau * np.maximum(np.mean(losses, axis=-1, keepdims=True), 1e-12)
+    z = (losses - losses.max(axis=-1, keepdims=True)) / t
+    w = np.exp(z)
+    w /= w.sum(axis=-1, keepdims=True)
+    g = np.einsum("kr,krd->kd", w, grads)
+    norm = np.linalg.norm(g, axis=-1, keepdims=True)
+    return -g / np.where(norm > 0, norm, 1.0), w
+
+
+@dataclasses.dataclass
+class PolishState:
+    """Candidates being polished: theta (K, d), margin score (K,), step radius (K,)."""
+
+    theta: np.ndarray
+    score: np.ndarray
+    radius: np.ndarray
+    step: int = 0
+    history: list = dataclasses.field(default_factory=list)  # per step: best score, runs
+    visited: list = dataclasses.field(default_factory=list)  # (score, theta) of every trial
+
+    def to_json(self) -> dict:
+        return {
+            "theta": self.theta.tolist(),
+            "score": self.score.tolist(),
+            "radius": self.radius.tolist(),
+            "step": self.step,
+            "history": self.history,
+            "visited": self.visited,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> PolishState:
+        return cls(
+            np.asarray(d["theta"], float),
+            np.asarray(d["score"], float),
+            np.asarray(d["radius"], float),
+            int(d["step"]),
+            list(d["history"]),
+            [tuple(v) for v in d["visited"]],
+        )
+
+
+def init_polish(thetas, scores, cfg) -> PolishState:
+    thetas, scores = np.asarray(thetas, float), np.asarray(scores, float)
+    return PolishState(thetas, scores, np.full(len(scores), cfg.radius))
+
+
+def polish_step(
+    state: PolishState, space, cases, cfg, objective, *, seed, vmax, duration, mesh, budget: Budget
+):
+    """One step for every candidate that has not converged (in place); returns the state."""
+    active = np.nonzero(state.radius >= cfg.min_radius)[0]
+    if active.size == 0:
+        state.step += 1
+        return state
+    frac = state.step / max(cfg.steps - 1, 1)
+    tau = cfg.temperature_start * (cfg.temperature_end / cfg.temperature_start) ** frac
+    losses, grads = smoothed_gradients(
+        space,
+        state.theta[active],
+        cases,
+        cfg,
+        seed=seed,
+        step=state.step,
+        vmax=vmax,
+        duration=duration,
+        mesh=mesh,
+        budget=budget,
+    )
+    direction, _ = minimax_direction(losses, grads, tau)
+    lengths = state.radius[active, None] * 0.5 ** np.arange(cfg.trials)[None, :]
+    trials = state.theta[active, None, :] + lengths[..., None] * direction[:, None, :]
+    trials = space.clip(trials.reshape(-1, space.dim))
+    scores = objective(trials, "polish-line-search").reshape(active.size, cfg.trials)
+    for i, k in enumerate(active):
+        for j in range(cfg.trials):
+            state.visited.append((float(scores[i, j]), trials[i * cfg.trials + j].tolist()))
+        j = int(np.argmin(scores[i]))
+        if scores[i, j] < state.score[k]:
+            state.theta[k] = trials[i * cfg.trials + j]
+            state.score[k] = scores[i, j]
+            state.radius[k] = min(state.radius[k] * 1.5, 2.0 * cfg.radius)
+        else:
+            state.radius[k] *= 0.3
+    state.step += 1
+    state.history.append(
+        {
+            "step": state.step,
+            "best": float(np.min(state.score)),
+            "runs": budget.total,
+            "active": int(active.size),
+            "tau": float(tau),
+        }
+    )
+    return state

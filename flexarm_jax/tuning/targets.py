@@ -1,0 +1,165 @@
+"""What is tuned: a target (a controller, or its boundary-layer variant) and its log-gain box.
+
+A target's parameter vector theta holds log(gain) of its free gains. For a controller with a
+switching law (`Controller.has_switching_law`) there are two targets: ``<name>`` keeps the
+exact law (the deployed and judged law is the exact sign), and ``<name>-bl`` deploys the
+boundary-layer law tanh(s / eps) with ``eps`` a tuned gain (judged with its own eps). Nothing
+here names a specific controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..controllers import CONTROLLERS, make_controller
+
+BL_SUFFIX = "-bl"
+EPS = "eps"
+
+
+def target_names() -> tuple[str, ...]:
+    """Every tunable target: each controller, plus ``<name>-bl`` for switching laws."""
+    names = []
+    for name, cls in CONTROLLERS.items():
+        names.append(name)
+        if cls.has_switching_law:
+            names.append(name + BL_SUFFIX)
+    return tuple(names)
+
+
+def split_target(target: str) -> tuple[str, bool]:
+    """(controller name, boundary layer?) of a target name."""
+    if target not in target_names():
+        raise ValueError(f"target must be one of {', '.join(target_names())}; got {target!r}")
+    if target.endswith(BL_SUFFIX) and target not in CONTROLLERS:
+        return target[: -len(BL_SUFFIX)], True
+    return target, False
+
+
+def target_label(target: str) -> str:
+    name, bl = split_target(target)
+    label = CONTROLLERS[name].label
+    return (
+        f"{label} (boundary layer)"
+        if bl
+        else f"{label} (exact sign)"
+        if _switching(name)
+        else label
+    )
+
+
+def _switching(name):
+    return CONTROLLERS[name].has_switching_law
+
+
+@dataclasses.dataclass(frozen=True)
+class GainSpace:
+    """Log-gain box of one target (static, hashable).
+
+    ``names``: every parameter of the target in order (the controller's gains, then ``eps``
+    for a boundary-layer target); ``free`` the tuned ones, boxed to [lower, upper]; the others
+    stay at ``initial``.
+    """
+
+    target: str
+    names: tuple
+    free: tuple
+    initial: tuple
+    lower: tuple
+    upper: tuple
+
+    @classmethod
+    def default(cls, target: str, free=None, bounds=None, initial=None) -> GainSpace:
+        """The box of a target from its controller's declared bounds (overridable)."""
+        name, bl = split_target(target)
+        ctrl = make_controller(name)
+        values = dict(ctrl.default_gains()._asdict())
+        box = dict(ctrl.default_bounds)
+        names = list(ctrl.gain_names)
+        if bl:
+            values[EPS] = float(ctrl.eps)
+            box[EPS] = tuple(ctrl.eps_bounds)
+            names.append(EPS)
+        missing = [n for n in names if n not in box]
+        if missing:
+            raise ValueError(
+                f"controller {name} declares no default_bounds for gain {missing[0]!r}: "
+                "add it to the controller's default_bounds"
+            )
+        values.update(initial or {})
+        box.update(bounds or {})
+        if free is None:
+            free = [n for n in names if n not in ctrl.frozen_by_default]
+        free = tuple(n for n in names if n in free)
+        return cls(
+            target=target,
+            names=tuple(names),
+            free=free,
+            initial=tuple(float(values[n]) for n in names),
+            lower=tuple(float(box[n][0]) for n in free),
+            upper=tuple(float(box[n][1]) for n in free),
+        )
+
+    @property
+    def dim(self) -> int:
+        return len(self.free)
+
+    @property
+    def log_lower(self) -> np.ndarray:
+        return np.log(np.asarray(self.lower))
+
+    @property
+    def log_upper(self) -> np.ndarray:
+        return np.log(np.asarray(self.upper))
+
+    def from_unit(self, u) -> np.ndarray:
+        """theta for points u in [0, 1]^dim (log-uniform in the box)."""
+        return self.log_lower + np.asarray(u) * (self.log_upper - self.log_lower)
+
+    def encode(self, gains: dict | None = None) -> np.ndarray:
+        """theta (float64) of a gains mapping (default: the initial gains), clipped to the box."""
+        values = dict(zip(self.names, self.initial, strict=True))
+        values.update(gains or {})
+        return self.clip(np.log(np.array([float(values[n]) for n in self.free])))
+
+    def clip(self, theta) -> np.ndarray:
+        return np.clip(np.asarray(theta, float), self.log_lower, self.log_upper)
+
+    def full_vector(self, theta):
+        """Every parameter in `names` order, shape (..., len(names)), from theta (..., dim)."""
+        theta = jnp.asarray(theta)
+        cols = []
+        for i, n in enumerate(self.names):
+            if n in self.free:
+                cols.append(jnp.exp(theta[..., self.free.index(n)]))
+            else:
+                cols.append(jnp.full(theta.shape[:-1], self.initial[i], dtype=theta.dtype))
+        return jnp.stack(cols, axis=-1)
+
+    def gains_dict(self, theta) -> dict:
+        """Plain-Python parameters of one theta vector."""
+        values = dict(zip(self.names, self.initial, strict=True))
+        for i, n in enumerate(self.free):
+            values[n] = float(np.exp(float(np.asarray(theta)[i])))
+        return values
+
+
+def build_controller(target: str, vector, law: str, smooth_eps=None):
+    """(controller, gains) of one full parameter vector (traceable).
+
+    law "deployed": the law the target deploys (exact sign, or tanh with the tuned eps);
+    law "smooth": the switching law as tanh(s / smooth_eps) (boundary-layer targets keep their
+    own eps), for gradients.
+    """
+    name, bl = split_target(target)
+    ctrl = make_controller(name)
+    n = len(ctrl.gain_names)
+    gains = ctrl.gains_type(*(vector[i] for i in range(n)))
+    if bl:
+        ctrl = ctrl.smoothed(vector[n])
+    elif law == "smooth" and ctrl.has_switching_law:
+        ctrl = ctrl.smoothed(smooth_eps)
+    return ctrl, gains
