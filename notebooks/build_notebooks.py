@@ -822,20 +822,35 @@ and substep count; then the IAE over the mass grid, against the paper gains.
     code(
         r"""
 j = result["judge"]
-lines = ["| run | " + " | ".join(f"IAE at S = {s}" for s in j["iae"]) + " |",
-         "|---|" + "---|" * len(j["iae"])]
+lines = [
+    "| run | " + " | ".join(f"IAE at S = {s}" for s in j["iae"]) + " |",
+    "|---|" + "---|" * len(j["iae"]),
+]
 for label in next(iter(j["iae"].values())):
     lines.append(f"| {label} | " + " | ".join(f"{v[label]:.4g}" for v in j["iae"].values()) + " |")
 display(Markdown("\n".join(lines)))
 print("gains:", {k: round(v, 4) for k, v in result["gains"].items() if k in result["free"]})
-print("passed:", j["passed"], " diverged:", j["diverged"] or "none",
-      " grid diverged at:", j["grid_diverged"] or "none")
+print(
+    "passed:",
+    j["passed"],
+    " diverged:",
+    j["diverged"] or "none",
+    " grid diverged at:",
+    j["grid_diverged"] or "none",
+)
 print("runs per stage:", result["budget"]["runs"])
 
 space = config.gains["sm-adrc"]
-paper = tuning.judge(space, space.encode()[None], tuning.benchmark_cases(
-    config.benchmark.mass_ratios), config.judge, vmax=10.0, duration=config.benchmark.duration,
-    mesh=None, budget=tuning.Budget())[0]
+paper = tuning.judge(
+    space,
+    space.encode()[None],
+    tuning.benchmark_cases(config.benchmark.mass_ratios),
+    config.judge,
+    vmax=10.0,
+    duration=config.benchmark.duration,
+    mesh=None,
+    budget=tuning.Budget(),
+)[0]
 fig, ax = plt.subplots(figsize=(6, 3.5))
 for name, jj, style in (("paper", paper, "--"), ("tuned", j, "-")):
     m, v = np.asarray(jj["grid_mass_ratios"]), np.asarray(jj["grid_iae"])

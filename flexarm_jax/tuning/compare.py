@@ -113,6 +113,14 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
     savefig_atomic(fig, fig_path, dpi=100)
     plt.close(fig)
     rel = os.path.relpath(fig_path, os.path.dirname(md_path))
+    counts = {t: {m: len(results[t].get(m, [])) for m in METHODS} for t in targets}
+    n_max = max(max(c.values()) for c in counts.values())
+    partial = [t for t, c in counts.items() if min(c.values()) < n_max]
+    status = (
+        f"**Incomplete**: targets with fewer finished runs than the others: {', '.join(partial)}."
+        if partial
+        else "Complete for the targets listed."
+    )
     text = [
         "<!-- written by `make tune-compare`; do not edit by hand -->",
         "# Gradient pipeline vs random search vs CMA-ES (equal runs, SPEC 10 judge)",
@@ -121,6 +129,8 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
         "Each seed: the gradient pipeline first, then random search and CMA-ES with its run",
         "count; all three end with the same final pick (the 8 best distinct gain sets by margin",
         "score, judged) and the same judge. Failed = a judged run diverged (score shown + 100).",
+        "",
+        status,
         "",
         comparison_table(results),
         "",
