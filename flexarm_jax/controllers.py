@@ -204,7 +204,7 @@ class PID(_Base):
     name = "pid"
     label = "PID"
     gains_type = PIDGains
-    default_bounds: ClassVar[dict] = {"kp": (0.01, 50.0), "ki": (0.01, 200.0), "kd": (1e-3, 10.0)}
+    default_bounds: ClassVar[dict] = {"kp": (0.01, 200.0), "ki": (0.01, 500.0), "kd": (1e-3, 10.0)}
 
     def init(self, gains) -> PIDState:
         return PIDState(*_zeros(3))

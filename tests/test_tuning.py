@@ -40,7 +40,7 @@ CASES = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
 TINY = {
     "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0]},
     "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
-    "margin": {"copies": 1, "substeps": 2, "fine_substeps": 4},
+    "margin": {"copies": 1, "substeps": 2},
     "polish": {"starts": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
     "baseline": {"popsize": 4},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "grid_substeps": 4},
@@ -106,7 +106,8 @@ def test_sobol_candidates_fill_the_box_and_start_with_the_initial_gains():
 
 def test_forward_mode_gradient_matches_central_differences():
     space = GainSpace.default("pid")
-    cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2}}).polish
+    cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2, "friction": "smooth"}})
+    cfg = cfg.polish
     theta = space.encode()[None]
     kw = {"seed": 0, "step": 0, "vmax": 10.0, "duration": SHORT, "mesh": None}
     _, grad = smoothed_gradients(space, theta, CASES, cfg, budget=Budget(), **kw)
@@ -212,7 +213,7 @@ def tiny_methods():
 
 def test_equal_run_accounting_across_methods(tiny_methods):
     _, grad, others = tiny_methods
-    per_set = 3 * (1 + 1) + 3  # benchmark + 1 jittered copy at S=2, benchmark at S=4
+    per_set = 3 * (1 + 1) + 3 * 2  # benchmark + 1 jittered copy at S=2; judge runs S=4, 8
     for r in (grad, *others.values()):
         assert r["budget"]["total_runs"] == sum(r["budget"]["runs"].values()) == r["runs"]
         assert r["budget"]["runs"]["judge"] == 2 * (3 * 2 + 3)  # pool x (runs x S's + grid)
@@ -220,7 +221,12 @@ def test_equal_run_accounting_across_methods(tiny_methods):
         assert grad["runs"] - per_set < r["runs"] <= grad["runs"]
     stages = grad["budget"]["runs"]
     assert stages["screen"] == 40 * 3  # all three runs are "hard" here: no second round
-    assert stages["polish-gradient"] == 2 * 2 * 2 * 3  # steps x starts x copies x runs
+    # steps x starts x copies x (benchmark + jittered copy) runs
+    assert stages["polish-gradient"] == 2 * 2 * 2 * 6
+    # steps x starts x (directions x trials) x margin runs; the float64 runs only for the
+    # trials whose coarse score beats their candidate (racing)
+    assert 2 * 2 * (2 * 2) * 6 <= stages["polish-line-search"] <= 2 * 2 * (2 * 2) * per_set
+    assert stages["margin"] == 6 * 6 + 6 * 6  # kept x coarse runs + top (>= kept) x fine runs
     assert set(grad["gains"]) == {"wc", "wo", "bhat", "eta", "lam", "lam2", "kappa0", "eps"}
 
 

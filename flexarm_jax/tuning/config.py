@@ -51,12 +51,13 @@ class ScreenConfig:
 
 @dataclasses.dataclass(frozen=True)
 class MarginConfig:
-    """Robustness score: benchmark at S = 10 and 50, plus jittered copies at S = 10."""
+    """Robustness score: benchmark + jittered copies at S = 10, the judge's benchmark runs."""
 
     copies: int = _f(2, 0, 1000, kind="int", doc="jittered copies of the benchmark")
     spread: float = _f(0.1, 0.0, 0.9, doc="jitter of mass, c, J, Coulomb friction (fraction)")
-    substeps: int = _f(10, 1, 1000, kind="int")
-    fine_substeps: int = _f(50, 1, 1000, kind="int")
+    copy_weight: float = _f(0.5, 0.0, 1.0, doc="weight of the copies' IAE in the score")
+    substeps: int = _f(10, 1, 1000, kind="int", doc="substeps of the benchmark + copies")
+    top: int = _f(32, 1, 100000, kind="int", doc="margin stage: best by coarse score judged")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,16 +66,18 @@ class PolishConfig:
 
     starts: int = _f(8, 1, 4096, kind="int", doc="best margin candidates polished")
     steps: int = _f(15, 0, 100000, kind="int")
-    copies: int = _f(8, 1, 4096, kind="int", doc="perturbed copies per gradient")
+    copies: int = _f(4, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
-    mass_spread: float = _f(0.1, 0.0, 0.9, doc="mass jitter of the copies (fraction)")
+    mass_spread: float = _f(0.0, 0.0, 0.9, doc="extra mass jitter of the copies (fraction)")
     eps: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="tanh width of the smoothed sign, rad/s")
-    temperature_start: float = _f(0.3, 0.0, 10.0, lo_open=True, doc="LSE T / mean loss")
+    temperature_start: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="LSE T / mean loss")
     temperature_end: float = _f(0.02, 0.0, 10.0, lo_open=True)
     radius: float = _f(0.3, 0.0, 5.0, lo_open=True, doc="initial step, log units")
     min_radius: float = _f(0.002, 0.0, 5.0, lo_open=True)
-    trials: int = _f(4, 1, 64, kind="int", doc="step lengths tried per line search")
+    trials: int = _f(3, 1, 64, kind="int", doc="step lengths tried per direction")
+    directions: int = _f(2, 1, 8, kind="int", doc="LSE temperatures tau, tau/10, ... tried")
     substeps: int = _f(10, 1, 1000, kind="int", doc="plant substeps of the gradient model")
+    friction: str = _f("exact", kind="str", choices=("exact", "smooth"), doc="gradient model")
 
 
 @dataclasses.dataclass(frozen=True)

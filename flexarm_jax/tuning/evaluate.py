@@ -144,8 +144,12 @@ def precision(x64: bool):
 
 
 @functools.lru_cache(maxsize=64)
-def _flat_fn(space: GainSpace, model: Model, mesh):
-    """Jitted (smooth_eps, (theta (N, d), scenario (N,), ratio (N,), plant (N,))) -> Metrics."""
+def _flat_fn(space: GainSpace, model: Model, mesh, nominal_plant: bool):
+    """Jitted (smooth_eps, (theta (N, d), scenario (N,), ratio (N,), plant (N,))) -> Metrics.
+
+    With ``nominal_plant`` the plant argument is ignored and the paper plant is a compile-time
+    constant (its derived coefficients fold away: about 1.5x faster than a per-run plant).
+    """
     config = model.sim_config()
 
     def flat(shared, batched):
@@ -156,6 +160,7 @@ def _flat_fn(space: GainSpace, model: Model, mesh):
             ctrl, gains = build_controller(
                 space.target, space.full_vector(th), model.law, smooth_eps
             )
+            pl = PAPER_PLANT if nominal_plant else pl
             return _simulate(ctrl, gains, sc, m, pl, config, False).metrics
 
         return jax.vmap(one)(theta, scen, ratio, plant)
@@ -189,8 +194,9 @@ def evaluate(
     t0 = time.perf_counter()
     with precision(model.x64):
         dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
-        fn = _flat_fn(space, model, mesh)
-        size = round_up(min(chunk, round_up(n, mesh_size(mesh))), mesh_size(mesh))
+        nominal = all(c[2:] == (1.0, 1.0, 1.0) for c in cases)
+        fn = _flat_fn(space, model, mesh, nominal)
+        size = round_up(min(chunk, bucket(n)), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)
         parts = []
@@ -216,9 +222,17 @@ def evaluate(
     return metrics
 
 
-def worst_score(metrics: Metrics) -> np.ndarray:
-    """(P,) worst IAE over the runs, + DIVERGED_PENALTY if any run diverged (finite)."""
+def bucket(n: int) -> int:
+    """Batch length for n runs: the next power of two (>= 8), so that the few sizes that occur
+    compile once each however the stage sizes vary."""
+    return max(8, 1 << (int(n) - 1).bit_length())
+
+
+def worst_score(metrics: Metrics, weights=None) -> np.ndarray:
+    """(P,) worst (weighted) IAE over the runs, + DIVERGED_PENALTY if any run diverged."""
     iae = np.where(np.isfinite(metrics.iae), metrics.iae, DIVERGED_PENALTY)
+    if weights is not None:
+        iae = iae * np.asarray(weights)
     worst = np.max(iae, axis=-1)
     return worst + DIVERGED_PENALTY * np.any(metrics.diverged, axis=-1)
 

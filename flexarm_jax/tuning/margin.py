@@ -1,9 +1,14 @@
 """A margin, not a knife edge: the robustness score every search stage ranks by.
 
-The score of a gain set is its worst IAE over the benchmark at S = ``substeps`` (10), the
-benchmark again at S = ``fine_substeps`` (50), and ``copies`` jittered copies of the benchmark
-(mass ratio, link stiffness, motor inertia and Coulomb friction each within +-``spread``) at
-S = 10, all with the exact laws, plus `DIVERGED_PENALTY` if any of those runs diverged.
+The score of a gain set is the worst of: its IAE on the benchmark and, weighted by
+``copy_weight`` (0.5), on ``copies`` jittered copies of it (mass ratio, link stiffness, motor
+inertia and Coulomb friction each within +-``spread``), at S = ``substeps`` (10, float32); and
+its IAE on the benchmark as the judge simulates it (float64 at each of the judge's substep
+counts, 50 and 100); all with the exact laws, plus `DIVERGED_PENALTY` if any of those runs
+diverged. The copies are a constraint (no divergence; IAE at most 1 / copy_weight times the
+score) rather than what is minimised: the judged IAE is. A gain set's margin score is
+therefore never below its judged benchmark score: a candidate that only passes in float32 or
+at S = 50 is not an incumbent.
 """
 
 from __future__ import annotations
@@ -16,20 +21,45 @@ from .evaluate import Budget, Model, evaluate, jittered_cases, worst_score
 class MarginObjective:
     """Callable thetas (P, dim) -> margin scores (P,), counting runs in ``budget``."""
 
-    def __init__(self, space, cases, cfg, *, vmax, duration, mesh, seed: int):
+    def __init__(self, space, cases, cfg, *, judge_substeps, vmax, duration, mesh, seed: int):
         self.space, self.mesh, self.duration = space, mesh, duration
         self.coarse = tuple(cases) + jittered_cases(cases, cfg.copies, cfg.spread, seed)
         self.fine = tuple(cases)
-        self.coarse_model = Model(substeps=cfg.substeps, vmax=vmax)
-        self.fine_model = Model(substeps=cfg.fine_substeps, vmax=vmax)
+        # weight of each coarse run in the score (and in the polish's minimax direction)
+        self.weights = np.array(
+            [1.0] * len(cases) + [cfg.copy_weight] * (len(self.coarse) - len(cases))
+        )
+        self.models = [(self.coarse, Model(substeps=cfg.substeps, vmax=vmax), self.weights)]
+        self.models += [
+            (self.fine, Model(substeps=s, x64=True, vmax=vmax), None) for s in judge_substeps
+        ]
 
     @property
     def runs_per_set(self) -> int:
-        return len(self.coarse) + len(self.fine)
+        return sum(len(c) for c, _, _ in self.models)
 
-    def __call__(self, thetas, budget: Budget, stage: str) -> np.ndarray:
+    def stage_runs(self, n_sets: int, top: int) -> int:
+        """Runs of scoring ``n_sets`` gain sets with ``top`` (no threshold)."""
+        fine = sum(len(c) for c, _, _ in self.models[1:])
+        return n_sets * len(self.coarse) + min(top, n_sets) * fine
+
+    def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None) -> np.ndarray:
+        """Margin scores (P,). With ``threshold`` (scalar or (P,)), the float64 judge runs are
+        simulated only for gain sets whose coarse score is below it (racing): the others get
+        their coarse score, a lower bound of their margin score that is already >= threshold,
+        so they rank correctly against it. With ``top``, only the ``top`` best by coarse score
+        get the float64 runs (the others keep their lower bound)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
-        coarse = evaluate(self.space, thetas, self.coarse, self.coarse_model, **kw)
-        fine = evaluate(self.space, thetas, self.fine, self.fine_model, **kw)
-        return np.maximum(worst_score(coarse), worst_score(fine))
+        (cases, model, w), *fine = self.models
+        score = worst_score(evaluate(self.space, thetas, cases, model, **kw), w)
+        todo = np.arange(len(score))
+        if threshold is not None:
+            todo = np.nonzero(score < np.broadcast_to(threshold, score.shape))[0]
+        if top is not None:
+            todo = todo[np.argsort(score[todo], kind="stable")[:top]]
+        for cases, model, w in fine:
+            if todo.size:
+                m = evaluate(self.space, thetas[todo], cases, model, **kw)
+                score[todo] = np.maximum(score[todo], worst_score(m, w))
+        return score

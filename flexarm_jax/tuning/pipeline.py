@@ -36,13 +36,20 @@ class Context:
         self.cases = benchmark_cases(b.mass_ratios, b.varying_mass)
         self.kw = {"vmax": b.vmax, "duration": b.duration, "mesh": mesh}
         self.budget = Budget()
-        self.margin = MarginObjective(self.space, self.cases, config.margin, seed=seed, **self.kw)
+        self.margin = MarginObjective(
+            self.space,
+            self.cases,
+            config.margin,
+            judge_substeps=config.judge.substeps,
+            seed=seed,
+            **self.kw,
+        )
         self.visited: list = []  # (margin score, theta) of every margin-scored gain set
         self.curve: list = []  # judged incumbent at run milestones
         self.t0 = time.perf_counter()
 
-    def score(self, thetas, stage):
-        s = self.margin(thetas, self.budget, stage)
+    def score(self, thetas, stage, threshold=None, top=None):
+        s = self.margin(thetas, self.budget, stage, threshold, top)
         self.visited += [(float(v), list(map(float, t))) for v, t in zip(s, thetas, strict=True)]
         return s
 
@@ -86,7 +93,7 @@ def run_gradient(ctx: Context, state: dict, save):
     cfg = ctx.config
     if "kept" not in state:
         kept = _screen(ctx, cfg.screen.candidates, 0)
-        scores = ctx.score(kept, "margin")
+        scores = ctx.score(kept, "margin", top=cfg.margin.top)
         starts = distinct_best(kept, scores, cfg.polish.starts)
         state["kept"] = kept.tolist()
         state["polish"] = init_polish(kept[starts], scores[starts], cfg.polish).to_json()
@@ -99,11 +106,12 @@ def run_gradient(ctx: Context, state: dict, save):
         polish_step(
             polish,
             ctx.space,
-            ctx.cases,
+            ctx.margin.coarse,
             cfg.polish,
             ctx.score,
             seed=ctx.seed,
             budget=ctx.budget,
+            weights=ctx.margin.weights,
             **ctx.kw,
         )
         if polish.step % 5 == 0 or polish.step == cfg.polish.steps:
@@ -119,7 +127,7 @@ def run_random(ctx: Context, total_runs: int):
     """Random search at ``total_runs``: as many screened candidates as the budget allows."""
     cfg = ctx.config
     n_cases, n_hard = len(ctx.cases), len(hard_cases(ctx.cases))
-    fixed = cfg.screen.keep * ctx.margin.runs_per_set + judge_runs(
+    fixed = ctx.margin.stage_runs(cfg.screen.keep, cfg.margin.top) + judge_runs(
         cfg.judge.pool, cfg.judge, n_cases
     )
     lo, hi = 1, 1
@@ -130,7 +138,7 @@ def run_random(ctx: Context, total_runs: int):
         ok = screen_runs(mid, cfg.screen, n_cases, n_hard) + fixed <= total_runs
         lo, hi = (mid, hi) if ok else (lo, mid)
     kept = _screen(ctx, lo, 1)
-    ctx.score(kept, "margin")
+    ctx.score(kept, "margin", top=cfg.margin.top)
     ctx.monitor("screen + margin")
 
 
@@ -162,11 +170,13 @@ def run_cma(ctx: Context, total_runs: int):
         if left < per_set:
             break
         xs = es.ask()
-        n = min(len(xs), left // per_set)
-        thetas = space.log_lower + np.asarray(xs[:n]) * width
-        scores = ctx.score(thetas, "cma")
-        if n < len(xs):
+        if left < len(xs) * per_set:  # last, partial generation: spend what is left, exactly
+            n = left // per_set
+            ctx.score(space.log_lower + np.asarray(xs[:n]) * width, "cma")
             break
+        thetas = space.log_lower + np.asarray(xs) * width
+        best = min((v for v, _ in ctx.visited), default=np.inf)
+        scores = ctx.score(thetas, "cma", threshold=best)
         es.tell(xs, scores.tolist())
         gen += 1
         if ctx.budget.total >= next_milestone * total_runs:

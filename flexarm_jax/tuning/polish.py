@@ -3,19 +3,21 @@
 Per step and candidate k:
 
 1. Randomized smoothing: ``copies`` perturbed copies of theta_k (log-gains jittered by
-   ``sigma``, every benchmark mass ratio by +-``mass_spread``), all in one batch. Each run's
-   loss is the bounded IAE of the smoothed model (tanh sign of width ``eps``, smooth friction,
-   S = ``substeps``); its gradient w.r.t. theta is taken in forward mode (`jax.jacfwd`, 3-7
-   gains: one pass with the tangents, no stored trajectory). Averaging over the copies gives a
-   per-run loss L_r and gradient g_r.
+   ``sigma``; optionally every mass ratio by +-``mass_spread``), all in one batch, on the runs
+   of the margin score's coarse set (benchmark + jittered plant copies). Each run's loss is the
+   bounded IAE of the gradient model (switching law as tanh of width ``eps``; ``friction``
+   exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
+   (`jax.jacfwd`, 3-7 gains: one pass with the tangents, no stored trajectory). Averaging over
+   the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax direction: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
    ``temperature_end``: early steps lower every bad run, late steps the worst one.
-3. Line search on the exact objective: ``trials`` step lengths radius x 2^-j along the
-   normalised direction, all candidates and lengths scored as one batch by the margin score
-   (`margin.MarginObjective`, exact laws). The best trial is accepted if it beats the current
-   score (radius x 1.5), otherwise the candidate stays and its radius shrinks (x 0.3); a
-   candidate whose radius falls under ``min_radius`` has converged and leaves the batch.
+3. Line search on the exact objective: ``trials`` step lengths radius x 2^(1-j) along each of
+   ``directions`` normalised directions (temperatures tau, tau/10, ...), all candidates and
+   trials scored as one batch by the margin score (`margin.MarginObjective`, exact laws). The
+   best trial is accepted if it beats the current score (radius: 1.5 x its length), otherwise
+   the candidate stays and its radius shrinks (x 0.25); a candidate whose radius falls under
+   ``min_radius`` has converged and leaves the batch.
 
 The state is plain NumPy (`PolishState`), checkpointed as JSON after every step; the random
 numbers of step i come from (seed, i), so a resumed run repeats an uninterrupted one.
@@ -33,7 +35,7 @@ import numpy as np
 
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import _simulate
-from .evaluate import Budget, Case, Model, case_arrays
+from .evaluate import Budget, Model, bucket, case_arrays
 from .targets import GainSpace, build_controller
 
 
@@ -70,15 +72,15 @@ def smoothed_gradients(space, thetas, cases, cfg, *, seed, step, vmax, duration,
     mass = 1.0 + cfg.mass_spread * rng.uniform(-1.0, 1.0, (k * c, r))
     mass[::c] = 1.0
     runs = [
-        Case(cs.scenario, cs.mass_ratio * mass[i, j])
+        cs._replace(mass_ratio=cs.mass_ratio * mass[i, j])
         for i in range(k * c)
         for j, cs in enumerate(cases)
     ]
     scen, ratios, plant = case_arrays(runs, duration)
-    model = Model(law="smooth", friction="smooth", substeps=cfg.substeps, vmax=vmax)
+    model = Model(law="smooth", friction=cfg.friction, substeps=cfg.substeps, vmax=vmax)
     fn = _loss_and_grad_fn(space, model, mesh)
     n = theta.shape[0]
-    size = round_up(n, mesh_size(mesh))
+    size = round_up(bucket(n), mesh_size(mesh))
     pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
     batched = jax.tree.map(
@@ -116,7 +118,6 @@ class PolishState:
     radius: np.ndarray
     step: int = 0
     history: list = dataclasses.field(default_factory=list)  # per step: best score, runs
-    visited: list = dataclasses.field(default_factory=list)  # (score, theta) of every trial
 
     def to_json(self) -> dict:
         return {
@@ -125,7 +126,6 @@ class PolishState:
             "radius": self.radius.tolist(),
             "step": self.step,
             "history": self.history,
-            "visited": self.visited,
         }
 
     @classmethod
@@ -136,7 +136,6 @@ class PolishState:
             np.asarray(d["radius"], float),
             int(d["step"]),
             list(d["history"]),
-            [tuple(v) for v in d["visited"]],
         )
 
 
@@ -146,9 +145,22 @@ def init_polish(thetas, scores, cfg) -> PolishState:
 
 
 def polish_step(
-    state: PolishState, space, cases, cfg, objective, *, seed, vmax, duration, mesh, budget: Budget
+    state: PolishState,
+    space,
+    cases,
+    cfg,
+    objective,
+    *,
+    seed,
+    vmax,
+    duration,
+    mesh,
+    budget: Budget,
+    weights=None,
 ):
-    """One step for every candidate that has not converged (in place); returns the state."""
+    """One step for every candidate that has not converged (in place); returns the state.
+
+    ``weights`` (one per case) scale each run's loss and gradient, as in the margin score."""
     active = np.nonzero(state.radius >= cfg.min_radius)[0]
     if active.size == 0:
         state.step += 1
@@ -167,21 +179,28 @@ def polish_step(
         mesh=mesh,
         budget=budget,
     )
-    direction, _ = minimax_direction(losses, grads, tau)
-    lengths = state.radius[active, None] * 0.5 ** np.arange(cfg.trials)[None, :]
-    trials = state.theta[active, None, :] + lengths[..., None] * direction[:, None, :]
+    if weights is not None:
+        losses, grads = losses * weights, grads * np.asarray(weights)[:, None]
+    # one direction per temperature: tau (annealed) and tau / 10^i (closer to the worst run)
+    directions = [minimax_direction(losses, grads, tau / 10.0**i)[0] for i in range(cfg.directions)]
+    lengths = state.radius[active, None] * 2.0 ** (1 - np.arange(cfg.trials))[None, :]
+    trials = np.concatenate(
+        [state.theta[active, None, :] + lengths[..., None] * d[:, None, :] for d in directions],
+        axis=1,
+    )  # (active, directions x trials, d)
+    n_trials = trials.shape[1]
     trials = space.clip(trials.reshape(-1, space.dim))
-    scores = objective(trials, "polish-line-search").reshape(active.size, cfg.trials)
+    current = np.repeat(state.score[active], n_trials)
+    scores = objective(trials, "polish-line-search", threshold=current)
+    scores = scores.reshape(active.size, n_trials)
     for i, k in enumerate(active):
-        for j in range(cfg.trials):
-            state.visited.append((float(scores[i, j]), trials[i * cfg.trials + j].tolist()))
         j = int(np.argmin(scores[i]))
         if scores[i, j] < state.score[k]:
-            state.theta[k] = trials[i * cfg.trials + j]
+            state.theta[k] = trials[i * n_trials + j]
             state.score[k] = scores[i, j]
-            state.radius[k] = min(state.radius[k] * 1.5, 2.0 * cfg.radius)
+            state.radius[k] = min(lengths[i, j % cfg.trials] * 1.5, 4.0 * cfg.radius)
         else:
-            state.radius[k] *= 0.3
+            state.radius[k] *= 0.25
     state.step += 1
     state.history.append(
         {
