@@ -9,7 +9,6 @@ recompile.
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Any, NamedTuple
 
 import jax
@@ -405,7 +404,3 @@ def metrics_to_dict(metrics: Metrics, index=None) -> dict:
     if not out["diverged"]:
         out["t_diverged"] = None
     return out
-
-
-def is_concrete_number(x) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)

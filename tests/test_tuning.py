@@ -41,7 +41,7 @@ TINY = {
     "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0]},
     "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
     "margin": {"copies": 1, "substeps": 2},
-    "polish": {"starts": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
+    "polish": {"starts": 2, "queue": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
     "baseline": {"popsize": 4},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "grid_substeps": 4},
 }
@@ -302,3 +302,29 @@ def test_cli_tune_has_the_script_options():
     assert out.returncode == 0
     for opt in ("--target", "--steps", "--candidates", "--resume", "--compare", "--devices"):
         assert opt in out.stdout
+
+
+def test_no_recompilation_between_steps_of_different_batch_sizes():
+    """Stage sizes vary (active candidates, racing): batch lengths are bucketed, so the jitted
+    evaluation compiles once per bucket, and gains never recompile."""
+    from flexarm_jax.tuning.evaluate import _flat_fn
+
+    space = GainSpace.default("pid")
+    model = Model(substeps=1)
+    cases = (Case("tracking", 0.7), Case("tracking", 2.0))
+    rng = np.random.default_rng(0)
+    sizes = []
+    for n_sets in (3, 4, 3):  # 6 and 8 runs: one bucket of 8
+        thetas = space.encode()[None] + 0.1 * rng.standard_normal((n_sets, space.dim))
+        evaluate(space, thetas, cases, model, duration=0.0731)
+        sizes.append(_flat_fn(space, model, None, True)._cache_size())
+    assert sizes[0] == sizes[1] == sizes[2]
+
+
+def test_polish_steps_share_one_compiled_gradient(tiny_methods):
+    from flexarm_jax.tuning.polish import _loss_and_grad_fn
+
+    config, grad, _ = tiny_methods
+    assert len(grad["polish_history"]) == 2
+    model = Model(law="smooth", friction="exact", substeps=2, vmax=10.0)
+    assert _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None)._cache_size() == 1

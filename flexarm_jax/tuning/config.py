@@ -64,18 +64,20 @@ class MarginConfig:
 class PolishConfig:
     """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
 
-    starts: int = _f(8, 1, 4096, kind="int", doc="best margin candidates polished")
-    steps: int = _f(15, 0, 100000, kind="int")
-    copies: int = _f(4, 1, 4096, kind="int", doc="perturbed copies per gradient")
+    starts: int = _f(4, 1, 4096, kind="int", doc="candidates polished at a time")
+    queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
+    steps: int = _f(14, 0, 100000, kind="int")
+    copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
     mass_spread: float = _f(0.0, 0.0, 0.9, doc="extra mass jitter of the copies (fraction)")
     eps: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="tanh width of the smoothed sign, rad/s")
     temperature_start: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="LSE T / mean loss")
     temperature_end: float = _f(0.02, 0.0, 10.0, lo_open=True)
     radius: float = _f(0.3, 0.0, 5.0, lo_open=True, doc="initial step, log units")
-    min_radius: float = _f(0.002, 0.0, 5.0, lo_open=True)
-    trials: int = _f(3, 1, 64, kind="int", doc="step lengths tried per direction")
-    directions: int = _f(2, 1, 8, kind="int", doc="LSE temperatures tau, tau/10, ... tried")
+    min_radius: float = _f(0.005, 0.0, 5.0, lo_open=True)
+    shrink: float = _f(0.5, 0.0, 1.0, lo_open=True, doc="radius factor after a failed step")
+    trials: int = _f(2, 1, 64, kind="int", doc="step lengths (LP and LSE step each) per step")
+    start_spacing: float = _f(0.2, 0.0, 10.0, doc="min log-gain distance between the starts")
     substeps: int = _f(10, 1, 1000, kind="int", doc="plant substeps of the gradient model")
     friction: str = _f("exact", kind="str", choices=("exact", "smooth"), doc="gradient model")
 

@@ -13,6 +13,7 @@ milestones (``monitor``: not counted in the budget) for the judged-IAE-vs-runs c
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -60,7 +61,7 @@ class Context:
         """Judge the incumbent on the benchmark (no grid; not counted in the budget)."""
         if not self.visited:
             return
-        cfg = self.config.judge.__class__(**{**self.config.judge.__dict__, "grid_points": 0})
+        cfg = dataclasses.replace(self.config.judge, grid_points=0)
         best = self.incumbent()
         j = judge(self.space, np.array([best[1]]), self.cases, cfg, budget=Budget(), **self.kw)
         self.curve.append(
@@ -94,7 +95,8 @@ def run_gradient(ctx: Context, state: dict, save):
     if "kept" not in state:
         kept = _screen(ctx, cfg.screen.candidates, 0)
         scores = ctx.score(kept, "margin", top=cfg.margin.top)
-        starts = distinct_best(kept, scores, cfg.polish.starts)
+        n = cfg.polish.starts + cfg.polish.queue
+        starts = distinct_best(kept, scores, n, cfg.polish.start_spacing)
         state["kept"] = kept.tolist()
         state["polish"] = init_polish(kept[starts], scores[starts], cfg.polish).to_json()
         state["budget"] = ctx.budget.to_dict()

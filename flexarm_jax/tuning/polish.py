@@ -9,12 +9,15 @@ Per step and candidate k:
    exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
    (`jax.jacfwd`, 3-7 gains: one pass with the tangents, no stored trajectory). Averaging over
    the copies gives a per-run loss L_r and gradient g_r.
-2. Minimax direction: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
+2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
-   ``temperature_end``: early steps lower every bad run, late steps the worst one.
-3. Line search on the exact objective: ``trials`` step lengths radius x 2^(1-j) along each of
-   ``directions`` normalised directions (temperatures tau, tau/10, ...), all candidates and
-   trials scored as one batch by the margin score (`margin.MarginObjective`, exact laws). The
+   ``temperature_end`` (early steps lower every bad run, late steps the worst one); and the
+   LP step below, which handles a worst run that switches.
+3. Line search on the exact objective: for ``trials`` step lengths rho = radius x 2^(1-j), the
+   step that minimises the linearised worst case max_r L_r + g_r . step in the trust region
+   |step_i| <= rho (a small LP: the minimax QP/LP over the per-run gradients), and the step of
+   length rho along the log-sum-exp direction; all candidates and trials scored as one batch
+   by the margin score (`margin.MarginObjective`, exact laws, raced). The
    best trial is accepted if it beats the current score (radius: 1.5 x its length), otherwise
    the candidate stays and its radius shrinks (x 0.25); a candidate whose radius falls under
    ``min_radius`` has converged and leaves the batch.
@@ -109,15 +112,40 @@ def minimax_direction(losses, grads, tau):
     return -g / np.where(norm > 0, norm, 1.0), w
 
 
+def minimax_lp_step(losses, grads, theta, radius, lower, upper):
+    """Steps (K, d) minimising the linearised worst case max_r L_r + g_r . step over the
+    trust region |step_i| <= radius_k (and the box): a small LP per candidate (HiGHS)."""
+    from scipy.optimize import linprog
+
+    k_sets, _, dim = grads.shape
+    steps = np.zeros((k_sets, dim))
+    for k in range(k_sets):
+        lo = np.maximum(-radius[k], lower - theta[k])
+        hi = np.minimum(radius[k], upper - theta[k])
+        res = linprog(
+            np.r_[np.zeros(dim), 1.0],
+            A_ub=np.c_[grads[k], -np.ones(grads.shape[1])],
+            b_ub=-losses[k],
+            bounds=[*zip(lo, hi, strict=True), (None, None)],
+            method="highs",
+        )
+        if res.status == 0:
+            steps[k] = res.x[:dim]
+    return steps
+
+
 @dataclasses.dataclass
 class PolishState:
-    """Candidates being polished: theta (K, d), margin score (K,), step radius (K,)."""
+    """Candidates being polished: theta (K, d), margin score (K,), step radius (K,), and the
+    queue of further starts (theta, score) that replace a candidate once it has converged."""
 
     theta: np.ndarray
     score: np.ndarray
     radius: np.ndarray
     step: int = 0
     history: list = dataclasses.field(default_factory=list)  # per step: best score, runs
+    queue: list = dataclasses.field(default_factory=list)
+    converged: list = dataclasses.field(default_factory=list)  # (score, theta) of finished ones
 
     def to_json(self) -> dict:
         return {
@@ -126,6 +154,8 @@ class PolishState:
             "radius": self.radius.tolist(),
             "step": self.step,
             "history": self.history,
+            "queue": self.queue,
+            "converged": self.converged,
         }
 
     @classmethod
@@ -136,12 +166,29 @@ class PolishState:
             np.asarray(d["radius"], float),
             int(d["step"]),
             list(d["history"]),
+            [list(q) for q in d["queue"]],
+            [list(c) for c in d["converged"]],
         )
 
 
 def init_polish(thetas, scores, cfg) -> PolishState:
+    """The first ``cfg.starts`` (theta, score) pairs are polished; the rest wait in the queue."""
     thetas, scores = np.asarray(thetas, float), np.asarray(scores, float)
-    return PolishState(thetas, scores, np.full(len(scores), cfg.radius))
+    k = cfg.starts
+    queue = [[float(v), t.tolist()] for v, t in zip(scores[k:], thetas[k:], strict=True)]
+    return PolishState(thetas[:k].copy(), scores[:k].copy(), np.full(min(k, len(scores)),
+                       cfg.radius), queue=queue)  # fmt: skip
+
+
+def _restart_converged(state: PolishState, cfg):
+    """A candidate whose radius fell under ``min_radius`` is recorded and replaced by the next
+    start in the queue (radius reset), so the budget keeps improving new basins."""
+    for k in np.nonzero(state.radius < cfg.min_radius)[0]:
+        if not state.queue:
+            break
+        state.converged.append([float(state.score[k]), state.theta[k].tolist()])
+        score, theta = state.queue.pop(0)
+        state.theta[k], state.score[k], state.radius[k] = theta, score, cfg.radius
 
 
 def polish_step(
@@ -181,13 +228,17 @@ def polish_step(
     )
     if weights is not None:
         losses, grads = losses * weights, grads * np.asarray(weights)[:, None]
-    # one direction per temperature: tau (annealed) and tau / 10^i (closer to the worst run)
-    directions = [minimax_direction(losses, grads, tau / 10.0**i)[0] for i in range(cfg.directions)]
+    # per step length rho: the LP step in the trust region |step| <= rho, and rho along the
+    # log-sum-exp direction at the annealed temperature
     lengths = state.radius[active, None] * 2.0 ** (1 - np.arange(cfg.trials))[None, :]
-    trials = np.concatenate(
-        [state.theta[active, None, :] + lengths[..., None] * d[:, None, :] for d in directions],
-        axis=1,
-    )  # (active, directions x trials, d)
+    theta = state.theta[active]
+    lse, _ = minimax_direction(losses, grads, tau)
+    steps = [
+        minimax_lp_step(losses, grads, theta, lengths[:, j], space.log_lower, space.log_upper)
+        for j in range(cfg.trials)
+    ]
+    steps += [lengths[:, j, None] * lse for j in range(cfg.trials)]
+    trials = theta[:, None, :] + np.stack(steps, axis=1)  # (active, 2 x trials, d)
     n_trials = trials.shape[1]
     trials = space.clip(trials.reshape(-1, space.dim))
     current = np.repeat(state.score[active], n_trials)
@@ -200,12 +251,13 @@ def polish_step(
             state.score[k] = scores[i, j]
             state.radius[k] = min(lengths[i, j % cfg.trials] * 1.5, 4.0 * cfg.radius)
         else:
-            state.radius[k] *= 0.25
+            state.radius[k] *= cfg.shrink
+    _restart_converged(state, cfg)
     state.step += 1
     state.history.append(
         {
             "step": state.step,
-            "best": float(np.min(state.score)),
+            "best": float(min([*state.score, *(c[0] for c in state.converged)])),
             "runs": budget.total,
             "active": int(active.size),
             "tau": float(tau),

@@ -40,19 +40,12 @@ def split_target(target: str) -> tuple[str, bool]:
 
 
 def target_label(target: str) -> str:
+    """ "SM-ADRC (exact sign)", "SM-ADRC (boundary layer)", "PID", ..."""
     name, bl = split_target(target)
-    label = CONTROLLERS[name].label
-    return (
-        f"{label} (boundary layer)"
-        if bl
-        else f"{label} (exact sign)"
-        if _switching(name)
-        else label
-    )
-
-
-def _switching(name):
-    return CONTROLLERS[name].has_switching_law
+    cls = CONTROLLERS[name]
+    if bl:
+        return f"{cls.label} (boundary layer)"
+    return f"{cls.label} (exact sign)" if cls.has_switching_law else cls.label
 
 
 @dataclasses.dataclass(frozen=True)
