@@ -24,7 +24,7 @@ import numpy as np
 
 from .params import nominal_omega0
 
-SIGN_LAWS = ("exact", "smooth")
+SIGN_LAWS = ("exact", "smooth", "surrogate")
 GAIN_LAWS = ("eq24", "eq31", "constant")
 SURFACES = ("eta_e1_plus_e2", "e1_plus_eta_e2")
 
@@ -136,6 +136,7 @@ def check_gain(name, value):
 class _Base:
     name: str = ""
     label: str = ""
+    color: str = "#7f7f7f"  # plotting colour
     gains_type: type = NamedTuple
     # Default tuning box of each gain (absolute values; tuning works on log-gains).
     default_bounds: ClassVar[dict] = {}
@@ -147,6 +148,11 @@ class _Base:
     def smoothed(self, eps):
         """The same controller with its switching law replaced by tanh(s / eps)."""
         raise TypeError(f"controller {self.name} has no switching law to smooth")
+
+    def surrogate(self, eps):
+        """The same controller simulating its exact switching law, differentiated as if it were
+        tanh(s / eps) (a straight-through gradient along the exact trajectory)."""
+        raise TypeError(f"controller {self.name} has no switching law")
 
     @property
     def gain_names(self) -> tuple[str, ...]:
@@ -203,6 +209,7 @@ class PID(_Base):
 
     name = "pid"
     label = "PID"
+    color = "#1f77b4"
     gains_type = PIDGains
     default_bounds: ClassVar[dict] = {"kp": (0.01, 200.0), "ki": (0.01, 500.0), "kd": (1e-3, 10.0)}
 
@@ -225,6 +232,7 @@ class PIDDOB(_Base):
     omega0_nominal: float = dataclasses.field(default_factory=nominal_omega0)
     name = "pid-dob"
     label = "PID+DOB"
+    color = "#2ca02c"
     gains_type = PIDDOBGains
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (1.0, 400.0)}
 
@@ -254,6 +262,7 @@ class ADRC(_Base):
 
     name = "adrc"
     label = "ADRC"
+    color = "#ff7f0e"
     gains_type = ADRCGains
     default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 400.0), "bhat": (0.5, 2000.0)}
 
@@ -272,7 +281,8 @@ class SMADRC(_Base):
     """ADRC plus the sliding-mode robust term (eqs. 22, 24): u = (u0 - z3 - kappa sgn(s)) / b_hat.
 
     Static options:
-      sign: "exact" (sign, sgn(0) = 0) or "smooth" (tanh(s / eps)).
+      sign: "exact" (sign, sgn(0) = 0), "smooth" (tanh(s / eps)) or "surrogate" (the exact sign,
+        differentiated as tanh(s / eps)).
       gain_law: "eq24" (lam |dz3/dt| + |u0| + |eta e2 - ddr|), "eq31" (lam2 |z3| in place of the
         first term) or "constant" (kappa = kappa0).
       surface: "eta_e1_plus_e2" (s = eta e1 + e2, default) or "e1_plus_eta_e2" (the text's form).
@@ -285,6 +295,7 @@ class SMADRC(_Base):
     surface: str = _static("eta_e1_plus_e2")
     name = "sm-adrc"
     label = "SM-ADRC"
+    color = "#d62728"
     gains_type = SMADRCGains
     default_bounds: ClassVar[dict] = {
         **ADRC.default_bounds,
@@ -299,6 +310,9 @@ class SMADRC(_Base):
 
     def smoothed(self, eps):
         return dataclasses.replace(self, sign="smooth", eps=eps)
+
+    def surrogate(self, eps):
+        return dataclasses.replace(self, sign="surrogate", eps=eps)
 
     def __post_init__(self):
         for field, allowed in (
@@ -335,7 +349,13 @@ class SMADRC(_Base):
             kappa = gains.lam2 * jnp.abs(state.z3) + common
         else:
             kappa = gains.kappa0 * jnp.ones_like(u0)
-        sgn = jnp.sign(s) if self.sign == "exact" else jnp.tanh(s / self.eps)
+        if self.sign == "exact":
+            sgn = jnp.sign(s)
+        elif self.sign == "smooth":
+            sgn = jnp.tanh(s / self.eps)
+        else:  # surrogate: the exact sign forward, the derivative of tanh(s / eps) backward
+            smooth = jnp.tanh(s / self.eps)
+            sgn = jax.lax.stop_gradient(jnp.sign(s) - smooth) + smooth
         u = (u0 - state.z3 - kappa * sgn) / gains.bhat
         return u, _eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
 

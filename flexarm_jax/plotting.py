@@ -19,13 +19,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-CONTROLLER_COLORS = {
-    "pid": "#1f77b4",
-    "pid-dob": "#2ca02c",
-    "adrc": "#ff7f0e",
-    "sm-adrc": "#d62728",
-}
-CONTROLLER_LABELS = {"pid": "PID", "pid-dob": "PID+DOB", "adrc": "ADRC", "sm-adrc": "SM-ADRC"}
+from .controllers import CONTROLLERS
+
+# One colour and label per controller, declared by the controller classes themselves.
+CONTROLLER_COLORS = {name: cls.color for name, cls in CONTROLLERS.items()}
+CONTROLLER_LABELS = {name: cls.label for name, cls in CONTROLLERS.items()}
 
 DPI = 100
 REFERENCE_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.2}

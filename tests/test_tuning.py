@@ -42,6 +42,7 @@ TINY = {
     "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
     "margin": {"copies": 1, "substeps": 2},
     "polish": {"starts": 2, "queue": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
+    "search": {"generations": 2, "popsize": 4},
     "baseline": {"popsize": 4},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "grid_substeps": 4},
 }
@@ -227,6 +228,8 @@ def test_equal_run_accounting_across_methods(tiny_methods):
     # trials whose coarse score beats their candidate (racing)
     assert 2 * 2 * (2 * 2) * 6 <= stages["polish-line-search"] <= 2 * 2 * (2 * 2) * per_set
     assert stages["margin"] == 6 * 6 + 6 * 6  # kept x coarse runs + top (>= kept) x fine runs
+    # 2 CMA-ES generations of 4; the float64 runs only for members that beat the best so far
+    assert 2 * 4 * 6 <= stages["global-search"] <= 2 * 4 * per_set
     assert set(grad["gains"]) == {"wc", "wo", "bhat", "eta", "lam", "lam2", "kappa0", "eps"}
 
 
@@ -265,7 +268,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
         ({"targets": ["pid", "lqr"]}, "targets: each must be one of"),
         ({"gains": {"sm-adrc": {"free": ["eps"]}}}, "unknown gain 'eps'"),
         ({"gains": {"pid": {"bounds": {"kp": [2.0, 1.0]}}}}, "bounds.kp must be [lo, hi]"),
-        ({"search": {}}, "unknown key 'search'"),
+        ({"verify": {}}, "unknown key 'verify'"),
     ],
 )
 def test_bad_configs_give_clear_errors(data, message):
@@ -328,3 +331,22 @@ def test_polish_steps_share_one_compiled_gradient(tiny_methods):
     assert len(grad["polish_history"]) == 2
     model = Model(law="smooth", friction="exact", substeps=2, vmax=10.0)
     assert _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None)._cache_size() == 1
+
+
+def test_surrogate_sign_simulates_the_exact_law_with_a_tanh_gradient():
+    import jax
+
+    scen = fj.Scenario(duration=1.5)
+    exact = fj.simulate(fj.SMADRC(), None, scen, 1.0, config=SimConfig(vmax=10.0))
+    sur = fj.SMADRC(sign="surrogate", eps=0.05)
+    out = fj.simulate(sur, None, scen, 1.0, config=SimConfig(vmax=10.0))
+    np.testing.assert_allclose(float(out.metrics.iae), float(exact.metrics.iae), rtol=1e-12)
+
+    def iae(wc, ctrl):
+        gains = fj.SMADRCGains(wc=wc)
+        cfg = SimConfig(vmax=10.0, friction="smooth")
+        return fj.simulate(ctrl, gains, scen, 1.0, config=cfg).metrics.iae
+
+    g_sur = float(jax.grad(iae)(5.0, sur))
+    g_exact = float(jax.grad(iae)(5.0, fj.SMADRC()))
+    assert np.isfinite(g_sur) and g_sur != g_exact  # the exact sign's derivative is 0 a.e.

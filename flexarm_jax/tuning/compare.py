@@ -78,7 +78,7 @@ def comparison_table(results: dict) -> str:
             scores = [r["judge"]["score"] for r in rs]
             med, lo, hi = _stats(scores)
             passed = sum(r["judge"]["passed"] for r in rs)
-            spread = f"{hi / lo - 1:.0%}" if lo > 0 else "-"
+            spread = f"{hi / lo - 1:.0%}" if passed == len(rs) and lo > 0 else "- (a seed failed)"
             rows.append(
                 f"| {target_label(target)} | {METHOD_LABELS[method]} | {len(rs)} | "
                 f"{med:.4g} [{lo:.4g}, {hi:.4g}] | {spread} | {passed}/{len(rs)} | "

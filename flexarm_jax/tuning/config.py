@@ -61,12 +61,21 @@ class MarginConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class SearchConfig:
+    """Global search after the margin stage: CMA-ES from the best margin candidate."""
+
+    generations: int = _f(15, 0, 100000, kind="int", doc="0: none")
+    popsize: int = _f(16, 2, 4096, kind="int")
+    sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
+
+
+@dataclasses.dataclass(frozen=True)
 class PolishConfig:
     """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
 
     starts: int = _f(4, 1, 4096, kind="int", doc="candidates polished at a time")
     queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
-    steps: int = _f(14, 0, 100000, kind="int")
+    steps: int = _f(10, 0, 100000, kind="int")
     copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
     mass_spread: float = _f(0.0, 0.0, 0.9, doc="extra mass jitter of the copies (fraction)")
@@ -80,6 +89,7 @@ class PolishConfig:
     start_spacing: float = _f(0.2, 0.0, 10.0, doc="min log-gain distance between the starts")
     substeps: int = _f(10, 1, 1000, kind="int", doc="plant substeps of the gradient model")
     friction: str = _f("exact", kind="str", choices=("exact", "smooth"), doc="gradient model")
+    sign: str = _f("smooth", kind="str", choices=("smooth", "surrogate"), doc="gradient model")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +119,7 @@ class TuneConfig:
     benchmark: BenchmarkConfig = dataclasses.field(default_factory=BenchmarkConfig)
     screen: ScreenConfig = dataclasses.field(default_factory=ScreenConfig)
     margin: MarginConfig = dataclasses.field(default_factory=MarginConfig)
+    search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
     polish: PolishConfig = dataclasses.field(default_factory=PolishConfig)
     baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
     judge: JudgeConfig = dataclasses.field(default_factory=JudgeConfig)
@@ -272,6 +283,7 @@ SECTIONS = {
     "benchmark": BenchmarkConfig,
     "screen": ScreenConfig,
     "margin": MarginConfig,
+    "search": SearchConfig,
     "polish": PolishConfig,
     "baseline": BaselineConfig,
     "judge": JudgeConfig,

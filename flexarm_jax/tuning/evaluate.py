@@ -81,7 +81,7 @@ class Model:
 
     law: "deployed" (exact sign, or the boundary-layer target's own tanh) or "smooth" (tanh
     with a width passed at call time); friction: "exact" or "smooth"; substeps S per 1 ms;
-    x64: float64; vmax: voltage limit, V.
+    x64: float64; vmax: voltage limit, V; signals: `SimConfig.signals`.
     """
 
     law: str = "deployed"
@@ -89,9 +89,12 @@ class Model:
     substeps: int = 10
     x64: bool = False
     vmax: float = 10.0
+    signals: str = "recurrence"
 
     def sim_config(self) -> SimConfig:
-        return SimConfig(friction=self.friction, vmax=self.vmax, substeps=self.substeps)
+        return SimConfig(
+            friction=self.friction, vmax=self.vmax, substeps=self.substeps, signals=self.signals
+        )
 
     @property
     def label(self) -> str:

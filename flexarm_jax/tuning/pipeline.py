@@ -1,6 +1,7 @@
 """The tuning methods as visible sequences of stages, all under one budget and one judge.
 
-* ``gradient`` (the tuner): screen -> margin -> gradient polish -> judge.
+* ``gradient`` (the tuner): screen -> margin -> global search (CMA-ES from the best margin
+  candidate) -> gradient polish -> judge.
 * ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
 * ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
 
@@ -94,14 +95,22 @@ def run_gradient(ctx: Context, state: dict, save):
     cfg = ctx.config
     if "kept" not in state:
         kept = _screen(ctx, cfg.screen.candidates, 0)
-        scores = ctx.score(kept, "margin", top=cfg.margin.top)
+        ctx.score(kept, "margin", top=cfg.margin.top)
+        ctx.monitor("screen + margin")
+        g = cfg.search
+        if g.generations:  # global search: CMA-ES from the best margin candidate
+            x0 = np.asarray(ctx.incumbent()[1])
+            cma_search(ctx, x0, g.sigma0, g.popsize, ctx.seed, 10**12, "global-search",
+                       max_generations=g.generations)  # fmt: skip
+            ctx.monitor(f"global search ({g.generations} generations)")
+        thetas = np.array([t for _, t in ctx.visited])
+        scores = np.array([v for v, _ in ctx.visited])
         n = cfg.polish.starts + cfg.polish.queue
-        starts = distinct_best(kept, scores, n, cfg.polish.start_spacing)
+        starts = distinct_best(thetas, scores, n, cfg.polish.start_spacing)
         state["kept"] = kept.tolist()
-        state["polish"] = init_polish(kept[starts], scores[starts], cfg.polish).to_json()
+        state["polish"] = init_polish(thetas[starts], scores[starts], cfg.polish).to_json()
         state["budget"] = ctx.budget.to_dict()
         state["visited"], state["curve"] = ctx.visited, ctx.curve
-        ctx.monitor("screen + margin")
         save()
     polish = PolishState.from_json(state["polish"])
     while polish.step < cfg.polish.steps and np.any(polish.radius >= cfg.polish.min_radius):
@@ -144,46 +153,48 @@ def run_random(ctx: Context, total_runs: int):
     ctx.monitor("screen + margin")
 
 
-def run_cma(ctx: Context, total_runs: int):
-    """CMA-ES in the unit box (log-gains scaled), until the budget (less the final pick)."""
+def cma_search(ctx: Context, x0, sigma0, popsize, seed, max_runs, stage, max_generations=None):
+    """CMA-ES (pycma) in the unit box (log-gains scaled) on the margin score, one batch per
+    generation, until ``max_runs`` more runs (exactly: the last generation may be partial) or
+    ``max_generations``. Every scored gain set is recorded in ``ctx.visited``."""
     import cma
 
-    cfg = ctx.config
     space, per_set = ctx.space, ctx.margin.runs_per_set
-    reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
     width = space.log_upper - space.log_lower
-    x0 = (space.encode() - space.log_lower) / width
     es = cma.CMAEvolutionStrategy(
-        x0,
-        cfg.baseline.sigma0,
-        {
-            "bounds": [0.0, 1.0],
-            "popsize": cfg.baseline.popsize,
-            "seed": ctx.seed + 1,
-            "verbose": -9,
-            "tolx": 0.0,
-            "tolfun": 0.0,
-            "tolstagnation": 10**9,
-        },
-    )
+        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
+        sigma0,
+        {"bounds": [0.0, 1.0], "popsize": popsize, "seed": seed + 1, "verbose": -9,
+         "tolx": 0.0, "tolfun": 0.0, "tolstagnation": 10**9},
+    )  # fmt: skip
+    end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
-    while True:
-        left = total_runs - reserve - ctx.budget.total
+    while max_generations is None or gen < max_generations:
+        left = end - ctx.budget.total
         if left < per_set:
             break
         xs = es.ask()
         if left < len(xs) * per_set:  # last, partial generation: spend what is left, exactly
-            n = left // per_set
-            ctx.score(space.log_lower + np.asarray(xs[:n]) * width, "cma")
+            ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)
             break
-        thetas = space.log_lower + np.asarray(xs) * width
         best = min((v for v, _ in ctx.visited), default=np.inf)
-        scores = ctx.score(thetas, "cma", threshold=best)
+        scores = ctx.score(space.log_lower + np.asarray(xs) * width, stage, threshold=best)
         es.tell(xs, scores.tolist())
         gen += 1
-        if ctx.budget.total >= next_milestone * total_runs:
+        if max_generations is None and ctx.budget.total - (end - max_runs) >= (
+            next_milestone * max_runs
+        ):
             ctx.monitor(f"CMA-ES generation {gen}")
             next_milestone += 0.25
+    return gen
+
+
+def run_cma(ctx: Context, total_runs: int):
+    """CMA-ES from the initial (paper) gains, until the budget (less the final pick)."""
+    cfg = ctx.config
+    reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
+    gen = cma_search(ctx, ctx.space.encode(), cfg.baseline.sigma0, cfg.baseline.popsize,
+                     ctx.seed, total_runs - reserve - ctx.budget.total, "cma")  # fmt: skip
     ctx.monitor(f"CMA-ES done ({gen} generations)")
 
 

@@ -80,7 +80,7 @@ def smoothed_gradients(space, thetas, cases, cfg, *, seed, step, vmax, duration,
         for j, cs in enumerate(cases)
     ]
     scen, ratios, plant = case_arrays(runs, duration)
-    model = Model(law="smooth", friction=cfg.friction, substeps=cfg.substeps, vmax=vmax)
+    model = Model(law=cfg.sign, friction=cfg.friction, substeps=cfg.substeps, vmax=vmax)
     fn = _loss_and_grad_fn(space, model, mesh)
     n = theta.shape[0]
     size = round_up(bucket(n), mesh_size(mesh))

@@ -144,8 +144,9 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
     """(controller, gains) of one full parameter vector (traceable).
 
     law "deployed": the law the target deploys (exact sign, or tanh with the tuned eps);
-    law "smooth": the switching law as tanh(s / smooth_eps) (boundary-layer targets keep their
-    own eps), for gradients.
+    law "smooth": the switching law as tanh(s / smooth_eps), for gradients; law "surrogate":
+    the exact switching law differentiated as tanh(s / smooth_eps). Boundary-layer targets
+    always keep their own tanh law.
     """
     name, bl = split_target(target)
     ctrl = make_controller(name)
@@ -155,4 +156,6 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
         ctrl = ctrl.smoothed(vector[n])
     elif law == "smooth" and ctrl.has_switching_law:
         ctrl = ctrl.smoothed(smooth_eps)
+    elif law == "surrogate" and ctrl.has_switching_law:
+        ctrl = ctrl.surrogate(smooth_eps)
     return ctrl, gains
