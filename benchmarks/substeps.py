@@ -3,7 +3,7 @@ per-period recurrences (`SimConfig.signals`), and the agreement of the two.
 
     .venv/bin/python benchmarks/substeps.py            # writes docs/substeps.md
 
-The batch is the tuner's: 512 SM-ADRC gain sets (paper gains jittered) x the six SPEC 10 runs
+The batch is the tuner's: 256 SM-ADRC gain sets (paper gains jittered) x the six SPEC 10 runs
 (10 V, exact sign and friction, 15 s), float32, sharded over one XLA CPU device per core, as
 `flexarm_jax.tuning.evaluate` runs it. Each timing is the best of 2 calls after a compiling one.
 """
@@ -24,7 +24,7 @@ import numpy as np
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sets", type=int, default=512)
+    p.add_argument("--sets", type=int, default=256)
     p.add_argument("--substeps", type=int, nargs="+", default=[1, 10, 50, 100])
     p.add_argument("--out", default="docs/substeps.md")
     args = p.parse_args(argv)

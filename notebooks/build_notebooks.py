@@ -783,10 +783,11 @@ The benchmark (SPEC 10) is `tracking` at tip-mass ratios 0.1, 0.3, 1, 4 and 18 p
 runs the gradient pipeline as a sequence of stages, each batch-wide:
 
 * **screen**: scrambled Sobol candidates in the log-gain box, exact sign and friction;
-* **margin**: the best ones scored on the benchmark at S = 10 and S = 50 plus jittered plant
-  copies (mass, stiffness, inertia, friction within 10 %);
-* **polish**: gradients of the smoothed model (tanh sign, smooth friction) averaged over
-  perturbed copies, a log-sum-exp minimax direction over the runs, and a line search on the
+* **margin**: the best ones scored on the benchmark and jittered plant copies (mass,
+  stiffness, inertia, friction within 10 %) at S = 10, plus the judge's own float64 runs;
+* **global search**: a short CMA-ES from the best margin candidate;
+* **polish**: forward-mode gradients (tanh sign, exact friction) averaged over perturbed
+  copies, a minimax LP step and a log-sum-exp step over the runs, and a line search on the
   exact margin score;
 * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
 
@@ -799,8 +800,9 @@ if FAST:
     overrides = {
         "benchmark": {"duration": 3.0, "mass_ratios": [0.3, 4.0]},
         "screen": {"candidates": 64, "keep": 8, "substeps": 1},
-        "margin": {"copies": 1, "substeps": 2, "fine_substeps": 5},
-        "polish": {"starts": 2, "steps": 3, "copies": 2, "substeps": 2},
+        "margin": {"copies": 1, "substeps": 2},
+        "search": {"generations": 2, "popsize": 4},
+        "polish": {"starts": 2, "queue": 2, "steps": 3, "copies": 2, "substeps": 2},
         "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8, "grid_substeps": 5},
     }
 else:
