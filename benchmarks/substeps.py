@@ -33,24 +33,24 @@ def main(argv=None):
 
     from flexarm_jax.io import write_text_atomic
     from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning import evaluate as ev
+    from flexarm_jax.tuning.evaluate import Model, benchmark_cases, evaluate
     from flexarm_jax.tuning.targets import GainSpace
 
     mesh = resolve_mesh("auto")
     space = GainSpace.default("sm-adrc")
     rng = np.random.default_rng(0)
     thetas = space.encode()[None] + 0.05 * rng.standard_normal((args.sets, space.dim))
-    cases = ev.benchmark_cases()
+    cases = benchmark_cases()
     rows = []
     for s in args.substeps:
         out = {}
         for mode in ("exact", "recurrence"):
-            m = ev.Model(substeps=s, signals=mode)
-            ev.evaluate(space, thetas, cases, m, mesh=mesh)
+            m = Model(substeps=s, signals=mode)
+            evaluate(space, thetas, cases, m, mesh=mesh)
             best, metrics = np.inf, None
             for _ in range(2):
                 t0 = time.perf_counter()
-                metrics = ev.evaluate(space, thetas, cases, m, mesh=mesh)
+                metrics = evaluate(space, thetas, cases, m, mesh=mesh)
                 best = min(best, time.perf_counter() - t0)
             out[mode] = (best, metrics)
         n = args.sets * len(cases)
