@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
-
 import tomllib
+from typing import Any
 
 from ..controllers import GAIN_RANGES
 from .targets import GainSpace, target_names
