@@ -240,10 +240,6 @@ def worst_score(metrics: Metrics, weights=None) -> np.ndarray:
     return worst + DIVERGED_PENALTY * np.any(metrics.diverged, axis=-1)
 
 
-def passed(score) -> np.ndarray:
-    return np.asarray(score) < DIVERGED_PENALTY
-
-
 def distinct_best(thetas, scores, k: int, spacing: float = 0.01):
     """Indices of the ``k`` best rows, skipping rows within ``spacing`` (log units, max norm) of
     a better kept row."""

@@ -100,8 +100,16 @@ def run_gradient(ctx: Context, state: dict, save):
         g = cfg.search
         if g.generations:  # global search: CMA-ES from the best margin candidate
             x0 = np.asarray(ctx.incumbent()[1])
-            cma_search(ctx, x0, g.sigma0, g.popsize, ctx.seed, 10**12, "global-search",
-                       max_generations=g.generations)  # fmt: skip
+            cma_search(
+                ctx,
+                x0,
+                g.sigma0,
+                g.popsize,
+                ctx.seed,
+                10**12,
+                "global-search",
+                max_generations=g.generations,
+            )
             ctx.monitor(f"global search ({g.generations} generations)")
         thetas = np.array([t for _, t in ctx.visited])
         scores = np.array([v for v, _ in ctx.visited])
@@ -164,9 +172,16 @@ def cma_search(ctx: Context, x0, sigma0, popsize, seed, max_runs, stage, max_gen
     es = cma.CMAEvolutionStrategy(
         np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
         sigma0,
-        {"bounds": [0.0, 1.0], "popsize": popsize, "seed": seed + 1, "verbose": -9,
-         "tolx": 0.0, "tolfun": 0.0, "tolstagnation": 10**9},
-    )  # fmt: skip
+        {
+            "bounds": [0.0, 1.0],
+            "popsize": popsize,
+            "seed": seed + 1,
+            "verbose": -9,
+            "tolx": 0.0,
+            "tolfun": 0.0,
+            "tolstagnation": 10**9,
+        },
+    )
     end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
     while max_generations is None or gen < max_generations:
@@ -193,8 +208,15 @@ def run_cma(ctx: Context, total_runs: int):
     """CMA-ES from the initial (paper) gains, until the budget (less the final pick)."""
     cfg = ctx.config
     reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
-    gen = cma_search(ctx, ctx.space.encode(), cfg.baseline.sigma0, cfg.baseline.popsize,
-                     ctx.seed, total_runs - reserve - ctx.budget.total, "cma")  # fmt: skip
+    gen = cma_search(
+        ctx,
+        ctx.space.encode(),
+        cfg.baseline.sigma0,
+        cfg.baseline.popsize,
+        ctx.seed,
+        total_runs - reserve - ctx.budget.total,
+        "cma",
+    )
     ctx.monitor(f"CMA-ES done ({gen} generations)")
 
 

@@ -176,8 +176,9 @@ def init_polish(thetas, scores, cfg) -> PolishState:
     thetas, scores = np.asarray(thetas, float), np.asarray(scores, float)
     k = cfg.starts
     queue = [[float(v), t.tolist()] for v, t in zip(scores[k:], thetas[k:], strict=True)]
-    return PolishState(thetas[:k].copy(), scores[:k].copy(), np.full(min(k, len(scores)),
-                       cfg.radius), queue=queue)  # fmt: skip
+    return PolishState(
+        thetas[:k].copy(), scores[:k].copy(), np.full(min(k, len(scores)), cfg.radius), queue=queue
+    )
 
 
 def _restart_converged(state: PolishState, cfg):
