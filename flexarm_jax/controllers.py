@@ -234,7 +234,7 @@ class PIDDOB(_Base):
     label = "PID+DOB"
     color = "#2ca02c"
     gains_type = PIDDOBGains
-    default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (1.0, 400.0)}
+    default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
 
     def init(self, gains) -> DOBState:
         return DOBState(PIDState(*_zeros(3)), *_zeros(4))
@@ -264,7 +264,7 @@ class ADRC(_Base):
     label = "ADRC"
     color = "#ff7f0e"
     gains_type = ADRCGains
-    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 400.0), "bhat": (0.5, 2000.0)}
+    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 3000.0), "bhat": (0.5, 10000.0)}
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))

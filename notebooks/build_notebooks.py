@@ -785,10 +785,10 @@ runs the gradient pipeline as a sequence of stages, each batch-wide:
 * **screen**: scrambled Sobol candidates in the log-gain box, exact sign and friction;
 * **margin**: the best ones scored on the benchmark and jittered plant copies (mass,
   stiffness, inertia, friction within 10 %) at S = 10, plus the judge's own float64 runs;
-* **global search**: a short CMA-ES from the best margin candidate;
-* **polish**: forward-mode gradients (tanh sign, exact friction) averaged over perturbed
-  copies, a minimax LP step and a log-sum-exp step over the runs, and a line search on the
-  exact margin score;
+* **polish**: from the best distinct margin candidates, forward-mode gradients (tanh sign,
+  exact friction) averaged over perturbed copies, a minimax LP step and a log-sum-exp step
+  over the runs, and a line search on the exact margin score;
+* **global search**: a short CMA-ES from the polished best, along the stability edge;
 * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
 
 Here a small version of `make tune` on SM-ADRC (FAST: a short horizon and few candidates).

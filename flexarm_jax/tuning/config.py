@@ -61,18 +61,24 @@ class MarginConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-    """Global search after the margin stage: CMA-ES from the best margin candidate."""
+    """Global search: CMA-ES from the best gain set so far (after the polish by default)."""
 
-    generations: int = _f(15, 0, 100000, kind="int", doc="0: none")
+    generations: int = _f(8, 0, 100000, kind="int", doc="0: none")
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
+    order: str = _f(
+        "after-polish",
+        kind="str",
+        choices=("after-polish", "before-polish"),
+        doc="CMA-ES before the gradient polish, or after it (from the polished best)",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class PolishConfig:
     """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
 
-    starts: int = _f(4, 1, 4096, kind="int", doc="candidates polished at a time")
+    starts: int = _f(8, 1, 4096, kind="int", doc="candidates polished at a time")
     queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
     steps: int = _f(10, 0, 100000, kind="int")
     copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")

@@ -1,7 +1,7 @@
 """The tuning methods as visible sequences of stages, all under one budget and one judge.
 
-* ``gradient`` (the tuner): screen -> margin -> global search (CMA-ES from the best margin
-  candidate) -> gradient polish -> judge.
+* ``gradient`` (the tuner): screen -> margin -> gradient polish -> global search (CMA-ES
+  from the polished best; ``search.order`` can put it before the polish) -> judge.
 * ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
 * ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
 
@@ -90,27 +90,32 @@ def _screen(ctx: Context, n: int, seed_offset: int):
     return kept
 
 
+def _global_search(ctx: Context, label: str):
+    """CMA-ES from the incumbent (best margin score so far) for ``search.generations``."""
+    g = ctx.config.search
+    if g.generations:
+        x0 = np.asarray(ctx.incumbent()[1])
+        cma_search(
+            ctx, x0, g.sigma0, g.popsize, ctx.seed, 10**12, label, max_generations=g.generations
+        )
+        ctx.monitor(f"{label} ({g.generations} generations)")
+
+
 def run_gradient(ctx: Context, state: dict, save):
-    """The tuner. ``state`` holds the finished stages (JSON-able); ``save()`` checkpoints."""
+    """The tuner. ``state`` holds the finished stages (JSON-able); ``save()`` checkpoints.
+
+    Stages: screen -> margin -> [global search] -> gradient polish -> [global search]: the
+    CMA-ES stage runs before the polish (``search.order = "before-polish"``: the polish
+    starts from its best points) or after it (``"after-polish"``: the polish starts from the
+    screened candidates, the global search from the polished best)."""
     cfg = ctx.config
+    before = cfg.search.order == "before-polish"
     if "kept" not in state:
         kept = _screen(ctx, cfg.screen.candidates, 0)
         ctx.score(kept, "margin", top=cfg.margin.top)
         ctx.monitor("screen + margin")
-        g = cfg.search
-        if g.generations:  # global search: CMA-ES from the best margin candidate
-            x0 = np.asarray(ctx.incumbent()[1])
-            cma_search(
-                ctx,
-                x0,
-                g.sigma0,
-                g.popsize,
-                ctx.seed,
-                10**12,
-                "global-search",
-                max_generations=g.generations,
-            )
-            ctx.monitor(f"global search ({g.generations} generations)")
+        if before:
+            _global_search(ctx, "global-search")
         thetas = np.array([t for _, t in ctx.visited])
         scores = np.array([v for v, _ in ctx.visited])
         n = cfg.polish.starts + cfg.polish.queue
@@ -138,8 +143,13 @@ def run_gradient(ctx: Context, state: dict, save):
         state["polish"], state["budget"] = polish.to_json(), ctx.budget.to_dict()
         state["visited"], state["curve"] = ctx.visited, ctx.curve
         save()
+    if not before and "searched" not in state:
+        _global_search(ctx, "global-search")
+        state["searched"], state["budget"] = True, ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        save()
     if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
-        ctx.monitor("polish done")
+        ctx.monitor("done")
 
 
 def run_random(ctx: Context, total_runs: int):
