@@ -264,7 +264,11 @@ class ADRC(_Base):
     label = "ADRC"
     color = "#ff7f0e"
     gains_type = ADRCGains
-    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 3000.0), "bhat": (0.5, 10000.0)}
+    default_bounds: ClassVar[dict] = {
+        "wc": (0.1, 60.0),
+        "wo": (1.0, 3000.0),
+        "bhat": (0.5, 10000.0),
+    }
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))

@@ -120,7 +120,7 @@ class JudgeConfig:
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
     seed: int = _f(0, 0, 2**31 - 1, kind="int")
-    targets: tuple = _f(target_names(), kind="strs", choices=target_names())
+    targets: tuple = _f(target_names(), kind="strs", choices=target_names)
     benchmark: BenchmarkConfig = dataclasses.field(default_factory=BenchmarkConfig)
     screen: ScreenConfig = dataclasses.field(default_factory=ScreenConfig)
     margin: MarginConfig = dataclasses.field(default_factory=MarginConfig)
@@ -167,6 +167,8 @@ class TuneConfig:
 # ------------------------------------------------------------------------------ validation
 def _check_value(where, key, value, meta):
     kind, choices = meta["kind"], meta["choices"]
+    if callable(choices):  # e.g. the targets: controllers registered after import count too
+        choices = choices()
     lo, hi, lo_open = meta["lo"], meta["hi"], meta["lo_open"]
 
     def rng():
