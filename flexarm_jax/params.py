@@ -1,6 +1,7 @@
 """Physical parameters of the arm (SPEC 1) and static simulation settings.
 
-`PlantParams` is a pytree of floats (it can be traced, vmapped and differentiated);
+`PlantParams` (defined in `plant.py`, re-exported here) is a pytree of floats (it can be
+traced, vmapped and differentiated);
 `SimConfig` is static configuration (mode switches and sizes): changing it recompiles.
 """
 
@@ -9,43 +10,23 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
+from .plant import PlantParams
+
+__all__ = [
+    "FRICTION_MODES",
+    "INNER_LOOPS",
+    "PAPER_CONFIG",
+    "PAPER_PLANT",
+    "REALISTIC_CONFIG",
+    "SIGNAL_MODES",
+    "PlantParams",
+    "SimConfig",
+    "nominal_omega0",
+]
 
 FRICTION_MODES = ("exact", "smooth", "off")
 INNER_LOOPS = ("pd", "ideal")
 SIGNAL_MODES = ("recurrence", "exact")
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class PlantParams:
-    """DC motor, gearbox and flexible link (Tables 1-2 of the article; SI units).
-
-    Attributes:
-      motor_inertia: J, kg m^2.
-      viscous_friction: v, N m s.
-      motor_constant: k (electromechanical constant x amplifier gain), N m / V.
-      coulomb_friction: Gamma_coul, N m (motor side).
-      nominal_tip_mass: m0, kg.
-      link_length: L, m.
-      link_stiffness: c, N m (the table's value, not 3 EI / L).
-      gear_ratio: n (not given in the article; assumed 50).
-      inner_loop_pole: a_m, rad/s (double pole of the inner PD loop).
-    """
-
-    motor_inertia: float = 6.87e-5
-    viscous_friction: float = 1.041e-3
-    motor_constant: float = 0.21
-    coulomb_friction: float = 119.7e-3
-    nominal_tip_mass: float = 0.05
-    link_length: float = 0.7
-    link_stiffness: float = 1.395
-    gear_ratio: float = 50.0
-    inner_loop_pole: float = 300.0
-
-    def omega0_squared(self, mass_ratio=1.0):
-        """Squared natural frequency c / (m L^2) of the link for tip mass ratio x m0, rad^2/s^2."""
-        return self.link_stiffness / (mass_ratio * self.nominal_tip_mass * self.link_length**2)
 
 
 def nominal_omega0(plant: PlantParams | None = None) -> float:

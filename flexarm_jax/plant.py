@@ -1,15 +1,87 @@
-"""Plant (SPEC 2-3) and inner PD motor loop (SPEC 5): pure functions on `PlantState`."""
+"""The plant extension point (`Plant`) and the article's flexible link (`PlantParams`).
+
+A plant is everything below the outer controller: the mechanics and the actuator (for the
+article's arm, the motor with its inner PD loop, SPEC 5). It is a pytree value: its physical
+parameters are traced leaves (they can be vmapped and differentiated), its mode switches are
+static fields or come from the static `SimConfig`. The engine (`simulate.py`) only calls::
+
+    state, inner = plant.init(), plant.init_inner()           # at rest
+    meas = plant.measure(state)                               # meas.tip_angle -> controller
+    hold, v, v_raw, inner = plant.actuate(config, inner, meas, u, ts)   # once per period
+    state = plant.substep(config, state, hold, mass_ratio, d, h)        # S times per period
+    plant.tip_angle(state), plant.motor_angle(state)           # error, trace
+
+so a second plant is one new module with one `Plant` subclass (see docs/architecture.md).
+"""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import abc
+import dataclasses
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from .params import PlantParams, SimConfig
+if TYPE_CHECKING:
+    from .params import SimConfig
 
 
+def float_zero():
+    """A scalar 0 in the default float dtype (float64 under x64, else float32)."""
+    return jnp.zeros((), jax.dtypes.canonicalize_dtype(jnp.float64))
+
+
+class Plant(abc.ABC):
+    """Abstract plant (and actuator) driven by the one closed-loop engine.
+
+    Subclasses are frozen dataclasses registered as pytrees
+    (``@jax.tree_util.register_dataclass``); static fields are mode switches (changing one
+    recompiles), the other fields are traced parameters. All angles in rad (link side),
+    times in s, voltages in V. ``name`` is the plant's ``--plant`` name and ``cli_options``
+    the fields set from the same-named ``flexarm`` options (see `register_plant`).
+    """
+
+    name: ClassVar[str] = ""
+    cli_options: ClassVar[tuple[str, ...]] = ()
+
+    @abc.abstractmethod
+    def init(self) -> Any:
+        """The plant state at rest (a pytree of scalars)."""
+
+    def init_inner(self) -> Any:
+        """The actuator (inner-loop) state at rest; default: no state."""
+        return ()
+
+    @abc.abstractmethod
+    def measure(self, state) -> Any:
+        """Sensor values at a sample: a NamedTuple with at least ``tip_angle`` (rad), the
+        controller's measured output."""
+
+    @abc.abstractmethod
+    def actuate(self, config: SimConfig, inner, meas, u, ts):
+        """The actuator at a sample for the outer command u (rad, gearbox angle).
+
+        Returns (hold, voltage, voltage_raw, new inner state): ``hold`` is what `substep`
+        receives over the period (any pytree); ``voltage`` (V, after the limit) and
+        ``voltage_raw`` (V, before it) feed the voltage metrics (zeros if there is no motor).
+        """
+
+    @abc.abstractmethod
+    def substep(self, config: SimConfig, state, hold, mass_ratio, d, h):
+        """The state after one substep of length h (s) with the held input, the tip-mass ratio
+        at that time (tip mass / nominal) and the disturbance d (rad) at that time."""
+
+    @abc.abstractmethod
+    def tip_angle(self, state):
+        """The true controlled output (rad): the tracking error is reference - tip_angle."""
+
+    @abc.abstractmethod
+    def motor_angle(self, state):
+        """The gearbox output angle (rad, link side), for the trace."""
+
+
+# ----------------------------------------------------------------- the article's flexible link
 class PlantState(NamedTuple):
     """Motor angle thm (rad, motor side), speed wm (rad/s), tip angle tht (rad), tip speed wt."""
 
@@ -33,6 +105,98 @@ class Measurement(NamedTuple):
     wm: jax.Array
     coupling_torque: jax.Array
     tip_angle: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlantParams(Plant):
+    """The article's arm: DC motor, gearbox and single-mode flexible link (Tables 1-2; SI units).
+
+    Its modes (Coulomb friction law, inner loop "pd" or "ideal", voltage limit) are the static
+    `SimConfig` fields.
+
+    Attributes:
+      motor_inertia: J, kg m^2.
+      viscous_friction: v, N m s.
+      motor_constant: k (electromechanical constant x amplifier gain), N m / V.
+      coulomb_friction: Gamma_coul, N m (motor side).
+      nominal_tip_mass: m0, kg.
+      link_length: L, m.
+      link_stiffness: c, N m (the table's value, not 3 EI / L).
+      gear_ratio: n (not given in the article; assumed 50).
+      inner_loop_pole: a_m, rad/s (double pole of the inner PD loop).
+    """
+
+    motor_inertia: float = 6.87e-5
+    viscous_friction: float = 1.041e-3
+    motor_constant: float = 0.21
+    coulomb_friction: float = 119.7e-3
+    nominal_tip_mass: float = 0.05
+    link_length: float = 0.7
+    link_stiffness: float = 1.395
+    gear_ratio: float = 50.0
+    inner_loop_pole: float = 300.0
+
+    name: ClassVar[str] = "flexible-link"
+    cli_options: ClassVar[tuple[str, ...]] = ("gear_ratio",)
+
+    def omega0_squared(self, mass_ratio=1.0):
+        """Squared natural frequency c / (m L^2) of the link for tip mass ratio x m0, rad^2/s^2."""
+        return self.link_stiffness / (mass_ratio * self.nominal_tip_mass * self.link_length**2)
+
+    def init(self) -> PlantState:
+        z = float_zero()
+        return PlantState(z, z, z, z)
+
+    def init_inner(self) -> InnerLoopState:
+        z = float_zero()
+        return InnerLoopState(z, z)
+
+    def measure(self, state: PlantState) -> Measurement:
+        return measure(self, state)
+
+    def actuate(self, config, inner, meas, u, ts):
+        """ "pd": the inner PD loop's voltage is held; "ideal": u is held (no motor, V = 0)."""
+        if config.inner_loop == "pd":
+            v, v_raw, inner = inner_loop_voltage(self, config, inner, meas, u, ts)
+            return v, v, v_raw, inner
+        v = v_raw = jnp.zeros_like(u)
+        return u, v, v_raw, inner
+
+    def substep(self, config, state, hold, mass_ratio, d, h):
+        w0sq = self.omega0_squared(mass_ratio)
+        if config.inner_loop == "pd":
+            return plant_substep(self, config, state, hold, w0sq, d, h)
+        return ideal_substep(self, state, hold, w0sq, d, h)
+
+    def tip_angle(self, state: PlantState):
+        return state.tht
+
+    def motor_angle(self, state: PlantState):
+        return state.thm / self.gear_ratio
+
+
+FlexibleLink = PlantParams  # the descriptive name of the article's plant
+
+PLANTS: dict[str, type[Plant]] = {PlantParams.name: PlantParams}
+
+
+def register_plant(cls: type[Plant]) -> type[Plant]:
+    """Add a `Plant` subclass to `PLANTS` under ``cls.name`` (usable as a decorator): the CLI
+    then accepts ``--plant NAME``."""
+    if not (isinstance(cls, type) and issubclass(cls, Plant)):
+        raise TypeError(f"register_plant needs a Plant subclass; got {cls!r}")
+    if not cls.name:
+        raise ValueError(f"plant class {cls.__name__} declares no name")
+    PLANTS[cls.name] = cls
+    return cls
+
+
+def make_plant(name: str, **options) -> Plant:
+    """A plant by ``--plant`` name ("flexible-link", ...) with its parameters."""
+    if name not in PLANTS:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
+    return PLANTS[name](**options)
 
 
 def coupling_torque(plant: PlantParams, state: PlantState):

@@ -16,15 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import make_controller
-from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
-from .plant import (
-    InnerLoopState,
-    PlantState,
-    ideal_substep,
-    inner_loop_voltage,
-    measure,
-    plant_substep,
-)
+from .params import PAPER_CONFIG, PAPER_PLANT, SimConfig
+from .plant import Plant
 from .scenarios import Scenario, make_scenario, substep_sampler
 
 METRIC_NAMES = (
@@ -87,9 +80,9 @@ class Trace(NamedTuple):
 class LoopState(NamedTuple):
     """Everything the loop carries between periods: plant, outer controller, inner loop."""
 
-    plant: PlantState
+    plant: Any  # the plant's state (`Plant.init`)
     controller: Any
-    inner: InnerLoopState
+    inner: Any  # the actuator's state (`Plant.init_inner`)
 
 
 class _Acc(NamedTuple):
@@ -117,9 +110,9 @@ def _float_dtype():
     return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
-def initial_loop_state(controller, gains) -> LoopState:
-    z = jnp.zeros((), _float_dtype())
-    return LoopState(PlantState(z, z, z, z), controller.init(gains), InnerLoopState(z, z))
+def initial_loop_state(controller, gains, plant: Plant = PAPER_PLANT) -> LoopState:
+    """The closed loop at rest: plant, outer controller and inner loop states."""
+    return LoopState(plant.init(), controller.init(gains), plant.init_inner())
 
 
 def sample_time(k, ts, substeps=1, j=0):
@@ -128,23 +121,17 @@ def sample_time(k, ts, substeps=1, j=0):
     return (k * substeps + j).astype(_float_dtype()) / steps_per_second
 
 
-def one_period(
-    controller, gains, scenario: Scenario, mass_ratio, plant: PlantParams, config, loop, k
-):
+def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, config, loop, k):
     """One control period from t_k to t_{k+1}: sample, control, hold V, integrate S substeps.
 
     Returns (new LoopState, outputs dict with u, voltage, voltage_raw, kappa).
     """
     ts, n_sub = config.ts, config.substeps
     t_k = sample_time(k, ts)
-    meas = measure(plant, loop.plant)
+    meas = plant.measure(loop.plant)
     ref = scenario.reference(t_k)
     u, ctrl_state, info = controller.step(gains, loop.controller, meas.tip_angle, ref, ts)
-    if config.inner_loop == "pd":
-        v, v_raw, inner = inner_loop_voltage(plant, config, loop.inner, meas, u, ts)
-    else:
-        v = v_raw = jnp.zeros_like(u)
-        inner = loop.inner
+    hold, v, v_raw, inner = plant.actuate(config, loop.inner, meas, u, ts)
     h = ts / n_sub
 
     if config.signals == "recurrence" and n_sub > 1:
@@ -165,11 +152,7 @@ def one_period(
         tt = sample_time(k, ts, n_sub, j)
         m, mass_c = mass_step(mass_c, tt)
         d, dist_c = dist_step(dist_c, tt)
-        w0sq = plant.omega0_squared(mass_ratio * m)
-        if config.inner_loop == "pd":
-            state = plant_substep(plant, config, state, v, w0sq, d, h)
-        else:
-            state = ideal_substep(plant, state, u, w0sq, d, h)
+        state = plant.substep(config, state, hold, mass_ratio * m, d, h)
         return (state, mass_c, dist_c), None
 
     carry0 = (loop.plant, mass0, dist0)
@@ -233,7 +216,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         def check(new_loop, out, diverged, u_prev):
             t1 = sample_time(k1, ts)
             r1 = scenario.reference(t1)[0]
-            e = r1 - new_loop.plant.tht
+            e = r1 - plant.tip_angle(new_loop.plant)
             leaves = jax.tree.leaves(new_loop)
             finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in leaves]))
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
@@ -275,8 +258,8 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         rec = Trace(
             t=t1,
             ref=r1,
-            theta_t=loop.plant.tht,
-            theta_m=loop.plant.thm / plant.gear_ratio,
+            theta_t=plant.tip_angle(loop.plant),
+            theta_m=plant.motor_angle(loop.plant),
             u=u,
             voltage=v,
             kappa=acc.kappa,
@@ -287,7 +270,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         )
         return (loop, acc), rec
 
-    loop0 = initial_loop_state(controller, gains)
+    loop0 = initial_loop_state(controller, gains, plant)
 
     def step(carry, _):
         # The step index is carried, not scanned over: an index array in the loop state
@@ -352,7 +335,7 @@ def simulate(
     scenario="tracking",
     mass_ratio=1.0,
     *,
-    plant: PlantParams = PAPER_PLANT,
+    plant: Plant = PAPER_PLANT,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
@@ -363,7 +346,8 @@ def simulate(
       gains: the controller's gains NamedTuple or a mapping of names; None = paper gains.
       scenario: a `Scenario` or one of "tracking", "sine", "varying-mass".
       mass_ratio: tip mass / m0 (multiplies the scenario's mass profile).
-      plant: physical parameters; config: static settings (friction, substeps, vmax, ...).
+      plant: a `Plant` (default: the article's arm, `PlantParams`); config: static settings
+        (friction, substeps, vmax, ...).
       trace: also return the sampled signals.
     """
     controller, gains, scenario = _resolve(controller, gains, scenario)
@@ -379,7 +363,7 @@ def simulate_batch(
     mass_ratios=(1.0,),
     *,
     gains_batched: bool = False,
-    plant: PlantParams = PAPER_PLANT,
+    plant: Plant = PAPER_PLANT,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
