@@ -15,6 +15,7 @@ import sys
 
 from .controllers import CONTROLLERS
 from .params import FRICTION_MODES
+from .plant import PLANTS
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
@@ -100,6 +101,7 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
+    p.add_argument("--plant", choices=tuple(PLANTS), default="flexible-link")
     p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
     p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
     p.add_argument("--x64", action="store_true", help="simulate in float64")
@@ -120,24 +122,30 @@ def add_mass_ratio_options(p: argparse.ArgumentParser):
     )
 
 
+def declared_options(cls, args) -> dict:
+    """The fields a controller or plant class declares in ``cli_options``, from ``args``."""
+    return {k: getattr(args, k) for k in cls.cli_options if hasattr(args, k)}
+
+
+def build_plant(args):
+    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio)."""
+    from .plant import make_plant
+
+    name = getattr(args, "plant", "flexible-link")
+    return make_plant(name, **declared_options(PLANTS[name], args))
+
+
 def build_model(args):
     """(controller, gains, scenario, plant, config) from parsed model options."""
     from .controllers import make_controller
-    from .params import PlantParams, SimConfig
+    from .params import SimConfig
     from .scenarios import make_scenario
 
-    options = {}
-    if args.controller == "sm-adrc":
-        options = {
-            "sign": args.sign,
-            "eps": args.eps,
-            "gain_law": args.gain_law,
-            "surface": args.surface,
-        }
+    options = declared_options(CONTROLLERS[args.controller], args)
     controller = make_controller(args.controller, **options)
     gains = controller.make_gains(parse_gains(args.gains))
     scenario = make_scenario(getattr(args, "scenario", "tracking"), duration=args.duration)
-    plant = PlantParams(gear_ratio=args.gear_ratio)
+    plant = build_plant(args)
     config = SimConfig(substeps=args.substeps, friction=args.friction, vmax=args.vmax)
     return controller, gains, scenario, plant, config
 
@@ -352,7 +360,7 @@ def cmd_stability(args):
 
     jax.config.update("jax_enable_x64", True)
     from .controllers import make_controller
-    from .params import PlantParams, SimConfig
+    from .params import SimConfig
     from .stability import linear_stability
 
     if args.plot and not args.plot.endswith(".png"):
@@ -361,19 +369,12 @@ def cmd_stability(args):
     if args.gains and len(names) > 1:
         raise CLIError("--gains needs a single --controller (not all)")
     ratios = sweep_mass_ratios(args)
-    plant = PlantParams(gear_ratio=args.gear_ratio)
+    plant = build_plant(args)
     config = SimConfig(substeps=args.substeps)
     rows, results = [], {}
     for name in names:
-        options = {}
-        if name == "sm-adrc":
-            options = {
-                "sign": "smooth",
-                "eps": args.eps,
-                "gain_law": args.gain_law,
-                "surface": args.surface,
-            }
-        controller = make_controller(name, **options)
+        # the linearisation smooths any switching law itself (`stability.linearization_model`)
+        controller = make_controller(name, **declared_options(CONTROLLERS[name], args))
         gains = controller.make_gains(parse_gains(args.gains))
         res = linear_stability(controller, gains, ratios, plant=plant, config=config)
         results[name] = res
@@ -471,6 +472,7 @@ def register(sub):
     )
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
+    p.add_argument("--plant", choices=tuple(PLANTS), default="flexible-link")
     add_mass_ratio_options(p)
     p.add_argument("--plot", default=None, metavar="FILE.png", help="spectral radius vs mass ratio")
     p.set_defaults(func=cmd_stability)

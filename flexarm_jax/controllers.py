@@ -14,6 +14,7 @@ least ``"kappa"`` (the SM gain; 0 for controllers without it).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 from typing import ClassVar, NamedTuple
@@ -133,11 +134,24 @@ def check_gain(name, value):
             raise ValueError(f"gain {name} must be {rel} {lo:g}; got {v!r}")
 
 
-class _Base:
+class Controller(abc.ABC):
+    """Abstract outer-loop controller (the protocol in the module docstring).
+
+    Subclasses are frozen dataclasses registered as pytrees (static fields: modes; other
+    fields: traced settings) and declare, as class attributes, their CLI ``name``, ``label``
+    and ``color`` (plots), ``gains_type`` (a NamedTuple with the paper defaults),
+    ``default_bounds`` (tuning box), ``cli_options`` (their fields set from the same-named
+    ``flexarm`` options) and whether they have a switching law (then also a traced ``eps``,
+    ``eps_bounds`` and the `smoothed` / `surrogate` variants). `register_controller` makes
+    one known to the CLI, sweeps and tuning.
+    """
+
     name: str = ""
     label: str = ""
     color: str = "#7f7f7f"  # plotting colour
     gains_type: type = NamedTuple
+    # Fields set from the same-named command-line options (``--gain-law`` -> gain_law).
+    cli_options: ClassVar[tuple[str, ...]] = ()
     # Default tuning box of each gain (absolute values; tuning works on log-gains).
     default_bounds: ClassVar[dict] = {}
     # Gains the tuner leaves at their initial values unless asked (unused by the default law).
@@ -153,6 +167,15 @@ class _Base:
         """The same controller simulating its exact switching law, differentiated as if it were
         tanh(s / eps) (a straight-through gradient along the exact trajectory)."""
         raise TypeError(f"controller {self.name} has no switching law")
+
+    @abc.abstractmethod
+    def init(self, gains):
+        """The controller state at rest (a pytree of scalars)."""
+
+    @abc.abstractmethod
+    def step(self, gains, state, y, reference, ts):
+        """(u in rad, new state, info dict with at least "kappa") for the measured tip angle y
+        (rad), reference (r, dr, ddr) and sample time ts (s)."""
 
     @property
     def gain_names(self) -> tuple[str, ...]:
@@ -204,7 +227,7 @@ def _adrc_u0(gains, z: ESOState, reference):
 # ------------------------------------------------------------------------------- controllers
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PID(_Base):
+class PID(Controller):
     """PID on the tip error, backward-difference derivative (D = 0 at k = 0)."""
 
     name = "pid"
@@ -223,7 +246,7 @@ class PID(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PIDDOB(_Base):
+class PIDDOB(Controller):
     """PID plus a disturbance observer on the nominal link Pn = w0^2 / (s^2 + w0^2).
 
     ``omega0_nominal`` (rad/s) is the nominal natural frequency of the inverse model.
@@ -257,7 +280,7 @@ class PIDDOB(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ADRC(_Base):
+class ADRC(Controller):
     """Linear ADRC with the bandwidth-parameterised ESO (k1 = wc^2, k2 = 2 wc)."""
 
     name = "adrc"
@@ -277,7 +300,7 @@ class ADRC(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class SMADRC(_Base):
+class SMADRC(Controller):
     """ADRC plus the sliding-mode robust term (eqs. 22, 24): u = (u0 - z3 - kappa sgn(s)) / b_hat.
 
     Static options:
@@ -306,6 +329,7 @@ class SMADRC(_Base):
     }
     frozen_by_default = ("lam2", "kappa0")
     has_switching_law = True
+    cli_options: ClassVar[tuple[str, ...]] = ("sign", "eps", "gain_law", "surface")
     eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s
 
     def smoothed(self, eps):
@@ -360,11 +384,29 @@ class SMADRC(_Base):
         return u, _eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
 
 
+_Base = Controller  # the former private name
+
 CONTROLLERS = {"pid": PID, "pid-dob": PIDDOB, "adrc": ADRC, "sm-adrc": SMADRC}
 
 
+def register_controller(cls: type[Controller]) -> type[Controller]:
+    """Add a `Controller` subclass to `CONTROLLERS` under ``cls.name`` (usable as a decorator):
+    the CLI, sweeps and tuning then accept it by name. Every gain needs a default bound."""
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise TypeError(f"register_controller needs a Controller subclass; got {cls!r}")
+    if not cls.name:
+        raise ValueError(f"controller class {cls.__name__} declares no name")
+    missing = [g for g in cls.gains_type._fields if g not in cls.default_bounds]
+    if missing:
+        raise ValueError(
+            f"controller {cls.name} declares no default_bounds for gain {missing[0]!r}"
+        )
+    CONTROLLERS[cls.name] = cls
+    return cls
+
+
 def make_controller(name: str, **options):
-    """A controller by CLI name ("pid", "pid-dob", "adrc", "sm-adrc") with its options."""
+    """A controller by CLI name ("pid", "pid-dob", "adrc", "sm-adrc", ...) with its options."""
     if name not in CONTROLLERS:
         raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
     return CONTROLLERS[name](**options)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from .controllers import SMADRC, make_controller
+from .controllers import make_controller
 from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
 from .scenarios import ConstantSignal, Scenario, make_scenario
 from .simulate import _check_mass_ratio, initial_loop_state, one_period
@@ -60,8 +60,8 @@ def rest_scenario(duration: float = 1.0) -> Scenario:
 
 def linearization_model(controller, config: SimConfig = PAPER_CONFIG):
     """(controller, config) of the differentiable model: smooth SM sign, friction off."""
-    if isinstance(controller, SMADRC) and controller.sign != "smooth":
-        controller = dataclasses.replace(controller, sign="smooth")
+    if controller.has_switching_law:
+        controller = controller.smoothed(controller.eps)
     if config.friction != "off":
         config = dataclasses.replace(config, friction="off")
     return controller, config
@@ -78,7 +78,7 @@ def _rest_and_map(controller, gains, mass_ratio, plant, config):
     """(x_rest, F, unravel) with F the flat one-period map; traceable."""
     scenario = rest_scenario()
     mass_ratio = jnp.asarray(mass_ratio, jax.dtypes.canonicalize_dtype(jnp.float64))
-    loop0 = initial_loop_state(controller, gains)
+    loop0 = initial_loop_state(controller, gains, plant)
     rest, _ = one_period(
         controller, gains, scenario, mass_ratio, plant, config, loop0, jnp.zeros((), jnp.int32)
     )

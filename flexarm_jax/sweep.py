@@ -32,7 +32,7 @@ import jax
 import numpy as np
 
 from . import sharding
-from .controllers import check_gain, make_controller
+from .controllers import CONTROLLERS, check_gain, make_controller
 from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
 from .scenarios import Scenario, make_scenario
 from .simulate import Metrics, _check_mass_ratio, _simulate, metrics_to_dict
@@ -214,8 +214,10 @@ def make_cases(
     cases = []
     for name in controllers:
         options = [{}]
-        if name == "sm-adrc":
-            options = [dict(sm_options or {}, sign=s) for s in signs]
+        cls = CONTROLLERS.get(name)
+        if cls is not None and cls.has_switching_law:
+            declared = {k: v for k, v in (sm_options or {}).items() if k in cls.cli_options}
+            options = [dict(declared, sign=s) for s in signs]
         for opts in options:
             ctrl = make_controller(name, **opts)
             for sc in scenarios:
