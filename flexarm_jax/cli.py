@@ -14,6 +14,7 @@ import os
 import sys
 
 from .controllers import CONTROLLERS
+from .errors import ValidationError
 from .params import FRICTION_MODES
 from .plant import PLANTS
 from .scenarios import SCENARIOS
@@ -24,7 +25,7 @@ SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce", "flexarm_jax.t
 TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
 
 
-class CLIError(ValueError):
+class CLIError(ValidationError):
     """A user error: printed as one line, exit status 2."""
 
 
@@ -500,7 +501,8 @@ def main(argv=None) -> int:
 
             jax.config.update("jax_enable_x64", True)
         args.func(args)
-    except (CLIError, ValueError, argparse.ArgumentTypeError) as exc:
+    except (ValidationError, argparse.ArgumentTypeError) as exc:
+        # bad input: one line, status 2; any other exception is a bug and keeps its traceback
         print(f"flexarm: error: {exc}", file=sys.stderr)
         return 2
     return 0

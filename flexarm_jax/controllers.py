@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import ValidationError
 from .params import nominal_omega0
 
 SIGN_LAWS = ("exact", "smooth", "surrogate")
@@ -124,14 +125,14 @@ def check_gain(name, value):
     try:
         arr = [float(v) for v in np.ravel(np.asarray(value, dtype=float))]
     except (TypeError, ValueError):
-        raise ValueError(f"gain {name} must be a number; got {value!r}") from None
+        raise ValidationError(f"gain {name} must be a number; got {value!r}") from None
     lo, inclusive = GAIN_RANGES.get(name, (None, True))
     for v in arr:
         if not math.isfinite(v):
-            raise ValueError(f"gain {name} must be finite; got {v!r}")
+            raise ValidationError(f"gain {name} must be finite; got {v!r}")
         if lo is not None and (v < lo or (v == lo and not inclusive)):
             rel = ">=" if inclusive else ">"
-            raise ValueError(f"gain {name} must be {rel} {lo:g}; got {v!r}")
+            raise ValidationError(f"gain {name} must be {rel} {lo:g}; got {v!r}")
 
 
 class Controller(abc.ABC):
@@ -168,6 +169,11 @@ class Controller(abc.ABC):
         tanh(s / eps) (a straight-through gradient along the exact trajectory)."""
         raise TypeError(f"controller {self.name} has no switching law")
 
+    def check_gains(self, gains, ts):
+        """Raise ValueError (naming the gain and its allowed range) for concrete gains that the
+        controller's discretisation at sample time ts (s) cannot run; default: none."""
+        return None
+
     @abc.abstractmethod
     def init(self, gains):
         """The controller state at rest (a pytree of scalars)."""
@@ -192,7 +198,7 @@ class Controller(abc.ABC):
         merged = dict(values or {}, **kwargs)
         unknown = sorted(set(merged) - set(self.gain_names))
         if unknown:
-            raise ValueError(
+            raise ValidationError(
                 f"unknown gain {unknown[0]!r} for controller {self.name}; "
                 f"allowed: {', '.join(self.gain_names)}"
             )
@@ -258,6 +264,19 @@ class PIDDOB(Controller):
     color = "#2ca02c"
     gains_type = PIDDOBGains
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (1.0, 400.0)}
+
+    def check_gains(self, gains, ts):
+        """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter
+        only for 0 < wq < 1 / Ts (beyond, it rings at the Nyquist rate and the loop blows up)."""
+        wq = gains.wq
+        if isinstance(wq, jax.core.Tracer):
+            return
+        top = float(np.max(np.asarray(wq, dtype=float)))
+        if not top * ts < 1.0:
+            raise ValidationError(
+                f"gain wq = {top:g} rad/s is too high for the Euler-discretised DOB filter at "
+                f"Ts = {ts:g} s: allowed 0 < wq < 1/Ts = {1.0 / ts:g} rad/s"
+            )
 
     def init(self, gains) -> DOBState:
         return DOBState(PIDState(*_zeros(3)), *_zeros(4))
@@ -345,11 +364,11 @@ class SMADRC(Controller):
             ("surface", SURFACES),
         ):
             if getattr(self, field) not in allowed:
-                raise ValueError(
+                raise ValidationError(
                     f"{field} must be one of {', '.join(allowed)}; got {getattr(self, field)!r}"
                 )
         if isinstance(self.eps, int | float) and not (math.isfinite(self.eps) and self.eps > 0):
-            raise ValueError(f"eps must be finite and > 0 (tanh width); got {self.eps!r}")
+            raise ValidationError(f"eps must be finite and > 0 (tanh width); got {self.eps!r}")
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))
@@ -395,10 +414,10 @@ def register_controller(cls: type[Controller]) -> type[Controller]:
     if not (isinstance(cls, type) and issubclass(cls, Controller)):
         raise TypeError(f"register_controller needs a Controller subclass; got {cls!r}")
     if not cls.name:
-        raise ValueError(f"controller class {cls.__name__} declares no name")
+        raise ValidationError(f"controller class {cls.__name__} declares no name")
     missing = [g for g in cls.gains_type._fields if g not in cls.default_bounds]
     if missing:
-        raise ValueError(
+        raise ValidationError(
             f"controller {cls.name} declares no default_bounds for gain {missing[0]!r}"
         )
     CONTROLLERS[cls.name] = cls
@@ -408,5 +427,5 @@ def register_controller(cls: type[Controller]) -> type[Controller]:
 def make_controller(name: str, **options):
     """A controller by CLI name ("pid", "pid-dob", "adrc", "sm-adrc", ...) with its options."""
     if name not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
+        raise ValidationError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
     return CONTROLLERS[name](**options)

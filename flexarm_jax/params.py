@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from .errors import ValidationError
 from .plant import PlantParams
 
 __all__ = [
@@ -69,17 +70,17 @@ class SimConfig:
             or isinstance(self.substeps, bool)
             or self.substeps < 1
         ):
-            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+            raise ValidationError(f"substeps must be an integer >= 1, got {self.substeps!r}")
         if self.friction not in FRICTION_MODES:
-            raise ValueError(
+            raise ValidationError(
                 f"friction must be one of {', '.join(FRICTION_MODES)}; got {self.friction!r}"
             )
         if self.inner_loop not in INNER_LOOPS:
-            raise ValueError(
+            raise ValidationError(
                 f"inner_loop must be one of {', '.join(INNER_LOOPS)}; got {self.inner_loop!r}"
             )
         if self.signals not in SIGNAL_MODES:
-            raise ValueError(
+            raise ValidationError(
                 f"signals must be one of {', '.join(SIGNAL_MODES)}; got {self.signals!r}"
             )
         if self.vmax is not None:
@@ -94,7 +95,7 @@ def _check_positive(name, value, what):
     except (TypeError, ValueError):
         ok = False
     if not ok:
-        raise ValueError(f"{name} must be finite and > 0 ({what}); got {value!r}")
+        raise ValidationError(f"{name} must be finite and > 0 ({what}); got {value!r}")
 
 
 PAPER_PLANT = PlantParams()

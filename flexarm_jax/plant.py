@@ -23,6 +23,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .errors import ValidationError
+
 if TYPE_CHECKING:
     from .params import SimConfig
 
@@ -187,7 +189,7 @@ def register_plant(cls: type[Plant]) -> type[Plant]:
     if not (isinstance(cls, type) and issubclass(cls, Plant)):
         raise TypeError(f"register_plant needs a Plant subclass; got {cls!r}")
     if not cls.name:
-        raise ValueError(f"plant class {cls.__name__} declares no name")
+        raise ValidationError(f"plant class {cls.__name__} declares no name")
     PLANTS[cls.name] = cls
     return cls
 
@@ -195,7 +197,7 @@ def register_plant(cls: type[Plant]) -> type[Plant]:
 def make_plant(name: str, **options) -> Plant:
     """A plant by ``--plant`` name ("flexible-link", ...) with its parameters."""
     if name not in PLANTS:
-        raise ValueError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
+        raise ValidationError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
     return PLANTS[name](**options)
 
 

@@ -35,6 +35,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from .errors import ValidationError
+
 # ------------------------------------------------------------------------- article numbers
 CONTROLLER_ORDER = ("pid", "pid-dob", "adrc", "sm-adrc")
 OTHERS = ("pid", "pid-dob", "adrc")
@@ -116,7 +118,7 @@ def _run(table, scenario, mass, controller):
     try:
         return table[scenario][mass][controller]
     except KeyError:
-        raise ValueError(
+        raise ValidationError(
             f"metrics table lacks the run {scenario}/{mass}/{controller} needed by the claims"
         ) from None
 
@@ -620,7 +622,7 @@ def scenario_params(name: str) -> ScenarioParams:
     from .scenarios import PulseDisturbance, SineDisturbance
 
     if name not in ("tracking", "sine", "varying-mass"):
-        raise ValueError(f"scenario must be tracking, sine or varying-mass; got {name!r}")
+        raise ValidationError(f"scenario must be tracking, sine or varying-mass; got {name!r}")
     pulse = PulseDisturbance().amplitude if name != "sine" else 0.0
     sine = SineDisturbance().amplitude if name == "sine" else 0.0
     return ScenarioParams(pulse, sine, 1.0 if name == "varying-mass" else 0.0)
@@ -1492,7 +1494,7 @@ def report_file_name(out_dir: str, report_name: str | None = None) -> str:
     (``make reproduce`` writes docs/reproduction.md), else report.md."""
     if report_name:
         if os.path.basename(report_name) != report_name or not report_name.endswith(".md"):
-            raise ValueError(
+            raise ValidationError(
                 f"--report-name must be a file name ending in .md; got {report_name!r}"
             )
         return report_name
@@ -1516,7 +1518,7 @@ def reproduce(
 
     t0 = time.perf_counter()
     if variants[0].name != "baseline":
-        raise ValueError("variants must start with the baseline")
+        raise ValidationError("variants must start with the baseline")
     report_name = report_file_name(out_dir, report_name)
     os.makedirs(out_dir, exist_ok=True)
     figdir = os.path.join(out_dir, "figures")
@@ -1595,7 +1597,7 @@ def parse_variants(text: str) -> tuple[Variant, ...]:
     names = [x.strip() for x in text.split(",") if x.strip()]
     unknown = [n for n in names if n not in VARIANT_NAMES]
     if unknown:
-        raise ValueError(
+        raise ValidationError(
             f"--variants: unknown variant {unknown[0]!r}; allowed: all, none or a comma list of "
             + ", ".join(VARIANT_NAMES[1:])
         )
@@ -1607,7 +1609,7 @@ MIN_DURATION = 0.1
 
 def cmd_reproduce(args):
     if args.duration < MIN_DURATION:
-        raise ValueError(f"--duration must be >= {MIN_DURATION:g} s; got {args.duration!r}")
+        raise ValidationError(f"--duration must be >= {MIN_DURATION:g} s; got {args.duration!r}")
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     presets = PRESET_NAMES if args.preset == "both" else (args.preset,)

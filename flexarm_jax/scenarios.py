@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import ValidationError
+
 SCENARIOS = ("tracking", "sine", "varying-mass")
 
 _dc = dataclasses.dataclass(frozen=True)
@@ -219,7 +221,7 @@ class LogLinearMassProfile:
     def from_knots(cls, times, ratios):
         times, ratios = _check_samples("mass_profile", times, ratios)
         if np.any(ratios <= 0):
-            raise ValueError("mass_profile ratios must be > 0")
+            raise ValidationError("mass_profile ratios must be > 0")
         return cls(jnp.asarray(times), jnp.asarray(np.log(ratios)))
 
     def __call__(self, t):
@@ -273,9 +275,9 @@ class Scenario:
 def make_scenario(name: str, duration: float = 15.0) -> Scenario:
     """One of the SPEC 7 scenarios: "tracking", "sine" or "varying-mass"."""
     if name not in SCENARIOS:
-        raise ValueError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
+        raise ValidationError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration must be a finite time in s, > 0; got {duration!r}")
+        raise ValidationError(f"duration must be a finite time in s, > 0; got {duration!r}")
     if name == "sine":
         return Scenario(disturbance=SineDisturbance(), duration=duration, name=name)
     if name == "varying-mass":
@@ -288,11 +290,13 @@ def _check_samples(name, times, values):
     times = np.asarray(times, dtype=float)
     values = np.asarray(values, dtype=float)
     if times.ndim != 1 or times.shape != values.shape or times.size < 2:
-        raise ValueError(f"{name}: times and values must be 1-D arrays of the same length >= 2")
+        raise ValidationError(
+            f"{name}: times and values must be 1-D arrays of the same length >= 2"
+        )
     if not (np.all(np.isfinite(times)) and np.all(np.isfinite(values))):
-        raise ValueError(f"{name}: times and values must be finite")
+        raise ValidationError(f"{name}: times and values must be finite")
     if np.any(np.diff(times) <= 0):
-        raise ValueError(f"{name}: times must be strictly increasing")
+        raise ValidationError(f"{name}: times must be strictly increasing")
     return times, values
 
 

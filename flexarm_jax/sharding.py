@@ -29,6 +29,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from .errors import ValidationError
+
 BATCH_AXIS = "batch"
 
 
@@ -44,7 +46,7 @@ def batch_mesh(devices: int | Sequence | None = None) -> Mesh:
         chosen = list(available)
     elif isinstance(devices, int) and not isinstance(devices, bool):
         if not 1 <= devices <= len(available):
-            raise ValueError(
+            raise ValidationError(
                 f"devices must be between 1 and the {len(available)} visible device(s); "
                 f"got {devices}"
             )
@@ -52,7 +54,7 @@ def batch_mesh(devices: int | Sequence | None = None) -> Mesh:
     else:
         chosen = list(devices)
         if not chosen:
-            raise ValueError("devices must not be an empty sequence")
+            raise ValidationError("devices must not be an empty sequence")
     return Mesh(np.asarray(chosen, dtype=object), (BATCH_AXIS,))
 
 
@@ -65,11 +67,15 @@ def resolve_mesh(mesh) -> Mesh | None:
     """
     if isinstance(mesh, str):
         if mesh != "auto":
-            raise ValueError(f"mesh must be 'auto', None, a device count or a Mesh; got {mesh!r}")
+            raise ValidationError(
+                f"mesh must be 'auto', None, a device count or a Mesh; got {mesh!r}"
+            )
         return batch_mesh() if jax.device_count() > 1 else None
     if mesh is None or isinstance(mesh, Mesh):
         if isinstance(mesh, Mesh) and BATCH_AXIS not in mesh.axis_names:
-            raise ValueError(f"mesh must have an axis named {BATCH_AXIS!r}; got {mesh.axis_names}")
+            raise ValidationError(
+                f"mesh must have an axis named {BATCH_AXIS!r}; got {mesh.axis_names}"
+            )
         return mesh
     return batch_mesh(mesh)
 
@@ -126,7 +132,7 @@ def put_batched(tree, mesh: Mesh | None):
     n = mesh_size(mesh)
     for leaf in jax.tree.leaves(tree):
         if np.shape(leaf)[0] % n:
-            raise ValueError(
+            raise ValidationError(
                 f"batch length {np.shape(leaf)[0]} is not a multiple of the {n} mesh devices"
             )
     return jax.tree.map(lambda x: _global_array(np.asarray(x), sharding), tree)

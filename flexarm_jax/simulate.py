@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import make_controller
+from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, SimConfig
 from .plant import Plant
 from .scenarios import Scenario, make_scenario, substep_sampler
@@ -213,12 +214,15 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         new_loop, out = _region(period, k, loop)
         k1 = k + 1
 
-        def check(new_loop, out, diverged, u_prev):
+        def check(new_loop, out, diverged, u_prev, tv_u):
             t1 = sample_time(k1, ts)
             r1 = scenario.reference(t1)[0]
             e = r1 - plant.tip_angle(new_loop.plant)
             leaves = jax.tree.leaves(new_loop)
             finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in leaves]))
+            # a finite but huge command (the plant held back by the voltage limit) would
+            # overflow the total variation: such a sample counts as the divergence
+            finite = finite & jnp.isfinite(tv_u + jnp.abs(out["u"] - u_prev))
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
             good = ~diverged & ~bad
             newly = ~diverged & bad
@@ -232,7 +236,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             )
             return t1, r1, bad, good, newly, e_safe, u, v, saturated
 
-        flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev)
+        flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev, acc.tv_u)
         t1, r1, bad, good, newly, e_safe, u, v, saturated = flags
         ae = jnp.abs(e_safe)
         in_window = (k1 >= k_lo) & (k1 <= k_hi)
@@ -307,6 +311,28 @@ _batch_gains = jax.jit(
 )
 
 
+def _check_gain_shapes(gains, n=None):
+    """Scalar gains (n None), or for a batch of n runs scalars / shape (n,) broadcast to (n,)."""
+    out = {}
+    for name, value in gains._asdict().items():
+        shape = np.shape(value)
+        if n is None:
+            if shape != ():
+                raise ValidationError(
+                    f"gain {name} has shape {shape}: give scalar gains, or per-run gains "
+                    "(shape (B,), one per mass ratio) to simulate_batch with gains_batched=True"
+                )
+            out[name] = value
+        elif shape in ((), (n,)):
+            out[name] = jnp.broadcast_to(value, (n,))
+        else:
+            raise ValidationError(
+                f"gain {name} has shape {shape}: with gains_batched=True every gain is a scalar "
+                f"(shared) or has shape ({n},), one per run"
+            )
+    return type(gains)(**out)
+
+
 def _resolve(controller, gains, scenario):
     if isinstance(controller, str):
         controller = make_controller(controller)
@@ -324,9 +350,9 @@ def _check_mass_ratio(mass_ratio, name="mass_ratio"):
         return
     arr = np.asarray(mass_ratio, dtype=float)
     if arr.size == 0:
-        raise ValueError(f"{name} must not be empty")
+        raise ValidationError(f"{name} must not be empty")
     if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
-        raise ValueError(f"{name} must be finite and > 0 (tip mass / m0); got {mass_ratio!r}")
+        raise ValidationError(f"{name} must be finite and > 0 (tip mass / m0); got {mass_ratio!r}")
 
 
 def simulate(
@@ -351,7 +377,13 @@ def simulate(
       trace: also return the sampled signals.
     """
     controller, gains, scenario = _resolve(controller, gains, scenario)
+    _check_gain_shapes(gains)
+    controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratio)
+    if np.shape(mass_ratio) != ():
+        raise ValidationError(
+            f"mass_ratio must be a scalar; got shape {np.shape(mass_ratio)} (use simulate_batch)"
+        )
     mass_ratio = jnp.asarray(mass_ratio, _float_dtype())
     return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
 
@@ -367,14 +399,28 @@ def simulate_batch(
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
-    """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` every gain
-    leaf also has a leading axis B (pair i runs gains[i] at mass_ratios[i])."""
+    """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` each gain is
+    a scalar (shared) or has shape (B,) (run i uses gains[i] at mass_ratios[i]; a single mass
+    ratio is then shared by all runs)."""
     controller, gains, scenario = _resolve(controller, gains, scenario)
+    controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratios, "mass_ratios")
     dtype = _float_dtype()
     mass_ratios = jnp.atleast_1d(jnp.asarray(mass_ratios, dtype))
-    if gains_batched:
-        gains = jax.tree.map(lambda g: jnp.asarray(g, dtype), gains)
+    if mass_ratios.ndim != 1:
+        raise ValidationError(f"mass_ratios must be 1-D; got shape {mass_ratios.shape}")
+    if not gains_batched:
+        _check_gain_shapes(gains)
+    else:
+        sizes = {np.shape(g)[0] for g in gains if np.ndim(g) == 1}
+        n = max(sizes | {mass_ratios.shape[0]})
+        if mass_ratios.shape[0] == 1:
+            mass_ratios = jnp.broadcast_to(mass_ratios, (n,))
+        if mass_ratios.shape[0] != n:
+            raise ValidationError(
+                f"mass_ratios has {mass_ratios.shape[0]} values but the batched gains {n}"
+            )
+        gains = _check_gain_shapes(gains, n)
         return _batch_gains(controller, gains, scenario, mass_ratios, plant, config, trace)
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 

@@ -30,6 +30,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from .controllers import make_controller
+from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
 from .scenarios import ConstantSignal, Scenario, make_scenario
 from .simulate import _check_mass_ratio, initial_loop_state, one_period
@@ -190,7 +191,7 @@ def linear_stability(
     controller, gains = _resolve(controller, gains)
     ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
     if ratios.ndim != 1:
-        raise ValueError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
+        raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
     _check_mass_ratio(ratios, "mass_ratios")
     controller, config = linearization_model(controller, config)
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
@@ -300,7 +301,7 @@ def compare_with_simulation(
     _check_mass_ratio(ratios, "mass_ratios")
     for label, value in (("duration", duration), ("long_duration", long_duration)):
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{label} must be a time in s, > 0; got {value!r}")
+            raise ValidationError(f"{label} must be a time in s, > 0; got {value!r}")
     sc = make_scenario(scenario, duration=duration)
     sc_long = make_scenario(scenario, duration=long_duration)
     gains = dict(gains or {})

@@ -12,7 +12,8 @@ Main entry points:
   - `sweep_grid` (one case) and `run_sweep` (several cases) return a `SweepResult` (metric
     arrays of shape ``(n_cases, n_mass, n_gain1, ...)``, saved as .npz, .csv or .json);
   - `evaluate_points` evaluates an arbitrary list of (gains, mass ratio) points;
-  - `sweep_metrics` / `sweep_rows`: a plain batch over mass ratios (used by ``flexarm sweep``).
+  - `sweep_metrics` / `sweep_rows`: a plain batch over mass ratios (thin wrappers of
+    `evaluate_points`, kept for existing callers; ``flexarm sweep`` uses `run_sweep`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import numpy as np
 
 from . import sharding
 from .controllers import CONTROLLERS, check_gain, make_controller
+from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
 from .scenarios import Scenario, make_scenario
 from .simulate import Metrics, _check_mass_ratio, _simulate, metrics_to_dict
@@ -65,13 +67,13 @@ def grid_axis(name: str, lo: float, hi: float, count: int, log: bool = False) ->
     what = f"grid {name}"
     for label, v in (("LO", lo), ("HI", hi)):
         if not (isinstance(v, int | float) and math.isfinite(v)):
-            raise ValueError(f"{what}: {label} must be a finite number; got {v!r}")
+            raise ValidationError(f"{what}: {label} must be a finite number; got {v!r}")
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-        raise ValueError(f"{what}: COUNT must be an integer >= 1; got {count!r}")
+        raise ValidationError(f"{what}: COUNT must be an integer >= 1; got {count!r}")
     if hi < lo:
-        raise ValueError(f"{what}: HI must be >= LO; got LO={lo:g} > HI={hi:g}")
+        raise ValidationError(f"{what}: HI must be >= LO; got LO={lo:g} > HI={hi:g}")
     if log and lo <= 0:
-        raise ValueError(f"{what}: a log-spaced grid needs LO > 0; got LO={lo:g}")
+        raise ValidationError(f"{what}: a log-spaced grid needs LO > 0; got LO={lo:g}")
     values = np.geomspace(lo, hi, count) if log else np.linspace(lo, hi, count)
     if count == 1:
         values = np.array([float(lo)])
@@ -84,15 +86,15 @@ def parse_grid(text: str) -> GridAxis:
     name = name.strip()
     parts = [p.strip() for p in spec.split(":")] if sep else []
     if not name or len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] not in ("log", "lin")):
-        raise ValueError(f"--grid must be {GRID_SYNTAX} (e.g. wc=1:20:16:log); got {text!r}")
+        raise ValidationError(f"--grid must be {GRID_SYNTAX} (e.g. wc=1:20:16:log); got {text!r}")
     try:
         lo, hi = float(parts[0]), float(parts[1])
     except ValueError:
-        raise ValueError(f"--grid {name}: LO and HI must be numbers; got {text!r}") from None
+        raise ValidationError(f"--grid {name}: LO and HI must be numbers; got {text!r}") from None
     try:
         count = int(parts[2])
     except ValueError:
-        raise ValueError(
+        raise ValidationError(
             f"--grid {name}: COUNT must be an integer >= 1; got {parts[2]!r}"
         ) from None
     return grid_axis(name, lo, hi, count, log=len(parts) == 4 and parts[3] == "log")
@@ -111,12 +113,12 @@ def _as_axes(grid) -> list[GridAxis]:
             name, values = item
             arr = np.asarray(values, dtype=float).ravel()
             if arr.size == 0:
-                raise ValueError(f"grid {name}: needs at least one value")
+                raise ValidationError(f"grid {name}: needs at least one value")
             axis = GridAxis(str(name), arr)
         if not np.all(np.isfinite(axis.values)):
-            raise ValueError(f"grid {axis.name}: values must be finite")
+            raise ValidationError(f"grid {axis.name}: values must be finite")
         if axis.name in (a.name for a in axes):
-            raise ValueError(f"grid {axis.name}: given more than once")
+            raise ValidationError(f"grid {axis.name}: given more than once")
         axes.append(axis)
     return axes
 
@@ -175,6 +177,7 @@ def make_case(
     gains = controller.default_gains() if gains is None else controller.make_gains(gains)
     if isinstance(scenario, str):
         scenario = make_scenario(scenario)
+    controller.check_gains(gains, config.ts)
     if preset is None:
         preset = next((k for k, v in PRESETS.items() if v == config), "custom")
     return SweepCase(controller, gains, scenario, config, plant, preset)
@@ -205,12 +208,12 @@ def make_cases(
     else:
         unknown = [p for p in presets if p not in PRESETS]
         if unknown:
-            raise ValueError(f"preset must be one of {', '.join(PRESETS)}; got {unknown[0]!r}")
+            raise ValidationError(f"preset must be one of {', '.join(PRESETS)}; got {unknown[0]!r}")
         preset_items = [(p, PRESETS[p]) for p in presets]
     gains = dict(gains or {})
     for name in gains:
         if name not in controllers:
-            raise ValueError(f"gains given for controller {name!r} which is not swept")
+            raise ValidationError(f"gains given for controller {name!r} which is not swept")
     cases = []
     for name in controllers:
         options = [{}]
@@ -234,7 +237,7 @@ def make_cases(
                         )
                     )
     if not cases:
-        raise ValueError("a sweep needs at least one controller, scenario and preset")
+        raise ValidationError("a sweep needs at least one controller, scenario and preset")
     return cases
 
 
@@ -435,14 +438,16 @@ def _broadcast_gains(gains, n, overrides: Mapping[str, np.ndarray] | None = None
 def _check_grid_gain(case: SweepCase, axis: GridAxis):
     names = case.controller.gain_names
     if axis.name not in names:
-        raise ValueError(
+        raise ValidationError(
             f"grid {axis.name}: not a gain of controller {case.controller.name}; "
             f"allowed: {MASS_AXIS}, {', '.join(names)}"
         )
     try:
         check_gain(axis.name, axis.values)
+        values = np.asarray(axis.values, float)
+        case.controller.check_gains(case.gains._replace(**{axis.name: values}), case.config.ts)
     except ValueError as exc:
-        raise ValueError(f"grid {axis.name}: {exc}") from None
+        raise ValidationError(f"grid {axis.name}: {exc}") from None
 
 
 def _timing_info(timer: _Timer, mesh, chunk_size) -> dict:
@@ -488,7 +493,7 @@ class SweepResult:
         hits = [i for i, c in enumerate(self.cases) if all(c.get(k) == v for k, v in match.items())]
         if len(hits) != 1:
             labels = ", ".join(c["label"] for c in self.cases)
-            raise ValueError(f"{len(hits)} cases match {match}; cases: {labels}")
+            raise ValidationError(f"{len(hits)} cases match {match}; cases: {labels}")
         return hits[0]
 
     def case_metrics(self, index: int = 0) -> dict[str, np.ndarray]:
@@ -537,7 +542,7 @@ class SweepResult:
         elif path.endswith(".json"):
             _atomic_write(path, lambda f: json.dump(self.rows(), f), mode="w")
         else:
-            raise ValueError(f"--out must end in .npz, .csv or .json; got {path!r}")
+            raise ValidationError(f"--out must end in .npz, .csv or .json; got {path!r}")
 
     def to_npz(self, path: str):
         arrays = {f"metric_{k}": v for k, v in self.metrics.items()}
@@ -620,20 +625,22 @@ def run_sweep(
     """
     cases = [cases] if isinstance(cases, SweepCase) else list(cases)
     if not cases:
-        raise ValueError("cases must not be empty")
+        raise ValidationError("cases must not be empty")
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
+        raise ValidationError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
     axes = _as_axes(grid)
     mass_axes = [a for a in axes if a.name == MASS_AXIS]
     gain_axes = [a for a in axes if a.name != MASS_AXIS]
     if mass_axes and mass_ratios is not None:
-        raise ValueError("give the mass ratios either as mass_ratios or as a mass_ratio grid axis")
+        raise ValidationError(
+            "give the mass ratios either as mass_ratios or as a mass_ratio grid axis"
+        )
     if mass_axes:
         ratios = mass_axes[0].values
     else:
         ratios = np.atleast_1d(np.asarray(1.0 if mass_ratios is None else mass_ratios, float))
     if ratios.ndim != 1:
-        raise ValueError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
+        raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
     _check_mass_ratio(ratios, "mass_ratios")
     for case in cases:
         for axis in gain_axes:
@@ -713,7 +720,7 @@ def evaluate_points(
     )
     ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
     if ratios.ndim != 1:
-        raise ValueError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
+        raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
     _check_mass_ratio(ratios, "mass_ratios")
     n = ratios.size
     if gains_batched:
@@ -725,7 +732,7 @@ def evaluate_points(
             check_gain(k, arr)
             table[k] = arr
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
+        raise ValidationError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
     mesh = sharding.resolve_mesh(mesh)
     dtype = _float_dtype()
 

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from .errors import ValidationError
 from .plotting import CONTROLLER_COLORS, CONTROLLER_LABELS  # also selects the Agg backend
 
 MASS_AXIS = "mass_ratio"
@@ -65,7 +66,7 @@ def stability_map_data(result, x: str, y: str, case: int = 0):
     """
     names = result.axis_names
     if MASS_AXIS not in names or set(names) != {MASS_AXIS, x, y} or x == y:
-        raise ValueError(
+        raise ValidationError(
             f"a stability map needs a sweep over exactly mass_ratio, {x} and {y}; "
             f"this one has axes {', '.join(names)}"
         )
@@ -193,7 +194,7 @@ def plot_metrics_vs_mass(result, *, cases=None, path: str | None = None):
     """
     plt = _plt()
     if result.axis_names != (MASS_AXIS,):
-        raise ValueError(
+        raise ValidationError(
             f"metrics versus mass needs a sweep over mass_ratio only; got {result.axis_names}"
         )
     masses = result.axes[MASS_AXIS]

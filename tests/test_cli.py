@@ -127,3 +127,23 @@ def test_bad_input_exit_code_without_traceback():
     proc = _run(["simulate", "--mass-ratio", "-1"])
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and proc.stderr.count("\n") == 1
+
+
+def test_dob_bandwidth_out_of_range_is_a_user_error(capsys):
+    assert main(["simulate", "--controller", "pid-dob", "--gains", "wq=1007"]) == 2
+    err = capsys.readouterr().err
+    assert "allowed 0 < wq < 1/Ts = 1000 rad/s" in err and err.count("\n") == 1
+
+
+def test_internal_value_error_is_not_reported_as_a_user_error(monkeypatch):
+    """Only validation errors exit with status 2; a bug propagates with its traceback."""
+    import importlib
+
+    engine = importlib.import_module("flexarm_jax.simulate")  # the module, not the function
+
+    def broken(*args, **kwargs):
+        raise ValueError("internal: something is wrong")
+
+    monkeypatch.setattr(engine, "simulate", broken)
+    with pytest.raises(ValueError, match="internal: something is wrong"):
+        main(["simulate"])

@@ -105,8 +105,10 @@ def test_vmap_over_masses_equals_loop():
     batch = fj.simulate_batch("adrc", None, SHORT, ratios).metrics
     for i, r in enumerate(ratios):
         single = fj.simulate("adrc", None, SHORT, r).metrics
-        for name in fj.METRIC_NAMES:
-            np.testing.assert_allclose(getattr(batch, name)[i], getattr(single, name), rtol=1e-10)
+        for name in fj.Metrics._fields:  # every metric, iae_bounded (the tuning loss) included
+            np.testing.assert_allclose(
+                getattr(batch, name)[i], getattr(single, name), rtol=1e-10, err_msg=name
+            )
 
 
 def test_vmap_over_gains_equals_loop():
@@ -120,8 +122,10 @@ def test_vmap_over_gains_equals_loop():
     for i in range(3):
         g = fj.SMADRCGains(*(float(x[i]) for x in gains))
         single = fj.simulate("sm-adrc", g, SHORT, ratios[i]).metrics
-        np.testing.assert_allclose(batch.iae[i], single.iae, rtol=1e-10)
-        np.testing.assert_allclose(batch.max_abs_voltage[i], single.max_abs_voltage, rtol=1e-10)
+        for name in fj.Metrics._fields:
+            np.testing.assert_allclose(
+                getattr(batch, name)[i], getattr(single, name), rtol=1e-10, err_msg=name
+            )
 
 
 def test_adrc_diverges_at_light_payload_with_finite_metrics():

@@ -85,9 +85,21 @@ def test_sm_term_is_second_order_at_rest():
 
 
 def test_jacobian_uses_traced_gains():
-    a = linear_stability("adrc", {"wo": 20.0}, [0.1]).spectral_radius[0]
-    b = linear_stability("adrc", {"wo": 40.0}, [0.1]).spectral_radius[0]
-    assert a != b
+    """One compiled Jacobian serves both gain sets (the gains are traced, not baked in), and each
+    spectral radius is that gain set's own: it equals the one of a finite-difference Jacobian
+    of the one-period map built for those gains (`step_map`, an independent jit)."""
+    from flexarm_jax import stability
+
+    linear_stability("adrc", {"wo": 30.0}, [0.1])
+    compiled = stability._jacobian_batch._cache_size()
+    rho = {}
+    for wo in (20.0, 40.0):
+        rho[wo] = linear_stability("adrc", {"wo": wo}, [0.1]).spectral_radius[0]
+        step, x_rest, _ = step_map("adrc", {"wo": wo}, 0.1)
+        fd = finite_difference_jacobian(step, x_rest)
+        assert rho[wo] == pytest.approx(np.max(np.abs(np.linalg.eigvals(fd))), rel=1e-6)
+    assert stability._jacobian_batch._cache_size() == compiled
+    assert abs(rho[20.0] - rho[40.0]) > 1e-3
 
 
 def test_stability_errors():
