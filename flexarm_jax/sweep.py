@@ -12,18 +12,16 @@ Main entry points:
   - `sweep_grid` (one case) and `run_sweep` (several cases) return a `SweepResult` (metric
     arrays of shape ``(n_cases, n_mass, n_gain1, ...)``, saved as .npz, .csv or .json);
   - `evaluate_points` evaluates an arbitrary list of (gains, mass ratio) points;
+  - the progress bar lives in `flexarm_jax.progress`, the result arrays and their file output
+    in `flexarm_jax.sweep_result` (both re-exported here);
   - `sweep_metrics` / `sweep_rows`: a plain batch over mass ratios (thin wrappers of
     `evaluate_points`, kept for existing callers; ``flexarm sweep`` uses `run_sweep`).
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
 import math
-import os
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from functools import lru_cache
@@ -36,13 +34,15 @@ from . import sharding
 from .controllers import CONTROLLERS, check_gain, make_controller
 from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
+from .progress import Progress as Progress  # re-exported
+from .progress import _make_progress
 from .scenarios import Scenario, make_scenario
 from .simulate import Metrics, _check_mass_ratio, _simulate, metrics_to_dict
+from .sweep_result import CASE_FIELDS as CASE_FIELDS  # re-exported
+from .sweep_result import MASS_AXIS, SweepResult
 
 GRID_SYNTAX = "NAME=LO:HI:COUNT[:log]"
-MASS_AXIS = "mass_ratio"
 PRESETS = {"paper": PAPER_CONFIG, "realistic": REALISTIC_CONFIG}
-CASE_FIELDS = ("controller", "sign", "scenario", "preset")
 DEFAULT_CHUNK = 4096
 # Per-device chunk lengths are padded to a multiple of this, so that every run goes through the
 # same vectorised machine code: results then do not depend on the chunk size or device count
@@ -241,97 +241,6 @@ def make_cases(
     return cases
 
 
-# -------------------------------------------------------------------------------- progress
-class Progress:
-    """A text progress bar with rate and ETA on a stream (stderr by default).
-
-    On a terminal the bar is redrawn in place; otherwise a line is printed at most every
-    ``log_interval`` seconds. The ETA uses the rate after the first update (which usually
-    includes compilation).
-    """
-
-    def __init__(
-        self, total: int, *, stream=None, label="sweep", min_interval=0.2, log_interval=10.0
-    ):
-        self.total = int(total)
-        self.stream = sys.stderr if stream is None else stream
-        self.label = label
-        self.min_interval = min_interval
-        self.log_interval = log_interval
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.t0 = time.perf_counter()
-        self._first = None  # (time, done) at the first update
-        self._last_print = -math.inf
-        self.done = 0
-
-    def _rate_eta(self, now):
-        if self._first is None or self.done <= self._first[1] or now <= self._first[0]:
-            return None, None
-        rate = (self.done - self._first[1]) / (now - self._first[0])
-        return rate, (self.total - self.done) / rate if rate > 0 else None
-
-    def format(self, now=None) -> str:
-        now = time.perf_counter() if now is None else now
-        frac = self.done / self.total if self.total else 1.0
-        width = 24
-        filled = round(frac * width)
-        rate, eta = self._rate_eta(now)
-        if rate is None and self.done >= self.total and now > self.t0:
-            rate, eta = self.done / (now - self.t0), 0.0  # finished in one step: overall rate
-        rate_s = f"{rate:,.0f} runs/s" if rate else "-- runs/s"
-        eta_s = _hms(eta) if eta is not None else "--:--:--"
-        return (
-            f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {100 * frac:5.1f}% "
-            f"{self.done}/{self.total} runs  {rate_s}  ETA {eta_s}  elapsed {_hms(now - self.t0)}"
-        )
-
-    def update(self, done: int):
-        now = time.perf_counter()
-        self.done = int(done)
-        if self._first is None:
-            self._first = (now, self.done)
-        interval = self.min_interval if self.tty else self.log_interval
-        if self.done < self.total and now - self._last_print < interval:
-            return
-        self._last_print = now
-        if self.tty:
-            self.stream.write("\r" + self.format(now))
-        else:
-            self.stream.write(self.format(now) + "\n")
-        self.stream.flush()
-
-    def close(self):
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
-def _hms(seconds) -> str:
-    seconds = max(0, round(seconds))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
-def _make_progress(progress, total, label="sweep"):
-    if progress is None or progress is False:
-        return None
-    if progress is True:
-        return Progress(total, label=label)
-    if callable(progress) and not hasattr(progress, "update"):
-        return _CallbackProgress(progress, total)
-    return progress
-
-
-class _CallbackProgress:
-    def __init__(self, fn, total):
-        self.fn, self.total = fn, total
-
-    def update(self, done):
-        self.fn(done, self.total)
-
-    def close(self):
-        pass
-
-
 # ------------------------------------------------------------------------------- the engine
 def _chunk_function(config: SimConfig, trace: bool = False):
     def run(shared, batched):
@@ -463,141 +372,6 @@ def _timing_info(timer: _Timer, mesh, chunk_size) -> dict:
         "devices": sharding.describe(mesh),
         "dtype": str(_float_dtype()),
     }
-
-
-# -------------------------------------------------------------------------------- results
-@dataclasses.dataclass
-class SweepResult:
-    """Metrics of a sweep: ``metrics[name]`` has shape ``(n_cases, *shape)``.
-
-    ``axes`` maps ``"mass_ratio"`` and then each swept gain to its values, in axis order;
-    ``cases[i]`` describes case i (controller, sign, scenario, preset, base gains, vmax, ...);
-    ``info`` holds timing and device information. ``t_diverged`` is -1 for stable runs.
-    """
-
-    cases: list[dict]
-    axes: dict[str, np.ndarray]
-    metrics: dict[str, np.ndarray]
-    info: dict = dataclasses.field(default_factory=dict)
-
-    @property
-    def shape(self) -> tuple[int, ...]:
-        return tuple(len(v) for v in self.axes.values())
-
-    @property
-    def axis_names(self) -> tuple[str, ...]:
-        return tuple(self.axes)
-
-    def case_index(self, **match) -> int:
-        """Index of the single case whose fields equal ``match`` (e.g. controller="adrc")."""
-        hits = [i for i, c in enumerate(self.cases) if all(c.get(k) == v for k, v in match.items())]
-        if len(hits) != 1:
-            labels = ", ".join(c["label"] for c in self.cases)
-            raise ValidationError(f"{len(hits)} cases match {match}; cases: {labels}")
-        return hits[0]
-
-    def case_metrics(self, index: int = 0) -> dict[str, np.ndarray]:
-        """Metric arrays of one case, shape `shape`."""
-        return {k: v[index] for k, v in self.metrics.items()}
-
-    def gains_at(self, case: int, flat_index: int) -> dict:
-        """The full gains of one grid point of one case."""
-        sub = np.unravel_index(flat_index, self.shape)
-        gains = dict(self.cases[case]["gains"])
-        for axis, (name, values) in zip(sub, self.axes.items(), strict=True):
-            if name != MASS_AXIS:
-                gains[name] = float(values[axis])
-        return gains
-
-    def rows(self) -> list[dict]:
-        """One dict per (case, point): case fields (if several cases), coordinates, metrics.
-
-        ``t_diverged`` is None for stable runs (as in `metrics_to_dict`).
-        """
-        rows = []
-        names = list(self.metrics)
-        grids = np.meshgrid(*self.axes.values(), indexing="ij")
-        coords = {k: g.ravel() for k, g in zip(self.axes, grids, strict=True)}
-        for c, case in enumerate(self.cases):
-            flat = {k: self.metrics[k][c].ravel() for k in names}
-            head = {f: case[f] for f in CASE_FIELDS} if len(self.cases) > 1 else {}
-            for i in range(int(np.prod(self.shape))):
-                row = dict(head)
-                row.update({k: float(v[i]) for k, v in coords.items()})
-                for k in names:
-                    x = flat[k][i]
-                    row[k] = bool(x) if flat[k].dtype == bool else float(x)
-                if not row["diverged"]:
-                    row["t_diverged"] = None
-                rows.append(row)
-        return rows
-
-    # ---- files
-    def save(self, path: str):
-        """Write .npz (all arrays), .csv (one row per case and point) or .json (rows)."""
-        if path.endswith(".npz"):
-            self.to_npz(path)
-        elif path.endswith(".csv"):
-            self.to_csv(path)
-        elif path.endswith(".json"):
-            _atomic_write(path, lambda f: json.dump(self.rows(), f), mode="w")
-        else:
-            raise ValidationError(f"--out must end in .npz, .csv or .json; got {path!r}")
-
-    def to_npz(self, path: str):
-        arrays = {f"metric_{k}": v for k, v in self.metrics.items()}
-        arrays.update({f"axis_{k}": v for k, v in self.axes.items()})
-        arrays["axis_names"] = np.array(list(self.axes))
-        for f in (*CASE_FIELDS, "label"):
-            arrays[f"case_{f}"] = np.array([c[f] for c in self.cases])
-        arrays["cases_json"] = np.array(json.dumps(self.cases))
-        arrays["info_json"] = np.array(json.dumps(self.info, default=str))
-        _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
-
-    @classmethod
-    def from_npz(cls, path: str) -> SweepResult:
-        with np.load(path, allow_pickle=False) as z:
-            names = [str(n) for n in z["axis_names"]]
-            axes = {n: z[f"axis_{n}"] for n in names}
-            metrics = {k[len("metric_") :]: z[k] for k in z.files if k.startswith("metric_")}
-            cases = json.loads(str(z["cases_json"]))
-            info = json.loads(str(z["info_json"]))
-        return cls(cases, axes, metrics, info)
-
-    def to_csv(self, path: str):
-        names = list(self.metrics)
-        grids = np.meshgrid(*self.axes.values(), indexing="ij")
-        coords = [g.ravel() for g in grids]
-        several = len(self.cases) > 1
-        header = [*(CASE_FIELDS if several else ()), *self.axes, *names]
-
-        def write(f):
-            w = csv.writer(f)
-            w.writerow(header)
-            for c, case in enumerate(self.cases):
-                head = [case[k] for k in CASE_FIELDS] if several else []
-                cols = [self.metrics[k][c].ravel() for k in names]
-                div = self.metrics["diverged"][c].ravel()
-                i_td = names.index("t_diverged")
-                for i in range(div.size):
-                    vals = [repr(float(x[i])) for x in coords]
-                    for j, col in enumerate(cols):
-                        if col.dtype == bool:
-                            vals.append(str(bool(col[i])))
-                        elif j == i_td and not div[i]:
-                            vals.append("")
-                        else:
-                            vals.append(repr(float(col[i])))
-                    w.writerow(head + vals)
-
-        _atomic_write(path, write, mode="w", newline="")
-
-
-def _atomic_write(path, writer, mode="wb", **kw):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, mode, **kw) as f:
-        writer(f)
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------ public API
