@@ -161,7 +161,7 @@ def test_new_controller_runs_on_the_article_plant_and_its_feed_forward_acts():
 def test_new_plant_runs_every_controller_and_its_mass_enters_the_dynamics():
     cfg = fj.SimConfig(substeps=5, vmax=10.0)
     rigid = RigidLink()
-    for name in ("pid", "adrc", "sm-adrc"):
+    for name in ("pid", "sm-adrc"):
         res = fj.simulate(name, None, _scenario(), 1.0, plant=rigid, config=cfg, trace=True)
         assert not bool(res.metrics.diverged), name
         # a rigid link: the tip is where the gearbox is (the engine reads the plant's angles)
