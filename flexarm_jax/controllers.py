@@ -263,7 +263,7 @@ class PIDDOB(Controller):
     label = "PID+DOB"
     color = "#2ca02c"
     gains_type = PIDDOBGains
-    default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (1.0, 400.0)}
+    default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
 
     def check_gains(self, gains, ts):
         """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter
@@ -306,7 +306,7 @@ class ADRC(Controller):
     label = "ADRC"
     color = "#ff7f0e"
     gains_type = ADRCGains
-    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 400.0), "bhat": (0.5, 2000.0)}
+    default_bounds: ClassVar[dict] = {"wc": (0.1, 60.0), "wo": (1.0, 3000.0), "bhat": (0.5, 10000.0)}
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))
