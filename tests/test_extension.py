@@ -256,9 +256,8 @@ def test_short_tuning_run_of_the_registered_controller(registered):
     from flexarm_jax.tuning import config_from_dict, run_method, target_names  # imported before
 
     assert "pd-ff" in target_names()
-    # (no "targets" key: tuning/config.py fixes its allowed target names when it is first
-    # imported, so a controller registered later can only be passed to run_method directly)
     tiny = {
+        "targets": ["pd-ff"],  # a controller registered after import is a valid target
         "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0]},
         "screen": {"candidates": 16, "keep": 3, "second_round": 0.5, "substeps": 1},
         "margin": {"copies": 1, "substeps": 2},
