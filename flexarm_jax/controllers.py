@@ -14,6 +14,7 @@ least ``"kappa"`` (the SM gain; 0 for controllers without it).
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 from typing import ClassVar, NamedTuple
@@ -22,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import ValidationError
 from .params import nominal_omega0
 
 SIGN_LAWS = ("exact", "smooth", "surrogate")
@@ -123,21 +125,34 @@ def check_gain(name, value):
     try:
         arr = [float(v) for v in np.ravel(np.asarray(value, dtype=float))]
     except (TypeError, ValueError):
-        raise ValueError(f"gain {name} must be a number; got {value!r}") from None
+        raise ValidationError(f"gain {name} must be a number; got {value!r}") from None
     lo, inclusive = GAIN_RANGES.get(name, (None, True))
     for v in arr:
         if not math.isfinite(v):
-            raise ValueError(f"gain {name} must be finite; got {v!r}")
+            raise ValidationError(f"gain {name} must be finite; got {v!r}")
         if lo is not None and (v < lo or (v == lo and not inclusive)):
             rel = ">=" if inclusive else ">"
-            raise ValueError(f"gain {name} must be {rel} {lo:g}; got {v!r}")
+            raise ValidationError(f"gain {name} must be {rel} {lo:g}; got {v!r}")
 
 
-class _Base:
+class Controller(abc.ABC):
+    """Abstract outer-loop controller (the protocol in the module docstring).
+
+    Subclasses are frozen dataclasses registered as pytrees (static fields: modes; other
+    fields: traced settings) and declare, as class attributes, their CLI ``name``, ``label``
+    and ``color`` (plots), ``gains_type`` (a NamedTuple with the paper defaults),
+    ``default_bounds`` (tuning box), ``cli_options`` (their fields set from the same-named
+    ``flexarm`` options) and whether they have a switching law (then also a traced ``eps``,
+    ``eps_bounds`` and the `smoothed` / `surrogate` variants). `register_controller` makes
+    one known to the CLI, sweeps and tuning.
+    """
+
     name: str = ""
     label: str = ""
     color: str = "#7f7f7f"  # plotting colour
     gains_type: type = NamedTuple
+    # Fields set from the same-named command-line options (``--gain-law`` -> gain_law).
+    cli_options: ClassVar[tuple[str, ...]] = ()
     # Default tuning box of each gain (absolute values; tuning works on log-gains).
     default_bounds: ClassVar[dict] = {}
     # Gains the tuner leaves at their initial values unless asked (unused by the default law).
@@ -154,6 +169,20 @@ class _Base:
         tanh(s / eps) (a straight-through gradient along the exact trajectory)."""
         raise TypeError(f"controller {self.name} has no switching law")
 
+    def check_gains(self, gains, ts):
+        """Raise ValueError (naming the gain and its allowed range) for concrete gains that the
+        controller's discretisation at sample time ts (s) cannot run; default: none."""
+        return None
+
+    @abc.abstractmethod
+    def init(self, gains):
+        """The controller state at rest (a pytree of scalars)."""
+
+    @abc.abstractmethod
+    def step(self, gains, state, y, reference, ts):
+        """(u in rad, new state, info dict with at least "kappa") for the measured tip angle y
+        (rad), reference (r, dr, ddr) and sample time ts (s)."""
+
     @property
     def gain_names(self) -> tuple[str, ...]:
         return self.gains_type._fields
@@ -169,7 +198,7 @@ class _Base:
         merged = dict(values or {}, **kwargs)
         unknown = sorted(set(merged) - set(self.gain_names))
         if unknown:
-            raise ValueError(
+            raise ValidationError(
                 f"unknown gain {unknown[0]!r} for controller {self.name}; "
                 f"allowed: {', '.join(self.gain_names)}"
             )
@@ -204,7 +233,7 @@ def _adrc_u0(gains, z: ESOState, reference):
 # ------------------------------------------------------------------------------- controllers
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PID(_Base):
+class PID(Controller):
     """PID on the tip error, backward-difference derivative (D = 0 at k = 0)."""
 
     name = "pid"
@@ -223,7 +252,7 @@ class PID(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class PIDDOB(_Base):
+class PIDDOB(Controller):
     """PID plus a disturbance observer on the nominal link Pn = w0^2 / (s^2 + w0^2).
 
     ``omega0_nominal`` (rad/s) is the nominal natural frequency of the inverse model.
@@ -235,6 +264,19 @@ class PIDDOB(_Base):
     color = "#2ca02c"
     gains_type = PIDDOBGains
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
+
+    def check_gains(self, gains, ts):
+        """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter
+        only for 0 < wq < 1 / Ts (beyond, it rings at the Nyquist rate and the loop blows up)."""
+        wq = gains.wq
+        if isinstance(wq, jax.core.Tracer):
+            return
+        top = float(np.max(np.asarray(wq, dtype=float)))
+        if not top * ts < 1.0:
+            raise ValidationError(
+                f"gain wq = {top:g} rad/s is too high for the Euler-discretised DOB filter at "
+                f"Ts = {ts:g} s: allowed 0 < wq < 1/Ts = {1.0 / ts:g} rad/s"
+            )
 
     def init(self, gains) -> DOBState:
         return DOBState(PIDState(*_zeros(3)), *_zeros(4))
@@ -257,7 +299,7 @@ class PIDDOB(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ADRC(_Base):
+class ADRC(Controller):
     """Linear ADRC with the bandwidth-parameterised ESO (k1 = wc^2, k2 = 2 wc)."""
 
     name = "adrc"
@@ -281,7 +323,7 @@ class ADRC(_Base):
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class SMADRC(_Base):
+class SMADRC(Controller):
     """ADRC plus the sliding-mode robust term (eqs. 22, 24): u = (u0 - z3 - kappa sgn(s)) / b_hat.
 
     Static options:
@@ -310,6 +352,7 @@ class SMADRC(_Base):
     }
     frozen_by_default = ("lam2", "kappa0")
     has_switching_law = True
+    cli_options: ClassVar[tuple[str, ...]] = ("sign", "eps", "gain_law", "surface")
     eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s
 
     def smoothed(self, eps):
@@ -325,11 +368,11 @@ class SMADRC(_Base):
             ("surface", SURFACES),
         ):
             if getattr(self, field) not in allowed:
-                raise ValueError(
+                raise ValidationError(
                     f"{field} must be one of {', '.join(allowed)}; got {getattr(self, field)!r}"
                 )
         if isinstance(self.eps, int | float) and not (math.isfinite(self.eps) and self.eps > 0):
-            raise ValueError(f"eps must be finite and > 0 (tanh width); got {self.eps!r}")
+            raise ValidationError(f"eps must be finite and > 0 (tanh width); got {self.eps!r}")
 
     def init(self, gains) -> ESOState:
         return ESOState(*_zeros(3))
@@ -364,11 +407,29 @@ class SMADRC(_Base):
         return u, _eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
 
 
+_Base = Controller  # the former private name
+
 CONTROLLERS = {"pid": PID, "pid-dob": PIDDOB, "adrc": ADRC, "sm-adrc": SMADRC}
 
 
+def register_controller(cls: type[Controller]) -> type[Controller]:
+    """Add a `Controller` subclass to `CONTROLLERS` under ``cls.name`` (usable as a decorator):
+    the CLI, sweeps and tuning then accept it by name. Every gain needs a default bound."""
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise TypeError(f"register_controller needs a Controller subclass; got {cls!r}")
+    if not cls.name:
+        raise ValidationError(f"controller class {cls.__name__} declares no name")
+    missing = [g for g in cls.gains_type._fields if g not in cls.default_bounds]
+    if missing:
+        raise ValidationError(
+            f"controller {cls.name} declares no default_bounds for gain {missing[0]!r}"
+        )
+    CONTROLLERS[cls.name] = cls
+    return cls
+
+
 def make_controller(name: str, **options):
-    """A controller by CLI name ("pid", "pid-dob", "adrc", "sm-adrc") with its options."""
+    """A controller by CLI name ("pid", "pid-dob", "adrc", "sm-adrc", ...) with its options."""
     if name not in CONTROLLERS:
-        raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
+        raise ValidationError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
     return CONTROLLERS[name](**options)

@@ -16,15 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers import make_controller
-from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
-from .plant import (
-    InnerLoopState,
-    PlantState,
-    ideal_substep,
-    inner_loop_voltage,
-    measure,
-    plant_substep,
-)
+from .errors import ValidationError
+from .params import PAPER_CONFIG, PAPER_PLANT, SimConfig
+from .plant import Plant
 from .scenarios import Scenario, make_scenario, substep_sampler
 
 METRIC_NAMES = (
@@ -87,9 +81,9 @@ class Trace(NamedTuple):
 class LoopState(NamedTuple):
     """Everything the loop carries between periods: plant, outer controller, inner loop."""
 
-    plant: PlantState
+    plant: Any  # the plant's state (`Plant.init`)
     controller: Any
-    inner: InnerLoopState
+    inner: Any  # the actuator's state (`Plant.init_inner`)
 
 
 class _Acc(NamedTuple):
@@ -117,9 +111,9 @@ def _float_dtype():
     return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
-def initial_loop_state(controller, gains) -> LoopState:
-    z = jnp.zeros((), _float_dtype())
-    return LoopState(PlantState(z, z, z, z), controller.init(gains), InnerLoopState(z, z))
+def initial_loop_state(controller, gains, plant: Plant = PAPER_PLANT) -> LoopState:
+    """The closed loop at rest: plant, outer controller and inner loop states."""
+    return LoopState(plant.init(), controller.init(gains), plant.init_inner())
 
 
 def sample_time(k, ts, substeps=1, j=0):
@@ -128,23 +122,17 @@ def sample_time(k, ts, substeps=1, j=0):
     return (k * substeps + j).astype(_float_dtype()) / steps_per_second
 
 
-def one_period(
-    controller, gains, scenario: Scenario, mass_ratio, plant: PlantParams, config, loop, k
-):
+def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, config, loop, k):
     """One control period from t_k to t_{k+1}: sample, control, hold V, integrate S substeps.
 
     Returns (new LoopState, outputs dict with u, voltage, voltage_raw, kappa).
     """
     ts, n_sub = config.ts, config.substeps
     t_k = sample_time(k, ts)
-    meas = measure(plant, loop.plant)
+    meas = plant.measure(loop.plant)
     ref = scenario.reference(t_k)
     u, ctrl_state, info = controller.step(gains, loop.controller, meas.tip_angle, ref, ts)
-    if config.inner_loop == "pd":
-        v, v_raw, inner = inner_loop_voltage(plant, config, loop.inner, meas, u, ts)
-    else:
-        v = v_raw = jnp.zeros_like(u)
-        inner = loop.inner
+    hold, v, v_raw, inner = plant.actuate(config, loop.inner, meas, u, ts)
     h = ts / n_sub
 
     if config.signals == "recurrence" and n_sub > 1:
@@ -165,11 +153,7 @@ def one_period(
         tt = sample_time(k, ts, n_sub, j)
         m, mass_c = mass_step(mass_c, tt)
         d, dist_c = dist_step(dist_c, tt)
-        w0sq = plant.omega0_squared(mass_ratio * m)
-        if config.inner_loop == "pd":
-            state = plant_substep(plant, config, state, v, w0sq, d, h)
-        else:
-            state = ideal_substep(plant, state, u, w0sq, d, h)
+        state = plant.substep(config, state, hold, mass_ratio * m, d, h)
         return (state, mass_c, dist_c), None
 
     carry0 = (loop.plant, mass0, dist0)
@@ -230,12 +214,15 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         new_loop, out = _region(period, k, loop)
         k1 = k + 1
 
-        def check(new_loop, out, diverged, u_prev):
+        def check(new_loop, out, diverged, u_prev, tv_u):
             t1 = sample_time(k1, ts)
             r1 = scenario.reference(t1)[0]
-            e = r1 - new_loop.plant.tht
+            e = r1 - plant.tip_angle(new_loop.plant)
             leaves = jax.tree.leaves(new_loop)
             finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in leaves]))
+            # a finite but huge command (the plant held back by the voltage limit) would
+            # overflow the total variation: such a sample counts as the divergence
+            finite = finite & jnp.isfinite(tv_u + jnp.abs(out["u"] - u_prev))
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
             good = ~diverged & ~bad
             newly = ~diverged & bad
@@ -249,7 +236,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             )
             return t1, r1, bad, good, newly, e_safe, u, v, saturated
 
-        flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev)
+        flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev, acc.tv_u)
         t1, r1, bad, good, newly, e_safe, u, v, saturated = flags
         ae = jnp.abs(e_safe)
         in_window = (k1 >= k_lo) & (k1 <= k_hi)
@@ -275,8 +262,8 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         rec = Trace(
             t=t1,
             ref=r1,
-            theta_t=loop.plant.tht,
-            theta_m=loop.plant.thm / plant.gear_ratio,
+            theta_t=plant.tip_angle(loop.plant),
+            theta_m=plant.motor_angle(loop.plant),
             u=u,
             voltage=v,
             kappa=acc.kappa,
@@ -287,7 +274,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         )
         return (loop, acc), rec
 
-    loop0 = initial_loop_state(controller, gains)
+    loop0 = initial_loop_state(controller, gains, plant)
 
     def step(carry, _):
         # The step index is carried, not scanned over: an index array in the loop state
@@ -324,6 +311,28 @@ _batch_gains = jax.jit(
 )
 
 
+def _check_gain_shapes(gains, n=None):
+    """Scalar gains (n None), or for a batch of n runs scalars / shape (n,) broadcast to (n,)."""
+    out = {}
+    for name, value in gains._asdict().items():
+        shape = np.shape(value)
+        if n is None:
+            if shape != ():
+                raise ValidationError(
+                    f"gain {name} has shape {shape}: give scalar gains, or per-run gains "
+                    "(shape (B,), one per mass ratio) to simulate_batch with gains_batched=True"
+                )
+            out[name] = value
+        elif shape in ((), (n,)):
+            out[name] = jnp.broadcast_to(value, (n,))
+        else:
+            raise ValidationError(
+                f"gain {name} has shape {shape}: with gains_batched=True every gain is a scalar "
+                f"(shared) or has shape ({n},), one per run"
+            )
+    return type(gains)(**out)
+
+
 def _resolve(controller, gains, scenario):
     if isinstance(controller, str):
         controller = make_controller(controller)
@@ -341,9 +350,9 @@ def _check_mass_ratio(mass_ratio, name="mass_ratio"):
         return
     arr = np.asarray(mass_ratio, dtype=float)
     if arr.size == 0:
-        raise ValueError(f"{name} must not be empty")
+        raise ValidationError(f"{name} must not be empty")
     if not (np.all(np.isfinite(arr)) and np.all(arr > 0)):
-        raise ValueError(f"{name} must be finite and > 0 (tip mass / m0); got {mass_ratio!r}")
+        raise ValidationError(f"{name} must be finite and > 0 (tip mass / m0); got {mass_ratio!r}")
 
 
 def simulate(
@@ -352,7 +361,7 @@ def simulate(
     scenario="tracking",
     mass_ratio=1.0,
     *,
-    plant: PlantParams = PAPER_PLANT,
+    plant: Plant = PAPER_PLANT,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
@@ -363,11 +372,18 @@ def simulate(
       gains: the controller's gains NamedTuple or a mapping of names; None = paper gains.
       scenario: a `Scenario` or one of "tracking", "sine", "varying-mass".
       mass_ratio: tip mass / m0 (multiplies the scenario's mass profile).
-      plant: physical parameters; config: static settings (friction, substeps, vmax, ...).
+      plant: a `Plant` (default: the article's arm, `PlantParams`); config: static settings
+        (friction, substeps, vmax, ...).
       trace: also return the sampled signals.
     """
     controller, gains, scenario = _resolve(controller, gains, scenario)
+    _check_gain_shapes(gains)
+    controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratio)
+    if np.shape(mass_ratio) != ():
+        raise ValidationError(
+            f"mass_ratio must be a scalar; got shape {np.shape(mass_ratio)} (use simulate_batch)"
+        )
     mass_ratio = jnp.asarray(mass_ratio, _float_dtype())
     return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
 
@@ -379,18 +395,32 @@ def simulate_batch(
     mass_ratios=(1.0,),
     *,
     gains_batched: bool = False,
-    plant: PlantParams = PAPER_PLANT,
+    plant: Plant = PAPER_PLANT,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
-    """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` every gain
-    leaf also has a leading axis B (pair i runs gains[i] at mass_ratios[i])."""
+    """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` each gain is
+    a scalar (shared) or has shape (B,) (run i uses gains[i] at mass_ratios[i]; a single mass
+    ratio is then shared by all runs)."""
     controller, gains, scenario = _resolve(controller, gains, scenario)
+    controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratios, "mass_ratios")
     dtype = _float_dtype()
     mass_ratios = jnp.atleast_1d(jnp.asarray(mass_ratios, dtype))
-    if gains_batched:
-        gains = jax.tree.map(lambda g: jnp.asarray(g, dtype), gains)
+    if mass_ratios.ndim != 1:
+        raise ValidationError(f"mass_ratios must be 1-D; got shape {mass_ratios.shape}")
+    if not gains_batched:
+        _check_gain_shapes(gains)
+    else:
+        sizes = {np.shape(g)[0] for g in gains if np.ndim(g) == 1}
+        n = max(sizes | {mass_ratios.shape[0]})
+        if mass_ratios.shape[0] == 1:
+            mass_ratios = jnp.broadcast_to(mass_ratios, (n,))
+        if mass_ratios.shape[0] != n:
+            raise ValidationError(
+                f"mass_ratios has {mass_ratios.shape[0]} values but the batched gains {n}"
+            )
+        gains = _check_gain_shapes(gains, n)
         return _batch_gains(controller, gains, scenario, mass_ratios, plant, config, trace)
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 
