@@ -350,3 +350,26 @@ def test_surrogate_sign_simulates_the_exact_law_with_a_tanh_gradient():
     g_sur = float(jax.grad(iae)(5.0, sur))
     g_exact = float(jax.grad(iae)(5.0, fj.SMADRC()))
     assert np.isfinite(g_sur) and g_sur != g_exact  # the exact sign's derivative is 0 a.e.
+
+
+def test_compare_verdicts_follow_the_medians_and_the_spread():
+    from flexarm_jax.tuning.compare import verdict_table
+
+    def runs(*scores):
+        return [{"judge": {"score": s}} for s in scores]
+
+    results = {
+        "pid": {"gradient": runs(1.0, 1.05, 1.08), "random": runs(2.0, 0.9, 3.0), "cma": runs(0.5)},
+        "adrc": {"gradient": runs(1.0, 2.0, 1.5), "random": runs(1.4), "cma": runs(1.6)},
+    }
+    pid, adrc = verdict_table(results).splitlines()[2:]
+    assert pid.split("|")[2:5] == [
+        " yes (1.05 vs 2) ",
+        " **no** (1.05 vs 0.5) ",
+        " yes (8%) ",
+    ]
+    assert adrc.split("|")[2:5] == [
+        " **no** (1.5 vs 1.4) ",
+        " yes (1.5 vs 1.6) ",
+        " **no** (100%) ",
+    ]

@@ -88,6 +88,41 @@ def comparison_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def verdict_table(results: dict) -> str:
+    """Per target: is the gradient pipeline's median at most each baseline's, and is its
+    spread over seeds at most 10 %? (Failed seeds count with their penalised score.)"""
+    rows = [
+        "| target | gradient median <= random search median | <= CMA-ES median | "
+        "gradient spread <= 10 % |",
+        "|---|---|---|---|",
+    ]
+
+    def yes(ok):
+        return "yes" if ok else "**no**"
+
+    for target, by_method in results.items():
+        med = {
+            m: float(np.median([r["judge"]["score"] for r in rs]))
+            for m, rs in by_method.items()
+            if rs
+        }
+        if "gradient" not in med:
+            continue
+        grad = [r["judge"]["score"] for r in by_method["gradient"]]
+        cells = [
+            yes(med["gradient"] <= med[m]) + f" ({med['gradient']:.4g} vs {med[m]:.4g})"
+            if m in med
+            else "-"
+            for m in ("random", "cma")
+        ]
+        spread = max(grad) / min(grad) - 1 if min(grad) > 0 else np.inf
+        rows.append(
+            f"| {target_label(target)} | {cells[0]} | {cells[1]} | "
+            f"{yes(spread <= 0.10)} ({spread:.0%}) |"
+        )
+    return "\n".join(rows)
+
+
 def gains_table(results: dict) -> str:
     rows = ["| target | seed | judged worst IAE | gains |", "|---|---|---|---|"]
     for target, by_method in results.items():
@@ -133,6 +168,10 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
         status,
         "",
         comparison_table(results),
+        "",
+        "Against the targets of the tuning issue (median of the seeds):",
+        "",
+        verdict_table(results),
         "",
         f"![judged IAE vs runs]({rel})",
         "",
