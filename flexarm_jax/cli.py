@@ -10,11 +10,11 @@ import csv
 import importlib
 import json
 import math
-import os
 import sys
 
 from .controllers import CONTROLLERS
 from .errors import ValidationError
+from .io import write_atomic
 from .params import FRICTION_MODES
 from .plant import PLANTS
 from .scenarios import SCENARIOS
@@ -156,12 +156,13 @@ def gains_dict(gains) -> dict:
 
 
 def write_json_atomic(path, obj):
-    """Write JSON to ``path`` via a temporary file and rename (never half-written)."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
+    """Write JSON (indent 2) to ``path`` atomically (`io.write_atomic`)."""
+
+    def write(f):
         json.dump(obj, f, indent=2)
         f.write("\n")
-    os.replace(tmp, path)
+
+    write_atomic(path, write, mode="w")
 
 
 def write_trace_csv(path, trace):

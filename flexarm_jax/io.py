@@ -10,13 +10,19 @@ import os
 import numpy as np
 
 
-def write_bytes_atomic(path: str, data: bytes):
+def write_atomic(path: str, writer, mode: str = "wb", **open_kwargs):
+    """Call ``writer(f)`` on a temporary file opened with ``mode`` next to ``path``, then
+    rename it to ``path``."""
     tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
+    with open(tmp, mode, **open_kwargs) as f:
+        writer(f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_bytes_atomic(path: str, data: bytes):
+    write_atomic(path, lambda f: f.write(data))
 
 
 def write_text_atomic(path: str, text: str):

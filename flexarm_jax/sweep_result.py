@@ -6,11 +6,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 
 import numpy as np
 
 from .errors import ValidationError
+from .io import write_atomic
 
 MASS_AXIS = "mass_ratio"
 CASE_FIELDS = ("controller", "sign", "scenario", "preset")
@@ -90,7 +90,7 @@ class SweepResult:
         elif path.endswith(".csv"):
             self.to_csv(path)
         elif path.endswith(".json"):
-            _atomic_write(path, lambda f: json.dump(self.rows(), f), mode="w")
+            write_atomic(path, lambda f: json.dump(self.rows(), f), mode="w")
         else:
             raise ValidationError(f"--out must end in .npz, .csv or .json; got {path!r}")
 
@@ -102,7 +102,7 @@ class SweepResult:
             arrays[f"case_{f}"] = np.array([c[f] for c in self.cases])
         arrays["cases_json"] = np.array(json.dumps(self.cases))
         arrays["info_json"] = np.array(json.dumps(self.info, default=str))
-        _atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
+        write_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod
     def from_npz(cls, path: str) -> SweepResult:
@@ -140,11 +140,4 @@ class SweepResult:
                             vals.append(repr(float(col[i])))
                     w.writerow(head + vals)
 
-        _atomic_write(path, write, mode="w", newline="")
-
-
-def _atomic_write(path, writer, mode="wb", **kw):
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, mode, **kw) as f:
-        writer(f)
-    os.replace(tmp, path)
+        write_atomic(path, write, mode="w", newline="")
