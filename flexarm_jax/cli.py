@@ -291,6 +291,12 @@ def _plot_sweep(result, path):
 
 
 def cmd_sweep(args):
+    if not (args.distributed or args.coordinator):
+        # one XLA CPU device per core (--devices N: N of them), set before JAX's backend
+        # starts; no effect if it already has (e.g. a second call in one process)
+        from .tune_cli import use_all_cores
+
+        use_all_cores(args.devices)
     import jax
 
     from .sweep import parse_grid, run_sweep
@@ -443,7 +449,12 @@ def register(sub):
     p.add_argument(
         "--chunk-size", type=positive_int("--chunk-size"), default=4096, help="runs per chunk"
     )
-    p.add_argument("--devices", type=positive_int("--devices"), default=None, help="default: all")
+    p.add_argument(
+        "--devices",
+        type=positive_int("--devices"),
+        default=None,
+        help="XLA devices to shard over (default: one per core; 1 turns sharding off)",
+    )
     p.add_argument(
         "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
     )

@@ -147,3 +147,34 @@ def test_internal_value_error_is_not_reported_as_a_user_error(monkeypatch):
     monkeypatch.setattr(engine, "simulate", broken)
     with pytest.raises(ValueError, match="internal: something is wrong"):
         main(["simulate"])
+
+
+def test_sweep_uses_every_core_by_default_with_results_equal_to_one_device(tmp_path):
+    import numpy as np
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
+    base = ["sweep", "--controller", "sm-adrc", "--mass-ratio-range", "0.1", "18", "16"]
+    base += ["--duration", "1.5", "--no-progress"]
+    outs = {}
+    for label, extra in (("all", []), ("one", ["--devices", "1"])):
+        path = tmp_path / f"{label}.json"
+        proc = subprocess.run(
+            FLEXARM + base + ["--out", str(path)] + extra,
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr
+        outs[label] = (
+            json.loads(proc.stdout)["devices"]["n_devices"],
+            json.loads(path.read_text()),
+        )
+    assert outs["one"][0] == 1
+    assert outs["all"][0] == max(1, min(os.cpu_count() or 1, 8))
+    rows_all, rows_one = outs["all"][1], outs["one"][1]
+    assert len(rows_all) == len(rows_one) == 16
+    for a, b in zip(rows_all, rows_one, strict=True):
+        assert a["diverged"] == b["diverged"]
+        for key in ("mass_ratio", "iae", "iae_6_7", "max_abs_error", "tv_u", "iae_bounded"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-5, atol=1e-9, err_msg=key)
