@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from .controllers import make_controller
+from .controllers import CONTROLLERS, make_controller
 from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
 from .scenarios import ConstantSignal, Scenario, make_scenario
@@ -308,8 +308,7 @@ def compare_with_simulation(
     rows, counts = [], {}
     common = dict(plant=plant, chunk_size=chunk_size, mesh=mesh)
     for name in controllers:
-        opts = dict(sm_options or {}) if name == "sm-adrc" else {}
-        ctrl = make_controller(name, **opts)
+        ctrl = make_controller(name, **_switching_options(name, sm_options))
         g = ctrl.make_gains(gains.get(name, {}))
         lin = linear_stability(ctrl, g, ratios, plant=plant, config=config)
         div, t_div = _diverged(ctrl, g, sc, ratios, config=config, **common)
@@ -357,11 +356,24 @@ def compare_with_simulation(
         "long_duration": long_duration,
         "vmax": config.vmax,
         "friction": config.friction,
-        "sm_sign": make_controller("sm-adrc", **(sm_options or {})).sign,
+        "signs": {
+            name: make_controller(name, **_switching_options(name, sm_options)).sign
+            for name in controllers
+            if CONTROLLERS[name].has_switching_law
+        },
         "mass_ratios": [float(r) for r in ratios],
         "counts": counts,
         "rows": rows,
     }
+
+
+def _switching_options(name: str, options) -> dict:
+    """The switching-law options (sign, eps, ...) a controller declares, for those that have
+    a switching law; none for the others."""
+    cls = CONTROLLERS[name]
+    if not cls.has_switching_law:
+        return {}
+    return {k: v for k, v in (options or {}).items() if k in cls.cli_options}
 
 
 def _reason(cat, d, growth_rate, config, long_duration) -> str:
@@ -413,8 +425,9 @@ def agreement_markdown(report: dict) -> str:
     """Markdown: counts per controller, then the disagreements grouped into mass-ratio ranges."""
     lines = [
         f"Scenario `{report['scenario']}`, {report['duration']:g} s, friction "
-        f"`{report['friction']}`, vmax {report['vmax']}, SM-ADRC sign `{report['sm_sign']}`, "
-        f"{len(report['mass_ratios'])} log-spaced mass ratios "
+        f"`{report['friction']}`, vmax {report['vmax']}, "
+        + "".join(f"{n} sign `{sign}`, " for n, sign in report["signs"].items())
+        + f"{len(report['mass_ratios'])} log-spaced mass ratios "
         f"{min(report['mass_ratios']):g}-{max(report['mass_ratios']):g}.",
         "",
         "| controller | " + " | ".join(CATEGORIES) + " | agreement |",

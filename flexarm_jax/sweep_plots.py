@@ -254,13 +254,17 @@ def plot_spectral_radius(
     """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4.8), constrained_layout=True)
+    drawn = {}
     for name, st in stabilities.items():
         color = CONTROLLER_COLORS.get(name, "black")
         label = CONTROLLER_LABELS.get(name, name)
-        if name == "sm-adrc" and "adrc" in stabilities:
-            same = np.allclose(st.spectral_radius, stabilities["adrc"].spectral_radius)
-            label += " (= ADRC: the SM term is 2nd order at rest)" if same else ""
-        ls = "--" if name == "sm-adrc" else "-"
+        # a controller whose linearisation equals one drawn before (e.g. a switching term
+        # that is second order at rest) is drawn dashed over it
+        same = [o for o, r in drawn.items() if np.shape(r) == np.shape(st.spectral_radius)]
+        twin = next((o for o in same if np.allclose(st.spectral_radius, drawn[o])), None)
+        label += f" (= {CONTROLLER_LABELS.get(twin, twin)} at rest)" if twin else ""
+        ls = "--" if twin else "-"
+        drawn[name] = st.spectral_radius
         ax.plot(st.mass_ratio, st.spectral_radius, color=color, ls=ls, label=label)
         if diverged is not None and name in diverged:
             d = np.asarray(diverged[name], bool)

@@ -42,7 +42,7 @@ TINY = {
     "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
     "margin": {"copies": 1, "substeps": 2},
     "polish": {"starts": 2, "queue": 2, "steps": 2, "copies": 2, "trials": 2, "substeps": 2},
-    "search": {"generations": 2, "popsize": 4},
+    "search": {"generations": 2, "popsize": 4, "gradient": True},
     "baseline": {"popsize": 4},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "grid_substeps": 4},
 }
@@ -230,7 +230,28 @@ def test_equal_run_accounting_across_methods(tiny_methods):
     assert stages["margin"] == 6 * 6 + 6 * 6  # kept x coarse runs + top (>= kept) x fine runs
     # 2 CMA-ES generations of 4; the float64 runs only for members that beat the best so far
     assert 2 * 4 * 6 <= stages["global-search"] <= 2 * 4 * per_set
+    # one smoothed gradient per generation at the mean: copies x (benchmark + jittered copy)
+    assert stages["global-search-gradient"] == 2 * 2 * 6
     assert set(grad["gains"]) == {"wc", "wo", "bhat", "eta", "lam", "lam2", "kappa0", "eps"}
+
+
+def test_global_search_injects_the_natural_gradient_step_at_the_mean():
+    """With ``search.gradient`` the first member of a CMA-ES generation is the mean moved
+    along -C g (C = identity at the start: along the minimax descent direction, scaled to
+    unit-box coordinates); without it no member is (almost surely) on that line."""
+    config = config_from_dict({**TINY, "targets": ["pid"]})
+    cos = {}
+    for gradient in (True, False):
+        ctx = pipeline.Context(config, "pid", 0, None, lambda s: None)
+        space = ctx.space
+        width = space.log_upper - space.log_lower
+        x0 = space.encode()
+        pipeline.cma_search(ctx, x0, 0.1, 4, 0, 10**9, "s", max_generations=1, gradient=gradient)
+        first = (np.asarray(ctx.visited[0][1]) - x0) / width
+        assert ("global-search-gradient" in ctx.budget.runs) == gradient
+        d = pipeline.gradient_direction(ctx, x0, 0) * width  # same (seed, step): same copies
+        cos[gradient] = first @ d / (np.linalg.norm(first) * np.linalg.norm(d))
+    assert cos[True] > 0.999 and abs(cos[False]) < 0.99
 
 
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_path):
@@ -330,7 +351,9 @@ def test_polish_steps_share_one_compiled_gradient(tiny_methods):
     config, grad, _ = tiny_methods
     assert len(grad["polish_history"]) == 2
     model = Model(law="smooth", friction="exact", substeps=2, vmax=10.0)
-    assert _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None)._cache_size() == 1
+    # two batch shapes: the polish's 2 starts (both steps) and the global search's one mean
+    # (both generations); a recompilation per step or generation would make it 4
+    assert _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None)._cache_size() == 2
 
 
 def test_surrogate_sign_simulates_the_exact_law_with_a_tanh_gradient():

@@ -63,7 +63,7 @@ class MarginConfig:
 class SearchConfig:
     """Global search: CMA-ES from the best gain set so far (after the polish by default)."""
 
-    generations: int = _f(8, 0, 100000, kind="int", doc="0: none")
+    generations: int = _f(24, 0, 100000, kind="int", doc="0: none")
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
     order: str = _f(
@@ -71,6 +71,11 @@ class SearchConfig:
         kind="str",
         choices=("after-polish", "before-polish"),
         doc="CMA-ES before the gradient polish, or after it (from the polished best)",
+    )
+    gradient: bool = _f(
+        False,
+        kind="bool",
+        doc="inject the smoothed minimax gradient step at the mean into every generation",
     )
 
 
@@ -80,7 +85,7 @@ class PolishConfig:
 
     starts: int = _f(8, 1, 4096, kind="int", doc="candidates polished at a time")
     queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
-    steps: int = _f(10, 0, 100000, kind="int")
+    steps: int = _f(8, 0, 100000, kind="int")
     copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
     mass_spread: float = _f(0.0, 0.0, 0.9, doc="extra mass jitter of the copies (fraction)")

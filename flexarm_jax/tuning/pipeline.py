@@ -22,7 +22,7 @@ import numpy as np
 from .evaluate import Budget, benchmark_cases, distinct_best, fmt
 from .judge import judge, judge_runs
 from .margin import MarginObjective
-from .polish import PolishState, init_polish, polish_step
+from .polish import PolishState, init_polish, minimax_direction, polish_step, smoothed_gradients
 from .screen import hard_cases, screen, screen_runs, sobol_candidates
 
 METHODS = ("gradient", "random", "cma")
@@ -96,7 +96,15 @@ def _global_search(ctx: Context, label: str):
     if g.generations:
         x0 = np.asarray(ctx.incumbent()[1])
         cma_search(
-            ctx, x0, g.sigma0, g.popsize, ctx.seed, 10**12, label, max_generations=g.generations
+            ctx,
+            x0,
+            g.sigma0,
+            g.popsize,
+            ctx.seed,
+            10**12,
+            label,
+            max_generations=g.generations,
+            gradient=g.gradient,
         )
         ctx.monitor(f"{label} ({g.generations} generations)")
 
@@ -171,10 +179,49 @@ def run_random(ctx: Context, total_runs: int):
     ctx.monitor("screen + margin")
 
 
-def cma_search(ctx: Context, x0, sigma0, popsize, seed, max_runs, stage, max_generations=None):
+def gradient_direction(ctx: Context, theta, step: int) -> np.ndarray:
+    """Descent direction (dim,) in log-gain coordinates at ``theta``: the polish's smoothed,
+    weighted log-sum-exp minimax direction at its final temperature (counted in the budget
+    as ``global-search-gradient``)."""
+    cfg = ctx.config.polish
+    losses, grads = smoothed_gradients(
+        ctx.space,
+        np.asarray(theta, float)[None, :],
+        ctx.margin.coarse,
+        cfg,
+        seed=ctx.seed,
+        step=10**6 + step,
+        vmax=ctx.kw["vmax"],
+        duration=ctx.kw["duration"],
+        mesh=ctx.mesh,
+        budget=ctx.budget,
+        stage="global-search-gradient",
+    )
+    w = ctx.margin.weights
+    direction, _ = minimax_direction(losses * w, grads * w[:, None], cfg.temperature_end)
+    return direction[0]
+
+
+def cma_search(
+    ctx: Context,
+    x0,
+    sigma0,
+    popsize,
+    seed,
+    max_runs,
+    stage,
+    max_generations=None,
+    gradient=False,
+):
     """CMA-ES (pycma) in the unit box (log-gains scaled) on the margin score, one batch per
     generation, until ``max_runs`` more runs (exactly: the last generation may be partial) or
-    ``max_generations``. Every scored gain set is recorded in ``ctx.visited``."""
+    ``max_generations``. Every scored gain set is recorded in ``ctx.visited``.
+
+    With ``gradient``, each generation first takes the smoothed minimax gradient at the
+    distribution mean and injects the step along the natural-gradient direction -C g (C the
+    covariance, g in unit-box coordinates) as one of the population (`es.inject`, which
+    rescales it to the length of a typical sample: Hansen 2011, "Injecting external solutions
+    into CMA-ES"); if it is good, CMA-ES moves its mean and covariance towards it."""
     import cma
 
     space, per_set = ctx.space, ctx.margin.runs_per_set
@@ -198,6 +245,12 @@ def cma_search(ctx: Context, x0, sigma0, popsize, seed, max_runs, stage, max_gen
         left = end - ctx.budget.total
         if left < per_set:
             break
+        if gradient and left >= (popsize + 2 * len(ctx.margin.coarse)) * per_set:
+            mean = np.clip(es.mean, 0.0, 1.0)
+            d = gradient_direction(ctx, space.log_lower + mean * width, gen)  # theta coords
+            nat = es.C @ (d * width)  # -C g in unit coords, since g_x = width * g_theta
+            if np.any(nat):
+                es.inject([mean + nat * (10.0 / np.linalg.norm(nat))])
         xs = es.ask()
         if left < len(xs) * per_set:  # last, partial generation: spend what is left, exactly
             ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)

@@ -64,7 +64,9 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh):
     return batch_jit(flat, mesh)
 
 
-def smoothed_gradients(space, thetas, cases, cfg, *, seed, step, vmax, duration, mesh, budget):
+def smoothed_gradients(
+    space, thetas, cases, cfg, *, seed, step, vmax, duration, mesh, budget, stage="polish-gradient"
+):
     """Per candidate and run: mean loss L (K, R) and mean gradient G (K, R, d) over the copies."""
     rng = np.random.default_rng([seed, step])
     k, c, r = thetas.shape[0], cfg.copies, len(cases)
@@ -93,7 +95,7 @@ def smoothed_gradients(space, thetas, cases, cfg, *, seed, step, vmax, duration,
     loss, grad = fn((jnp.asarray(cfg.eps, dtype),), batched)
     loss = np.asarray(loss, float)[:n].reshape(k, c, r)
     grad = np.asarray(grad, float)[:n].reshape(k, c, r, space.dim)
-    budget.add("polish-gradient", n, time.perf_counter() - t0)
+    budget.add(stage, n, time.perf_counter() - t0)
     finite = np.isfinite(loss) & np.all(np.isfinite(grad), axis=-1)
     w = finite / np.maximum(finite.sum(axis=1, keepdims=True), 1)
     mean_loss = np.sum(np.where(finite, loss, 0.0) * w, axis=1)
