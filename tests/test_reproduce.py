@@ -346,3 +346,43 @@ def test_reproduce_report_name_and_bad_input(tmp_path, capsys):
         rp.report_file_name("x", "../evil.md")
     assert rp.parse_variants("none") == rp.VARIANTS[:1]
     assert [v.name for v in rp.parse_variants("wq80,n20")] == ["baseline", "n20", "wq80"]
+
+
+def _leaves(node, path=()):
+    """(path, metrics dict) for every run in a results.json ``runs`` tree."""
+    if isinstance(node, dict) and "iae" in node:
+        yield path, node
+        return
+    for key, child in node.items():
+        yield from _leaves(child, (*path, key))
+
+
+def test_reproduce_uses_every_core_by_default_with_results_equal_to_one_device(tmp_path):
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64", "XLA_FLAGS")}
+    base = [sys.executable, "-m", "flexarm_jax.cli", "reproduce", "--duration", "0.5"]
+    base += ["--variants", "none", "--preset", "paper"]
+    outs = {}
+    for label, extra in (("all", []), ("one", ["--devices", "1"])):
+        out = tmp_path / label
+        proc = subprocess.run(
+            [*base, "--out", str(out), *extra], capture_output=True, text=True, env=env, timeout=300
+        )
+        assert proc.returncode == 0, proc.stderr
+        summary = json.loads(proc.stdout)
+        results = json.loads((out / "results.json").read_text())
+        assert results["meta"]["devices"] == summary["devices"]
+        outs[label] = (summary["devices"]["n_devices"], results)
+    assert outs["one"][0] == 1
+    assert outs["all"][0] == max(1, min(os.cpu_count() or 1, 8))
+    runs_all = dict(_leaves(outs["all"][1]["runs"]))
+    runs_one = dict(_leaves(outs["one"][1]["runs"]))
+    assert runs_all.keys() == runs_one.keys() and len(runs_all) == 25
+    for path, a in runs_all.items():
+        b = runs_one[path]
+        assert a["diverged"] == b["diverged"], path
+        for key in ("iae", "iae_6_7", "max_abs_error", "tv_u", "kappa_max", "tv_error"):
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-6, atol=1e-12, err_msg=str(path))
+    assert outs["all"][1]["verdicts"] == outs["one"][1]["verdicts"]

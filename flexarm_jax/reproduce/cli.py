@@ -60,9 +60,17 @@ def reproduce(
     criteria: Criteria = DEFAULT_CRITERIA,
     command: str = "flexarm reproduce",
     log=None,
+    mesh=None,
 ) -> dict:
-    """Run everything, write results.json, the report and the figures; return a summary."""
+    """Run everything, write results.json, the report and the figures; return a summary.
+
+    ``mesh``: None (one device), "auto" (every visible device), a device count or a `Mesh`
+    (`flexarm_jax.sharding.resolve_mesh`); each batch of runs is split over its devices.
+    """
+    from .. import sharding
     from ..cli import write_json_atomic
+
+    mesh = sharding.resolve_mesh(mesh)
 
     t0 = time.perf_counter()
     if variants[0].name != "baseline":
@@ -70,7 +78,7 @@ def reproduce(
     report_name = report_file_name(out_dir, report_name)
     os.makedirs(out_dir, exist_ok=True)
     figdir = os.path.join(out_dir, "figures")
-    runs, traces = run_all(presets, variants, duration, eps, log=log)
+    runs, traces = run_all(presets, variants, duration, eps, log=log, mesh=mesh)
     analysis = analyse(runs, presets, variants, criteria)
     if log:
         log(f"simulations done in {time.perf_counter() - t0:.1f} s; drawing figures")
@@ -89,6 +97,7 @@ def reproduce(
             "eps": eps,
             "cases": [{"scenario": s, "mass_ratio": r} for s, r in CASES],
             "n_runs": len(make_jobs(presets, variants)),
+            "devices": sharding.describe(mesh),
             "results_file": "results.json",
             "keys": "runs[preset][scenario][mass_ratio][controller][sign_law]; sign_law 'none' "
             "for controllers without one",
@@ -130,6 +139,7 @@ def reproduce(
         "results": results_path,
         "figures": [os.path.join(figdir, f["file"]) for f in figures],
         "runs": results["meta"]["n_runs"],
+        "devices": results["meta"]["devices"],
         "wall_s": round(time.perf_counter() - t0, 2),
         "verdicts": analysis["verdicts"]["baseline"],
     }
@@ -156,6 +166,11 @@ MIN_DURATION = 0.1
 
 
 def cmd_reproduce(args):
+    # one XLA CPU device per core (--devices N: N of them), set before JAX's backend starts;
+    # no effect if it already has (e.g. a second call in one process)
+    from ..tune_cli import use_all_cores
+
+    use_all_cores(args.devices)
     if args.duration < MIN_DURATION:
         raise ValidationError(f"--duration must be >= {MIN_DURATION:g} s; got {args.duration!r}")
     if not args.float32:
@@ -180,6 +195,7 @@ def cmd_reproduce(args):
         report_name=args.report_name,
         command=command.strip(),
         log=log,
+        mesh=args.devices if args.devices else "auto",
     )
     log(
         f"wrote {summary['report']}, {summary['results']} and {len(summary['figures'])} figures "
@@ -189,7 +205,7 @@ def cmd_reproduce(args):
 
 
 def register(sub):
-    from ..cli import positive_float
+    from ..cli import int_at_least, positive_float
 
     p = sub.add_parser(
         "reproduce",
@@ -215,4 +231,10 @@ def register(sub):
         "else report.md)",
     )
     p.add_argument("--float32", action="store_true", help="simulate in float32 (default float64)")
+    p.add_argument(
+        "--devices",
+        type=int_at_least("--devices", 1),
+        default=None,
+        help="XLA devices to split the runs over (default: one per core; 1 turns it off)",
+    )
     p.set_defaults(func=cmd_reproduce)

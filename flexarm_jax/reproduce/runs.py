@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
@@ -246,6 +247,20 @@ _batch_simulate = jax.jit(
     jax.vmap(_simulate_params, in_axes=(None, 0, 0, 0, 0, None, None)), static_argnums=(5, 6)
 )
 
+
+@functools.lru_cache(maxsize=32)
+def _sharded_simulate(config, duration: float, mesh):
+    """`_batch_simulate` with the batch split over ``mesh`` (one jitted function per model)."""
+    from .. import sharding
+
+    def fn(controller, batched):
+        gains, params, masses, plants = batched
+        run = jax.vmap(_simulate_params, in_axes=(None, 0, 0, 0, 0, None, None))
+        return run(controller, gains, params, masses, plants, config, duration)
+
+    return sharding.batch_jit(fn, mesh)
+
+
 MAX_SAMPLES_PER_CALL = 4_000_000  # batch x samples per vmapped call (bounds the trace memory)
 
 
@@ -253,15 +268,21 @@ def _stack(items):
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *items)
 
 
-def run_group(jobs: Sequence[Job], duration: float, eps: float) -> list[tuple[dict, dict]]:
+def run_group(
+    jobs: Sequence[Job], duration: float, eps: float, mesh=None
+) -> list[tuple[dict, dict]]:
     """Run jobs sharing one static model as vmapped batches; (metrics, trace) per job.
 
     One `MultiController` holds the controllers the jobs use, so the whole group is one
     compiled function. Metrics are `metrics_to_dict` of the run (the trace-derived values are
-    added by `run_all`); the trace is a dict of NumPy arrays.
+    added by `run_all`); the trace is a dict of NumPy arrays. With a `Mesh` of several devices
+    (`flexarm_jax.sharding`), each batch is split over them (results equal to rounding).
     """
+    from .. import sharding
     from ..params import PlantParams, SimConfig
     from ..simulate import metrics_to_dict
+
+    n_dev = sharding.mesh_size(mesh)
 
     preset, inner_loop, substeps, ts = _group_key(jobs[0])
     if any(_group_key(j) != _group_key(jobs[0]) for j in jobs):
@@ -271,6 +292,7 @@ def run_group(jobs: Sequence[Job], duration: float, eps: float) -> list[tuple[di
     controller = make_multi_controller(members, eps)
     n_steps = round(duration / ts)
     size = max(1, min(len(jobs), MAX_SAMPLES_PER_CALL // max(n_steps, 1)))
+    size = sharding.round_up(size, n_dev)  # every device gets the same share
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
     out = []
     for start in range(0, len(jobs), size):
@@ -290,10 +312,16 @@ def run_group(jobs: Sequence[Job], duration: float, eps: float) -> list[tuple[di
         params = jax.tree.map(lambda x: x.astype(dtype), params)
         masses = np.array([job.mass_ratio for job in chunk], dtype)
         plants = jax.tree.map(lambda x: x.astype(dtype), _stack(plants))
-        res = _batch_simulate(
-            controller, _stack(gains), params, masses, plants, config, float(duration)
-        )
-        res = jax.device_get(res)
+        if n_dev > 1:
+            run = _sharded_simulate(config, float(duration), mesh)
+            shared = sharding.put_replicated(sharding.host_leaves(controller), mesh)
+            batched = sharding.put_batched((_stack(gains), params, masses, plants), mesh)
+            res = sharding.to_host(run(shared, batched))
+        else:
+            res = _batch_simulate(
+                controller, _stack(gains), params, masses, plants, config, float(duration)
+            )
+            res = jax.device_get(res)
         for i in range(n_real):
             metrics = metrics_to_dict(res.metrics, i)
             trace = {k: np.asarray(getattr(res.trace, k)[i]) for k in res.trace._fields}
@@ -373,8 +401,10 @@ def run_all(
     duration: float,
     eps: float,
     log=None,
+    mesh=None,
 ) -> tuple[dict, dict]:
-    """Every job, one vmapped batch per static model; returns (runs, baseline traces).
+    """Every job, one vmapped batch per static model (split over ``mesh``'s devices if
+    given); returns (runs, baseline traces).
 
     ``runs[variant][preset][scenario][mass_key][controller][sign] -> metrics``;
     ``traces[(preset, scenario, mass_key, controller, sign)] -> trace`` (baseline only).
@@ -387,7 +417,7 @@ def run_all(
     traces: dict = {}
     for gi, (key, group) in enumerate(groups.items(), 1):
         t0 = time.perf_counter()
-        results = run_group(group, duration, eps)
+        results = run_group(group, duration, eps, mesh)
         nominal = {}
         for job, (_, trace) in zip(group, results, strict=True):
             if job.scenario == "tracking" and job.mass_ratio == 1.0:
