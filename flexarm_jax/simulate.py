@@ -8,6 +8,7 @@ recompile.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -311,6 +312,56 @@ _batch_gains = jax.jit(
 )
 
 
+class Constant:
+    """A pytree value (a plant, a scenario) to be compiled in as constants (O4 in
+    docs/performance.md): XLA then folds the loop-invariant arithmetic on its parameters (e.g.
+    a division by the gear ratio becomes a multiplication) instead of redoing it every period.
+
+    Hashed and compared by structure and leaf values, so an equal value (a new but equal
+    `make_scenario` result) reuses the compiled program and a different value compiles anew.
+    Only concrete values: a plant or scenario that is being traced (differentiated, vmapped)
+    cannot be a constant (`Constant.of` returns None then).
+    """
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree.flatten(tree)
+        dtype = _float_dtype()
+        self.leaves = tuple(
+            np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else x
+            for x in (np.asarray(leaf) for leaf in leaves)
+        )
+        self._key = (
+            self.treedef,
+            tuple((a.dtype.str, a.shape, a.tobytes()) for a in self.leaves),
+        )
+
+    @classmethod
+    def of(cls, tree):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(tree)):
+            return None
+        return cls(tree)
+
+    def value(self):
+        return jax.tree.unflatten(self.treedef, self.leaves)
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, Constant) and self._key == other._key
+
+
+@functools.lru_cache(maxsize=64)
+def _constant_batch(model: Constant, config: SimConfig, trace: bool, gains_batched: bool):
+    """`_batch_mass` / `_batch_gains` with the scenario and plant compiled in as constants."""
+    scenario, plant = model.value()
+
+    def run(controller, gains, mass_ratio):
+        return _simulate(controller, gains, scenario, mass_ratio, plant, config, trace)
+
+    return jax.jit(jax.vmap(run, in_axes=(None, 0 if gains_batched else None, 0)))
+
+
 def _check_gain_shapes(gains, n=None):
     """Scalar gains (n None), or for a batch of n runs scalars / shape (n,) broadcast to (n,)."""
     out = {}
@@ -398,10 +449,16 @@ def simulate_batch(
     plant: Plant = PAPER_PLANT,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
+    constant_model: bool = False,
 ) -> SimResult:
     """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` each gain is
     a scalar (shared) or has shape (B,) (run i uses gains[i] at mass_ratios[i]; a single mass
-    ratio is then shared by all runs)."""
+    ratio is then shared by all runs).
+
+    ``constant_model``: compile the plant and the scenario in as constants (faster; equal
+    metrics to rounding; a plant or scenario of another value compiles a new program; ignored
+    when they are being traced). Gains and masses stay traced either way.
+    """
     controller, gains, scenario = _resolve(controller, gains, scenario)
     controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratios, "mass_ratios")
@@ -421,6 +478,10 @@ def simulate_batch(
                 f"mass_ratios has {mass_ratios.shape[0]} values but the batched gains {n}"
             )
         gains = _check_gain_shapes(gains, n)
+    model = Constant.of((scenario, plant)) if constant_model else None
+    if model is not None:
+        return _constant_batch(model, config, trace, gains_batched)(controller, gains, mass_ratios)
+    if gains_batched:
         return _batch_gains(controller, gains, scenario, mass_ratios, plant, config, trace)
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 

@@ -37,7 +37,7 @@ from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, Si
 from .progress import Progress as Progress  # re-exported
 from .progress import _make_progress
 from .scenarios import Scenario, make_scenario
-from .simulate import Metrics, _check_mass_ratio, _simulate, metrics_to_dict
+from .simulate import Constant, Metrics, _check_mass_ratio, _simulate, metrics_to_dict
 from .sweep_result import CASE_FIELDS as CASE_FIELDS  # re-exported
 from .sweep_result import MASS_AXIS, SweepResult
 
@@ -48,6 +48,9 @@ DEFAULT_CHUNK = 4096
 # same vectorised machine code: results then do not depend on the chunk size or device count
 # (XLA's scalar remainder loops round differently in the last bits).
 PAD_MULTIPLE = 16
+# The sweep needs no traces and no derivatives with respect to the plant or the scenario: it
+# compiles them in as constants (`simulate.Constant`, O4 in docs/performance.md).
+CONSTANT_MODEL = True
 
 
 def _float_dtype():
@@ -242,9 +245,12 @@ def make_cases(
 
 
 # ------------------------------------------------------------------------------- the engine
-def _chunk_function(config: SimConfig, trace: bool = False):
+def _chunk_function(config: SimConfig, trace: bool = False, model: Constant | None = None):
     def run(shared, batched):
-        controller, scenario, plant = shared
+        if model is None:
+            controller, scenario, plant = shared
+        else:  # scenario and plant compiled in as constants (faster, equal to rounding)
+            (controller,), (scenario, plant) = shared, model.value()
         gains, mass = batched
 
         def one(g, m):
@@ -256,9 +262,10 @@ def _chunk_function(config: SimConfig, trace: bool = False):
 
 
 @lru_cache(maxsize=64)
-def _evaluator(config: SimConfig, mesh):
-    """The jitted (and, with a mesh, sharded) chunk evaluation for one static config."""
-    return sharding.batch_jit(_chunk_function(config), mesh)
+def _evaluator(config: SimConfig, mesh, model: Constant | None = None):
+    """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
+    with ``model``, one constant scenario and plant)."""
+    return sharding.batch_jit(_chunk_function(config, model=model), mesh)
 
 
 @dataclasses.dataclass
@@ -285,10 +292,10 @@ def _evaluate_case(
     """Metrics (NumPy, shape (n_points,)) of ``point_fn(indices) -> (gains, mass_ratios)``."""
     n_dev = sharding.mesh_size(mesh)
     size = sharding.round_up(min(chunk_size, n_points), PAD_MULTIPLE * n_dev)
-    evaluator = _evaluator(case.config, mesh)
-    shared = sharding.put_replicated(
-        sharding.host_leaves((case.controller, case.scenario, case.plant)), mesh
-    )
+    model = Constant.of((case.scenario, case.plant)) if CONSTANT_MODEL else None
+    evaluator = _evaluator(case.config, mesh, model)
+    traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
+    shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
     out: dict[str, np.ndarray] = {}
     timer = timer if timer is not None else _Timer()
     t_case = time.perf_counter()

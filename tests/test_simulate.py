@@ -216,3 +216,66 @@ def test_bad_inputs_raise_clear_errors():
         fj.SimConfig(vmax=-1.0)
     with pytest.raises(ValueError, match="duration must be a finite time"):
         fj.make_scenario("tracking", duration=0.0)
+
+
+@pytest.mark.parametrize(
+    "name, scenario, config",
+    [
+        ("sm-adrc", "tracking", fj.SimConfig()),
+        ("adrc", "varying-mass", fj.SimConfig(substeps=5, vmax=10.0)),
+        ("pid-dob", "sine", fj.SimConfig(friction="smooth")),
+    ],
+)
+def test_constant_model_gives_the_metrics_of_the_traced_model(name, scenario, config):
+    import importlib
+
+    engine = importlib.import_module("flexarm_jax.simulate")
+    masses = np.geomspace(0.2, 18.0, 8)
+    sc = fj.make_scenario(scenario, 1.5)
+    ref = fj.simulate_batch(name, None, sc, masses, config=config).metrics
+    engine._constant_batch.cache_clear()
+    got = fj.simulate_batch(name, None, sc, masses, config=config, constant_model=True).metrics
+    # a new but equal scenario reuses the compiled program
+    again = fj.simulate_batch(
+        name, None, fj.make_scenario(scenario, 1.5), masses, config=config, constant_model=True
+    ).metrics
+    assert engine._constant_batch.cache_info().currsize == 1
+    for field in fj.Metrics._fields:
+        a, b, c = (np.asarray(getattr(m, field)) for m in (got, ref, again))
+        np.testing.assert_array_equal(a, c, err_msg=field)
+        if a.dtype == bool:
+            np.testing.assert_array_equal(a, b, err_msg=field)
+        else:  # float64; constant folding changes the last bits only
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12, err_msg=field)
+    # another plant is another constant: new program, other results
+    other = fj.simulate_batch(
+        name,
+        None,
+        sc,
+        masses,
+        config=config,
+        constant_model=True,
+        plant=fj.PlantParams(gear_ratio=60.0),
+    ).metrics
+    assert engine._constant_batch.cache_info().currsize == 2
+    assert not np.allclose(np.asarray(other.iae), np.asarray(ref.iae), rtol=1e-6)
+
+
+def test_constant_model_with_batched_gains_and_under_a_trace():
+    masses = np.array([0.5, 1.0, 2.0])
+    gains = {"wc": np.array([4.0, 5.0, 6.0])}
+    sc = fj.make_scenario("tracking", 2.0)
+    ref = fj.simulate_batch("adrc", gains, sc, masses, gains_batched=True).metrics
+    got = fj.simulate_batch(
+        "adrc", gains, sc, masses, gains_batched=True, constant_model=True
+    ).metrics
+    assert np.all(np.asarray(ref.iae) > 1e-4) and np.ptp(np.asarray(ref.iae)) > 1e-6
+    np.testing.assert_allclose(np.asarray(got.iae), np.asarray(ref.iae), rtol=1e-9)
+
+    def loss(gear_ratio):  # a traced plant cannot be a constant: the flag is ignored
+        plant = fj.PlantParams(gear_ratio=gear_ratio)
+        res = fj.simulate_batch("adrc", None, sc, masses, plant=plant, constant_model=True)
+        return jnp.mean(res.metrics.iae)
+
+    g = jax.grad(loss)(50.0)
+    assert np.isfinite(g) and g != 0.0
