@@ -52,6 +52,9 @@ class SimConfig:
         "recurrence" (default; cheap recurrences between the period's edges, equal to the
         exact values to rounding when mass-profile knots lie on the sample grid) or "exact"
         (each signal evaluated at every substep time; ~10x slower at 50 substeps).
+      checkpoint: reverse-mode gradients recompute each control period instead of storing its
+        intermediate values (`jax.checkpoint` on the scan body): less memory, one extra
+        forward pass of time. No effect on the forward values.
     """
 
     ts: float = 1e-3
@@ -62,6 +65,7 @@ class SimConfig:
     divergence_threshold: float = 10.0
     error_bound: float = 10.0
     signals: str = "recurrence"
+    checkpoint: bool = False
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")

@@ -284,6 +284,8 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         state, rec = body(state, k)
         return (state, k + 1), rec
 
+    if config.checkpoint:  # reverse mode stores only the carry of each period
+        step = jax.checkpoint(step)
     init = ((loop0, acc0), jnp.zeros((), jnp.int32))
     ((_, acc), _), rec = jax.lax.scan(step, init, None, length=n_steps)
     metrics = Metrics(

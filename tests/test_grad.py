@@ -80,3 +80,30 @@ def test_exact_modes_differentiate_without_nan(name):
 
     grad = jax.grad(f)(controller.default_gains())
     assert all(np.isfinite(float(x)) for x in grad)
+
+
+def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
+    """SimConfig(checkpoint=True) (jax.checkpoint on the scan body) and forward mode (jacfwd
+    over the gains) give the plain reverse-mode gradient of the mean IAE of a batch."""
+    controller = fj.SMADRC(sign="smooth", eps=0.05)
+    scenario = fj.make_scenario("tracking", duration=2.0)
+    masses = np.array([0.5, 1.0, 3.0])
+
+    def loss(config):
+        def f(gains):
+            res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
+            return res.metrics.iae.mean()
+
+        return f
+
+    gains = controller.default_gains()
+    plain = jax.grad(loss(SMOOTH))(gains)
+    ckpt_config = fj.SimConfig(friction="smooth", checkpoint=True)
+    ckpt = jax.jit(jax.grad(loss(ckpt_config)))(gains)
+    fwd = jax.jacfwd(loss(SMOOTH))(gains)
+    assert float(loss(ckpt_config)(gains)) == float(loss(SMOOTH)(gains))
+    for name in gains._fields:
+        ref = float(getattr(plain, name))
+        assert abs(ref) > 0 or name in ("lam2", "kappa0"), name  # unused by the eq. 24 law
+        assert float(getattr(ckpt, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
+        assert float(getattr(fwd, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
