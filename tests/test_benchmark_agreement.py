@@ -1,5 +1,5 @@
-"""The benchmark's NumPy and numba loops, and its optimised JAX variant, against the shipped JAX
-simulator: float64, short horizons, 1e-9.
+"""The benchmark's NumPy and numba loops against the shipped JAX simulator, and the calls the
+benchmark times (benchmarks/shipped.py) against `simulate_batch`: float64, short horizons, 1e-9.
 
 Short horizons because the exact-friction / exact-sign closed loop amplifies rounding
 differences (XLA contracts a * b + c into FMAs, NumPy and numba do not): over the full 15 s even
@@ -22,7 +22,7 @@ from flexarm_jax.params import SimConfig
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
 
 import numpy_loop
-import run as bench
+import shipped
 
 TOL = 1e-9
 MASSES = np.array([0.2, 0.5, 1.0, 3.0, 18.0])
@@ -104,20 +104,7 @@ def test_prepare_rejects_unsupported_options():
         numpy_loop.simulate_numpy(problem, [1.0, -2.0])
 
 
-# ------------------------------------------------------------------ optimised JAX variant
-CORE_LIKE = bench.CORE_LIKE
-VARIANTS = {
-    "core-like": CORE_LIKE,
-    "O1": CORE_LIKE._replace(carry_index=True),
-    "O2": CORE_LIKE._replace(tabulate=True),
-    "O3 level 1": CORE_LIKE._replace(materialise=1),
-    "O3 level 2": CORE_LIKE._replace(materialise=2),
-    "O4": CORE_LIKE._replace(static_model=True),
-    "all + nested remat": bench.FastOptions(True, True, 2, True, "nested"),
-    "body remat": CORE_LIKE._replace(remat="body"),
-}
-
-
+# ------------------------------------------------------------------ the benchmark's calls
 @pytest.fixture(scope="module")
 def short_reference():
     controller, config, _ = CASES["smooth-vmax-substeps"]
@@ -126,41 +113,26 @@ def short_reference():
     return controller, config, scenario, ref
 
 
-@pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_optimised_variant_matches_core(short_reference, name):
+@pytest.mark.parametrize("variant", shipped.FORWARD_VARIANTS)
+def test_benchmarked_forward_calls_are_the_shipped_engine(short_reference, variant):
     controller, config, scenario, ref = short_reference
-    f = bench.fast_batch(controller, config, VARIANTS[name])
-    out = f(controller.default_gains(), scenario, jnp.asarray(MASSES), fj.PAPER_PLANT)
-    assert max_dev(out._asdict(), ref) <= TOL
-
-
-def test_sharded_batch_matches_core(short_reference):
-    controller, config, scenario, ref = short_reference
-    n = len(jax.devices())
-    masses, size = bench.pad_batch(MASSES, n * 2)
-    f = bench.fast_batch(controller, config, bench.FAST, n_devices=n, chunk=2)
-    out = f(controller.default_gains(), scenario, jnp.asarray(masses), fj.PAPER_PLANT)
-    out = {k: np.asarray(v)[:size] for k, v in out._asdict().items()}
+    out = shipped.forward_call(variant, controller, scenario, config, MASSES, chunk_size=2)()
+    out = out if isinstance(out, dict) else out._asdict()
     assert max_dev(out, ref) <= TOL
+    np.testing.assert_allclose(shipped.iae_of(out), np.asarray(ref.iae), rtol=TOL)
 
 
-def test_checkpointed_gradients_equal_plain_gradient(short_reference):
+def test_benchmarked_gradients_agree(short_reference):
     controller, config, scenario, _ = short_reference
     masses = jnp.asarray(MASSES[:3])
-
-    def loss(opts):
-        def f(gains):
-            run = jax.vmap(
-                lambda m: bench.simulate_fast(
-                    controller, gains, scenario, m, fj.PAPER_PLANT, config, opts
-                )
-            )
-            return jnp.mean(run(masses).iae)
-
-        return jax.jit(jax.grad(f))
-
     gains = controller.default_gains()
-    plain = np.array(loss(bench.CORE_LIKE)(gains))
-    assert np.all(np.isfinite(plain)) and np.any(plain != 0)
-    for opts in (bench.CORE_LIKE._replace(remat="body"), bench.FAST._replace(remat="nested")):
-        np.testing.assert_allclose(np.array(loss(opts)(gains)), plain, rtol=1e-9, atol=0)
+    values, grads = [], []
+    for variant in shipped.GRADIENT_VARIANTS:
+        f, loss = shipped.gradient_function(variant, controller, scenario, config, masses)
+        value, grad = f(gains)
+        values.append(float(value))
+        grads.append(np.array([float(x) for x in jax.tree.leaves(grad)]))
+        assert float(value) == pytest.approx(float(loss(gains)), rel=1e-12)
+    assert np.all(np.isfinite(grads[0])) and np.any(grads[0] != 0)
+    for g in grads[1:]:
+        np.testing.assert_allclose(g, grads[0], rtol=1e-9, atol=1e-14)

@@ -1,0 +1,377 @@
+"""docs/performance.md and its plot, written from one run of benchmarks/run.py (no number on the
+page is typed by hand). `benchmarks/gpu.py` writes the same tables for its device."""
+
+from __future__ import annotations
+
+import json
+import os
+
+IMPLS = ("simulate_batch", "constant model", "sweep engine", "numba", "numpy")
+LABELS = {
+    "simulate_batch": "simulate_batch",
+    "constant model": "simulate_batch(constant_model=True)",
+    "sweep engine": "sweep engine (constant model, all devices)",
+    "numba": "numba prange loop",
+    "numpy": "NumPy loop",
+}
+
+
+def fmt(x, digits=3):
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        return str(x)
+    if x == 0:
+        return "0"
+    if abs(x) >= 1e5 or abs(x) < 1e-3:
+        return f"{x:.2e}"
+    return f"{x:.{digits}g}"
+
+
+def forward_table(rows):
+    impls = [i for i in IMPLS if any(r.get(i) for r in rows)]
+    head = "| B | " + " | ".join(f"{LABELS[i]} runs/s" for i in impls) + " | "
+    head += "sweep engine / numba | IAE rel. diff. vs simulate_batch, median / max |"
+    lines = [head, "|---:|" + "---:|" * len(impls) + "---:|---|"]
+    for r in rows:
+        cells = [fmt(r[i]["runs_per_s"]) if r.get(i) else "not run" for i in impls]
+        nb, sw = r.get("numba"), r.get("sweep engine")
+        ratio = fmt(nb["wall_s"] / sw["wall_s"]) if nb and sw else "-"
+        diffs = ", ".join(
+            f"{i}: {fmt(r[i]['iae_vs_simulate_batch']['median'])} / "
+            f"{fmt(r[i]['iae_vs_simulate_batch']['max'])}"
+            for i in ("constant model", "sweep engine")
+            if r.get(i)
+        )
+        lines.append(f"| {r['batch']} | " + " | ".join(cells) + f" | {ratio} | {diffs} |")
+    return "\n".join(lines)
+
+
+def substeps_table(rows):
+    lines = [
+        "| S | B | simulate_batch runs/s | sweep engine runs/s | cost of S vs S = 1 (sweep) |",
+        "|---:|---:|---:|---:|---:|",
+    ]
+    base = next((r for r in rows if r["substeps"] == 1), None)
+    for r in rows:
+        rel = r["sweep engine"]["wall_s"] / base["sweep engine"]["wall_s"] if base else None
+        lines.append(
+            f"| {r['substeps']} | {r['batch']} | {fmt(r['simulate_batch']['runs_per_s'])} | "
+            f"{fmt(r['sweep engine']['runs_per_s'])} | {fmt(rel)} |"
+        )
+    return "\n".join(lines)
+
+
+def gradient_table(rows):
+    lines = [
+        "| B | variant | forward s | gradient s | gradient / forward | compile s | "
+        "XLA buffers MiB | loss | max abs gradient |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['batch']} | {r['variant']} | {fmt(r['forward_s'])} | {fmt(r['grad_s'])} | "
+            f"{fmt(r['ratio'])} | {fmt(r['compile_s'])} | {fmt(r['xla_buffers_mib'])} | "
+            f"{r['loss']:.6g} | {fmt(r['grad_max_abs']) if r['grad_max_abs'] else 'non-finite'} |"
+        )
+    return "\n".join(lines)
+
+
+def profile_table(rows):
+    lines = [
+        "| program | B | ops/period before XLA's passes | ops/period after fusion | "
+        "duplication | kernels/period | trace + lower s | compile s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {LABELS[r['variant']]} | {r['batch']} | {fmt(r['ops_unoptimised'])} | "
+            f"{fmt(r['ops_fused'])} | {fmt(r['duplication'])} | {fmt(r['kernels'])} | "
+            f"{fmt(r['trace_lower_s'])} | {fmt(r['compile_s'])} |"
+        )
+    return "\n".join(lines)
+
+
+def effects(res):
+    """(optimisation, where, measured effect) from the rows of this run."""
+    out = []
+    for r in res.get("forward", []):
+        sb, cm, sw = r.get("simulate_batch"), r.get("constant model"), r.get("sweep engine")
+        if r["batch"] < 64 or not (sb and cm and sw):
+            continue
+        out.append(
+            (
+                "O4 constant model (plant and scenario compiled in)",
+                f"B = {r['batch']}, 1 device",
+                f"{sb['wall_s'] / cm['wall_s']:.2f}x faster (CPU time "
+                f"{sb['cpu_s'] / cm['cpu_s']:.2f}x)",
+            )
+        )
+        out.append(
+            (
+                f"O5 split over {res['devices']} devices (sweep engine vs constant model)",
+                f"B = {r['batch']}",
+                f"{cm['wall_s'] / sw['wall_s']:.2f}x faster",
+            )
+        )
+    f64 = res.get("float64")
+    row32 = next(
+        (r for r in res.get("forward", []) if r["batch"] == (f64 or {}).get("batch")), None
+    )
+    if f64 and row32:
+        out.append(
+            (
+                "float32 instead of float64 (simulate_batch)",
+                f"B = {f64['batch']}",
+                f"{f64['wall_s'] / row32['simulate_batch']['wall_s']:.2f}x faster",
+            )
+        )
+    grads = {g["variant"]: g for g in res.get("gradients", [])}
+    if "reverse" in grads:
+        base = grads["reverse"]
+        for name, g in grads.items():
+            if name == "reverse":
+                continue
+            mem = (
+                f", memory {fmt(g['xla_buffers_mib'])} vs {fmt(base['xla_buffers_mib'])} MiB"
+                if g["xla_buffers_mib"] and base["xla_buffers_mib"]
+                else ""
+            )
+            out.append(
+                (
+                    f"gradient: {name} instead of plain reverse mode",
+                    f"B = {g['batch']}",
+                    f"{base['grad_s'] / g['grad_s']:.2f}x faster{mem}",
+                )
+            )
+    return out
+
+
+def targets(res):
+    """The issue's targets evaluated on this run: (target, measured, met). The targets are
+    for 15 s runs: a shorter horizon (``--quick``) is marked and counts as not met."""
+    out = []
+    full = res["duration"] == 15.0
+    fw = [r for r in res.get("forward", []) if r.get("sweep engine")]
+    if fw:
+        best = max(r["sweep engine"]["runs_per_s"] for r in fw)
+        out.append(("steady forward, S = 1, all cores: >= 30 000 runs/s", fmt(best), best >= 3e4))
+    for r in res.get("substeps", []):
+        if r["substeps"] == 50:
+            v = r["sweep engine"]["runs_per_s"]
+            out.append(("steady forward, S = 50, all cores: >= 3 000 runs/s", fmt(v), v >= 3e3))
+    sw = res.get("sweep")
+    if sw:
+        out.append(
+            (
+                f"whole-process flexarm sweep of {sw['runs']} runs >= 6x numba "
+                f"({sw['numba_threads']} threads), median of {len(sw['sweep_process_s'])}",
+                f"{sw['ratio']:.2f}x",
+                sw["ratio"] >= 6,
+            )
+        )
+    grads = res.get("gradients", [])
+    if grads:
+        best = min(grads, key=lambda g: g["ratio"])
+        out.append(
+            (
+                f"gradient of the mean IAE over {best['batch']} runs <= 4x forward (fastest: "
+                f"{best['variant']})",
+                f"{best['ratio']:.2f}x",
+                best["ratio"] <= 4,
+            )
+        )
+        mem = best["xla_buffers_mib"]
+        out.append(
+            (
+                f"its memory <= 1 GiB ({best['variant']})",
+                f"{fmt(mem)} MiB",
+                bool(mem and mem <= 1024),
+            )
+        )
+    if not full:
+        note = f" [{res['duration']:g} s runs, not the 15 s of the target]"
+        out = [(name + note, value, False) for name, value, _ in out]
+    rc = res.get("recompile")
+    if rc:
+        ok = rc["simulate_new_entries"] == 1 and rc["batch_new_entries"] == 1
+        out.append(("no recompilation when only gains or masses change", json.dumps(rc), ok))
+    return out
+
+
+def plot(res, path):
+    """runs/s vs batch size (left) and vs S (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
+    rows = res.get("forward", [])
+    for impl in IMPLS:
+        pts = [(r["batch"], r[impl]["runs_per_s"]) for r in rows if r.get(impl)]
+        if pts:
+            a.loglog(*zip(*pts, strict=True), "o-", label=LABELS[impl])
+    a.set_xlabel("batch size B (runs)")
+    a.set_ylabel(
+        "runs/s (15 s runs)" if res["duration"] == 15.0 else f"runs/s ({res['duration']} s runs)"
+    )
+    a.set_title("S = 1, float32")
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=7)
+    sub = res.get("substeps", [])
+    for impl in ("simulate_batch", "sweep engine"):
+        pts = [(r["substeps"], r[impl]["runs_per_s"]) for r in sub]
+        if pts:
+            b.loglog(*zip(*pts, strict=True), "o-", label=LABELS[impl])
+    if sub:
+        b.set_title(f"B = {sub[0]['batch']}, float32")
+    b.set_xlabel("plant substeps S per period")
+    b.set_ylabel("runs/s")
+    b.grid(True, which="both", alpha=0.3)
+    b.legend(fontsize=7)
+    fig.suptitle(
+        f"{res['machine']['cpu']}, {res['machine']['cores']} cores ({res['date']})", fontsize=8
+    )
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _table(rows, head):
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_page(res, path, figure):
+    """The whole performance page: fixed explanations around this run's tables."""
+    m = res["machine"]
+    rel_fig = os.path.relpath(figure, os.path.dirname(os.path.abspath(path)))
+    sw = res.get("sweep")
+    parts = [
+        "# Performance",
+        "",
+        "<!-- written by benchmarks/run.py (make bench): do not edit by hand -->",
+        "",
+        "How fast the shipped simulator is (`flexarm_jax.simulate_batch`, its `constant_model`",
+        "option and the sweep engine behind `flexarm sweep`), against what a user would otherwise",
+        "write (a numba `prange` loop, a NumPy loop vectorised over the batch, python-control),",
+        "what its gradients cost, and where the time goes. Every number on this page comes from",
+        f"one run of `{res['command']}` ({res['total_s']:.0f} s); `make bench` regenerates the",
+        "page, its plot and `results/bench.json`. Ratios are from the same run; the machine may be",
+        "shared, so compare ratios, not absolute times, between runs (load average below).",
+        "",
+        "Model: `tracking`, SM-ADRC with the exact sign, paper preset (exact Coulomb friction, no",
+        f"voltage limit, Ts = 1 ms), {res['duration']:g} s = {res['n_steps']} control periods per",
+        "run, float32, tip-mass ratios geomspace(0.2, 18, B) (all stable). Times are wall-clock",
+        "minima over interleaved repeats after compilation (the first call is not timed).",
+        "",
+        "## Targets",
+        "",
+        _table(
+            [(n, v, "yes" if ok else "**no**") for n, v, ok in targets(res)],
+            ("target", "measured", "met"),
+        ),
+        "",
+        "## Machine",
+        "",
+        f"- date: {res['date']}; CPU: {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB",
+        f"- {m['os']}; " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()),
+        f"- JAX devices: {', '.join(m['jax_devices'])}; numba threads: {res['threads']}",
+        f"- load average at start / end: {m['load_average_start']} / {res.get('load_end')}",
+        "",
+        "## Throughput vs batch size (S = 1)",
+        "",
+        f"![runs/s vs batch size and vs substeps]({rel_fig})",
+        "",
+        forward_table(res.get("forward", [])),
+        "",
+        "The IAE differences between the variants are rounding (constant folding, vectorised",
+        "remainder loops) amplified by the exact sign and stick-slip friction over the horizon;",
+        "`tests/test_simulate.py` checks the constant model against the traced one in float64.",
+        "",
+        "## Throughput vs plant substeps S",
+        "",
+        substeps_table(res.get("substeps", [])),
+        "",
+        "## Whole-process `flexarm sweep` vs numba",
+        "",
+    ]
+    if sw:
+        parts += [
+            f"`{sw['command']}` (interpreter start, imports, compilation, all chunks, output) on "
+            f"{sw['sweep_devices']} device(s): "
+            + ", ".join(f"{x:.2f}" for x in sw["sweep_process_s"])
+            + f" s; the numba loop on the same {sw['runs']} masses, {sw['numba_threads']} "
+            "threads, compiled beforehand: "
+            + ", ".join(f"{x:.2f}" for x in sw["numba_s"])
+            + f" s. Median ratio numba / sweep: **{sw['ratio']:.2f}x**; the sweep's own steady "
+            f"rate {fmt(sw['sweep_steady_runs_per_s'])} runs/s.",
+            "",
+        ]
+    parts += [
+        "## Gradients of the mean IAE with respect to every gain",
+        "",
+        gradient_table(res.get("gradients", [])),
+        "",
+        "*reverse*: `jax.value_and_grad` through the scan (stores every period's intermediates);",
+        "*reverse, checkpointed*: `SimConfig(checkpoint=True)`, `jax.checkpoint` on the scan body",
+        "(stores only the carry, recomputes each period in the backward pass); *forward mode*:",
+        "`jax.jacfwd` over the gains, one tangent per gain carried alongside the forward pass",
+        "(no stored trajectory: memory independent of the horizon). XLA buffers = argument +",
+        "output + temporary buffers of the compiled executable. With the exact sign the gradient",
+        "values of a 15 s IAE are not useful (chattering dynamics, see the max-abs column); the",
+        "tuner uses smoothed laws. The timing is what the issue asks for.",
+        "",
+        "## Where the time goes",
+        "",
+        profile_table(res.get("profile", [])),
+        "",
+        "Counted from the HLO of the compiled program: elementwise operations executed per scan",
+        "iteration (one control period) and the kernels (fusions) they run in. The engine",
+        "already carries the step index in the loop state (O1: an index array would push",
+        "XLA:CPU's while loop off its fast path) and materialises the period update and the",
+        "divergence check as two regions (O3: XLA:CPU has no multi-output fusion and would",
+        "otherwise recompute them in each of ~20 consumers). The constant model (O4) lets XLA",
+        "fold the loop-invariant arithmetic on the plant's parameters; sharding (O5) runs one",
+        "XLA device per core.",
+        "",
+        "## Each optimisation's measured effect (this run)",
+        "",
+        _table(effects(res), ("optimisation", "where", "effect")),
+        "",
+        "## Agreement of the NumPy and numba loops with JAX (float64)",
+        "",
+        _table(
+            [
+                (a["case"], a["batch"], fmt(a["numba_max_dev"]), fmt(a["numpy_max_dev"]))
+                for a in res.get("agreement", [])
+            ],
+            ("case", "B", "numba vs JAX", "NumPy vs JAX"),
+        ),
+        "",
+        "max over runs and metrics of |a - b| / max(|b|, 1). Over 15 s with exact friction and",
+        "the exact sign no two implementations agree to 1e-9 (XLA contracts a * b + c into",
+        "fused multiply-adds, the loops do not; the switching laws amplify the difference).",
+        "",
+    ]
+    b = res.get("baseline")
+    if b:
+        parts += [
+            "## python-control",
+            "",
+            f"`input_output_response` of the same discrete closed loop, one run, float64: "
+            f"{b['wall_s']:.2f} s vs {b['jax_single_s']:.3g} s for `simulate` "
+            f"({b['wall_s'] / b['jax_single_s']:.0f}x); IAE rel. diff. {fmt(b['rel_diff_iae'])}.",
+            "",
+        ]
+    text = "\n".join(parts)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)

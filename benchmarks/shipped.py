@@ -1,0 +1,103 @@
+"""The calls the benchmarks time: the shipped engine only (`flexarm_jax.simulate_batch` and the
+sweep's sharded chunk evaluation), never a copy of its scan body.
+
+Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
+
+* ``simulate_batch``: `flexarm_jax.simulate_batch` as a user calls it (one device; plant and
+  scenario traced);
+* ``constant model``: the same with ``constant_model=True`` (O4: plant and scenario compiled in
+  as constants);
+* ``sweep engine``: `flexarm_jax.sweep.evaluate_points` (what ``flexarm sweep`` runs: constant
+  model, the batch split over every visible device, chunks of `sweep.DEFAULT_CHUNK`), results
+  fetched to the host.
+
+Gradient variants (`GRADIENT_VARIANTS`) of the mean IAE over the batch w.r.t. every gain:
+plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on the
+scan body), and forward mode (`jax.jacfwd`: one tangent per gain, pushed with the forward pass).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import flexarm_jax as fj
+from flexarm_jax import sweep
+
+FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine")
+GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)")
+
+
+def forward_call(variant, controller, scenario, config, masses, chunk_size=None):
+    """A zero-argument callable running the batch ``masses`` with ``variant``; it returns
+    the metrics (device arrays, or NumPy for the sweep engine, which runs chunks of
+    ``chunk_size`` runs, default `sweep.DEFAULT_CHUNK`)."""
+    if variant == "sweep engine":
+        masses = np.asarray(masses)
+        chunk = chunk_size or sweep.DEFAULT_CHUNK
+        return functools.partial(
+            sweep.evaluate_points,
+            controller,
+            None,
+            scenario,
+            masses,
+            config=config,
+            chunk_size=chunk,
+        )
+    masses = jnp.asarray(masses)
+    constant = variant == "constant model"
+    if variant not in FORWARD_VARIANTS:
+        raise ValueError(f"unknown forward variant {variant!r}")
+
+    def call():
+        res = fj.simulate_batch(
+            controller, None, scenario, masses, config=config, constant_model=constant
+        )
+        return res.metrics
+
+    return call
+
+
+def iae_of(result) -> np.ndarray:
+    """The IAE column of a forward result (Metrics or the sweep's dict)."""
+    return np.asarray(result["iae"] if isinstance(result, dict) else result.iae)
+
+
+def compiled_forward(controller, scenario, config, masses, constant_model=False):
+    """The lowered and compiled shipped batch program (for compile times and the profile)."""
+    from flexarm_jax.simulate import Constant, _batch_mass, _constant_batch
+
+    gains = jax.tree.map(lambda x: jnp.asarray(x, masses.dtype), controller.default_gains())
+    if constant_model:
+        f = _constant_batch(Constant((scenario, fj.PAPER_PLANT)), config, False, False)
+        return f.lower(controller, gains, masses)
+    return _batch_mass.lower(controller, gains, scenario, masses, fj.PAPER_PLANT, config, False)
+
+
+def gradient_function(variant, controller, scenario, config, masses):
+    """jit-compiled ``gains -> (mean IAE, gradient)`` for ``variant`` (see module docstring)."""
+    if variant == "reverse, checkpointed":
+        config = dataclasses.replace(config, checkpoint=True)
+
+    def loss(gains):
+        res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
+        return jnp.mean(res.metrics.iae)
+
+    if variant == "forward mode (jacfwd)":
+
+        def with_value(gains):
+            value = loss(gains)
+            return value, value
+
+        def f(gains):
+            grad, value = jax.jacfwd(with_value, has_aux=True)(gains)
+            return value, grad
+
+        return jax.jit(f), loss
+    if variant not in GRADIENT_VARIANTS:
+        raise ValueError(f"unknown gradient variant {variant!r}")
+    return jax.jit(jax.value_and_grad(loss)), loss
