@@ -74,7 +74,7 @@ def gradient_table(rows):
         lines.append(
             f"| {r['batch']} | {r['variant']} | {fmt(r['forward_s'])} | {fmt(r['grad_s'])} | "
             f"{fmt(r['ratio'])} | {fmt(r['compile_s'])} | {fmt(r['xla_buffers_mib'])} | "
-            f"{r['loss']:.6g} | {fmt(r['grad_max_abs']) if r['grad_max_abs'] else 'non-finite'} |"
+            f"{r['loss']:.6g} | {'non-finite' if r['grad_max_abs'] is None else fmt(r['grad_max_abs'])} |"
         )
     return "\n".join(lines)
 
