@@ -71,10 +71,11 @@ def gradient_table(rows):
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        g = "non-finite" if r["grad_max_abs"] is None else fmt(r["grad_max_abs"])
         lines.append(
             f"| {r['batch']} | {r['variant']} | {fmt(r['forward_s'])} | {fmt(r['grad_s'])} | "
             f"{fmt(r['ratio'])} | {fmt(r['compile_s'])} | {fmt(r['xla_buffers_mib'])} | "
-            f"{r['loss']:.6g} | {'non-finite' if r['grad_max_abs'] is None else fmt(r['grad_max_abs'])} |"
+            f"{r['loss']:.6g} | {g} |"
         )
     return "\n".join(lines)
 
