@@ -3,14 +3,16 @@ page is typed by hand). `benchmarks/gpu.py` writes the same tables for its devic
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 
 IMPLS = ("simulate_batch", "constant model", "sweep engine", "numba", "numpy")
 LABELS = {
+    "constant model, forward only": "constant model + SimConfig(forward_only=True)",
     "simulate_batch": "simulate_batch",
     "constant model": "simulate_batch(constant_model=True)",
-    "sweep engine": "sweep engine (constant model, all devices)",
+    "sweep engine": "sweep engine (constant model, forward only, all devices)",
     "numba": "numba prange loop",
     "numpy": "NumPy loop",
 }
@@ -98,23 +100,27 @@ def profile_table(rows):
 def effects(res):
     """(optimisation, where, measured effect) from the rows of this run."""
     out = []
-    for r in res.get("forward", []):
-        sb, cm, sw = r.get("simulate_batch"), r.get("constant model"), r.get("sweep engine")
-        if r["batch"] < 64 or not (sb and cm and sw):
-            continue
+    abl = res.get("ablation", [])
+    names = {
+        "constant model": "O4 constant model: plant and scenario compiled in (1 device)",
+        "constant model, forward only": "O8 forward only: no state freeze after a divergence",
+        "sweep engine": f"O5 split over {res['devices']} devices (= the sweep engine)",
+    }
+    for prev, row in itertools.pairwise(abl):
         out.append(
             (
-                "O4 constant model (plant and scenario compiled in)",
-                f"B = {r['batch']}, 1 device",
-                f"{sb['wall_s'] / cm['wall_s']:.2f}x faster (CPU time "
-                f"{sb['cpu_s'] / cm['cpu_s']:.2f}x)",
+                names.get(row["variant"], row["variant"]),
+                f"B = {row['batch']}, on top of the row above",
+                f"speed-up {prev['wall_s'] / row['wall_s']:.2f}x (CPU time "
+                f"{prev['cpu_s'] / row['cpu_s']:.2f}x)",
             )
         )
+    if len(abl) > 1:
         out.append(
             (
-                f"O5 split over {res['devices']} devices (sweep engine vs constant model)",
-                f"B = {r['batch']}",
-                f"{cm['wall_s'] / sw['wall_s']:.2f}x faster",
+                "all of them: sweep engine vs simulate_batch",
+                f"B = {abl[0]['batch']}",
+                f"speed-up {abl[0]['wall_s'] / abl[-1]['wall_s']:.2f}x",
             )
         )
     f64 = res.get("float64")
@@ -126,7 +132,7 @@ def effects(res):
             (
                 "float32 instead of float64 (simulate_batch)",
                 f"B = {f64['batch']}",
-                f"{f64['wall_s'] / row32['simulate_batch']['wall_s']:.2f}x faster",
+                f"speed-up {f64['wall_s'] / row32['simulate_batch']['wall_s']:.2f}x",
             )
         )
     grads = {g["variant"]: g for g in res.get("gradients", [])}
@@ -144,7 +150,7 @@ def effects(res):
                 (
                     f"gradient: {name} instead of plain reverse mode",
                     f"B = {g['batch']}",
-                    f"{base['grad_s'] / g['grad_s']:.2f}x faster{mem}",
+                    f"speed-up {base['grad_s'] / g['grad_s']:.2f}x{mem}",
                 )
             )
     return out
@@ -338,12 +344,32 @@ def write_page(res, path, figure):
         "XLA:CPU's while loop off its fast path) and materialises the period update and the",
         "divergence check as two regions (O3: XLA:CPU has no multi-output fusion and would",
         "otherwise recompute them in each of ~20 consumers). The constant model (O4) lets XLA",
-        "fold the loop-invariant arithmetic on the plant's parameters; sharding (O5) runs one",
-        "XLA device per core.",
+        "fold the loop-invariant arithmetic on the plant's parameters; `forward_only` (O8)",
+        "drops the 13 per-period `where(good, new, old)` kernels that freeze the state after a",
+        "divergence (needed only for traces and gradients); sharding (O5) runs one XLA device",
+        "per core.",
         "",
         "## Each optimisation's measured effect (this run)",
         "",
         _table(effects(res), ("optimisation", "where", "effect")),
+        "",
+        "Rows of the ablation (one engine option added per row, same batch):",
+        "",
+        _table(
+            [
+                (LABELS.get(r["variant"], r["variant"]), r["batch"], fmt(r["runs_per_s"]))
+                for r in res.get("ablation", [])
+            ],
+            ("variant", "B", "runs/s"),
+        ),
+        "",
+        "Tried in one-off experiments during issue 12 (not rerun by this program) and not",
+        "kept: packing the loop state and the accumulators into one stacked array per run",
+        "(one update kernel instead of ~26) was slower on XLA:CPU (the (B, n) layout makes",
+        "every read strided); unrolling the substep loop by 1, 5, 10, 25 or 50 substeps per",
+        "iteration made no measurable difference at S = 50 (the substeps are",
+        "arithmetic-bound, not loop-bound); keeping unswept gains unbatched in the sweep was",
+        "within noise once the model is constant.",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

@@ -122,6 +122,22 @@ def forward_vs_batch(args, scenario, loops=True):
     return rows
 
 
+def ablation(args, scenario):
+    """Each engine option added in turn (`shipped.ABLATION_VARIANTS`), one batch, S = 1."""
+    m = masses_for(args.ablation_batch, np.float32)
+    calls = {
+        v: shipped.forward_call(v, CONTROLLER, scenario, PAPER_CONFIG, m)
+        for v in shipped.ABLATION_VARIANTS
+    }
+    best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
+    rows = [
+        {"variant": v, "batch": len(m), "wall_s": w, "cpu_s": c, "runs_per_s": len(m) / w}
+        for v, (w, c, _) in best.items()
+    ]
+    log(f"ablation B={len(m)}: " + ", ".join(f"{r['variant']} {r['wall_s']:.3g} s" for r in rows))
+    return rows
+
+
 def forward_vs_substeps(args, scenario):
     """runs/s of simulate_batch and of the sweep engine for each S, at one batch size."""
     rows = []
@@ -264,9 +280,14 @@ def agreement(args):
 
     m = masses_for(args.agree_batch, np.float64)
     rows = []
+    short = min(3.0, args.duration)
     cases = [
-        ("3 s, exact friction, exact sign", min(3.0, args.duration), SimConfig()),
-        ("full horizon, friction off, exact sign", args.duration, SimConfig(friction="off")),
+        (f"{short:g} s, exact friction, exact sign", short, SimConfig()),
+        (
+            f"{args.duration:g} s, friction off, exact sign",
+            args.duration,
+            SimConfig(friction="off"),
+        ),
     ]
     for name, dur, cfg in cases:
         sc = make_scenario("tracking", dur)
@@ -317,6 +338,7 @@ def parse_args(argv=None):
     p.add_argument("--substeps", default=None, help="comma-separated S values (1,10,50,100)")
     p.add_argument("--substep-batch", type=int, default=None, help="batch of the S section")
     p.add_argument("--grad-batches", default=None, help="gradient batch sizes (1024)")
+    p.add_argument("--ablation-batch", type=int, default=None, help="batch of the ablation")
     p.add_argument("--sweep-runs", type=int, default=None, help="runs of the sweep (65536)")
     p.add_argument("--sweep-repeats", type=int, default=None, help="repeats, median (3)")
     p.add_argument("--numpy-max", type=int, default=None, help="largest batch for NumPy")
@@ -346,6 +368,7 @@ def parse_args(argv=None):
     args.substeps = ints(args.substeps, [1, 10] if q else [1, 10, 50, 100])
     args.substep_batch = args.substep_batch or (64 if q else 4096)
     args.grad_batches = ints(args.grad_batches, [32] if q else [1024])
+    args.ablation_batch = args.ablation_batch or (64 if q else 4096)
     args.sweep_runs = args.sweep_runs or (256 if q else 65536)
     args.sweep_repeats = args.sweep_repeats or (1 if q else 3)
     args.numpy_max = args.numpy_max or (64 if q else 4096)
@@ -377,6 +400,7 @@ def main(argv=None):
     res["recompile"] = recompile_check()
     res["profile"] = profile_and_compile(sc, 1024 if not args.quick else 64)
     res["forward"] = forward_vs_batch(args, sc)
+    res["ablation"] = ablation(args, sc)
     res["substeps"] = forward_vs_substeps(args, sc)
     res["gradients"] = gradients(args, sc)
     res["sweep"] = sweep_vs_numba(args)

@@ -7,9 +7,11 @@ Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
   scenario traced);
 * ``constant model``: the same with ``constant_model=True`` (O4: plant and scenario compiled in
   as constants);
+* ``constant model, forward only`` (ablation only): also ``SimConfig(forward_only=True)``
+  (O8: the state is not frozen after a divergence; same metrics);
 * ``sweep engine``: `flexarm_jax.sweep.evaluate_points` (what ``flexarm sweep`` runs: constant
-  model, the batch split over every visible device, chunks of `sweep.DEFAULT_CHUNK`), results
-  fetched to the host.
+  model, forward only, the batch split over every visible device, chunks of
+  `sweep.DEFAULT_CHUNK`), results fetched to the host.
 
 Gradient variants (`GRADIENT_VARIANTS`) of the mean IAE over the batch w.r.t. every gain:
 plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on the
@@ -29,6 +31,13 @@ import flexarm_jax as fj
 from flexarm_jax import sweep
 
 FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine")
+# One engine option added at a time (the optimisations' effects), at one batch size.
+ABLATION_VARIANTS = (
+    "simulate_batch",
+    "constant model",
+    "constant model, forward only",
+    "sweep engine",
+)
 GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)")
 
 
@@ -49,9 +58,11 @@ def forward_call(variant, controller, scenario, config, masses, chunk_size=None)
             chunk_size=chunk,
         )
     masses = jnp.asarray(masses)
-    constant = variant == "constant model"
-    if variant not in FORWARD_VARIANTS:
+    constant = variant.startswith("constant model")
+    if variant not in ABLATION_VARIANTS:
         raise ValueError(f"unknown forward variant {variant!r}")
+    if variant.endswith("forward only"):
+        config = dataclasses.replace(config, forward_only=True)
 
     def call():
         res = fj.simulate_batch(

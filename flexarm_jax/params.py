@@ -55,6 +55,10 @@ class SimConfig:
       checkpoint: reverse-mode gradients recompute each control period instead of storing its
         intermediate values (`jax.checkpoint` on the scan body): less memory, one extra
         forward pass of time. No effect on the forward values.
+      forward_only: do not freeze the state at its last good value after a divergence (the
+        metrics are gated by the divergence flag and come out the same; the state of a
+        diverged run may then overflow, so gradients through such a run can be NaN). Faster;
+        for sweeps, never for gradients. Traces always freeze.
     """
 
     ts: float = 1e-3
@@ -66,6 +70,7 @@ class SimConfig:
     error_bound: float = 10.0
     signals: str = "recurrence"
     checkpoint: bool = False
+    forward_only: bool = False
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")

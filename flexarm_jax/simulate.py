@@ -256,6 +256,9 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             iae_bounded=acc.iae_bounded + ts * jnp.where(good, bound * jnp.tanh(ae / bound), bound),
             t_sat=acc.t_sat + jnp.where(good & saturated, ts, 0.0),
         )
+        if config.forward_only and not trace:
+            # every metric above is gated by `good`: the state after a divergence is unused
+            return (new_loop, acc), None
         loop = jax.tree.map(lambda a, b: jnp.where(good, a, b), new_loop, loop)
         if not trace:
             return (loop, acc), None

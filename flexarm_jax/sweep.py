@@ -48,8 +48,9 @@ DEFAULT_CHUNK = 4096
 # same vectorised machine code: results then do not depend on the chunk size or device count
 # (XLA's scalar remainder loops round differently in the last bits).
 PAD_MULTIPLE = 16
-# The sweep needs no traces and no derivatives with respect to the plant or the scenario: it
-# compiles them in as constants (`simulate.Constant`, O4 in docs/performance.md).
+# The sweep needs no traces and no derivatives: it compiles the plant and the scenario in as
+# constants (`simulate.Constant`, O4 in docs/performance.md) and runs with
+# `SimConfig.forward_only` (O8; the same metrics).
 CONSTANT_MODEL = True
 
 
@@ -246,6 +247,9 @@ def make_cases(
 
 # ------------------------------------------------------------------------------- the engine
 def _chunk_function(config: SimConfig, trace: bool = False, model: Constant | None = None):
+    if not trace:  # no gradients, no traces: the state need not be frozen after a divergence
+        config = dataclasses.replace(config, forward_only=True)
+
     def run(shared, batched):
         if model is None:
             controller, scenario, plant = shared

@@ -279,3 +279,23 @@ def test_constant_model_with_batched_gains_and_under_a_trace():
 
     g = jax.grad(loss)(50.0)
     assert np.isfinite(g) and g != 0.0
+
+
+def test_forward_only_gives_the_same_metrics_bitwise_also_after_a_divergence():
+    import dataclasses
+
+    masses = np.array([0.05, 0.08, 0.3, 1.0, 4.0])  # ADRC diverges at the smallest masses
+    sc = fj.make_scenario("tracking", 3.0)
+    for config in (fj.SimConfig(), fj.SimConfig(substeps=3, vmax=10.0)):
+        ref = fj.simulate_batch("adrc", None, sc, masses, config=config).metrics
+        fast = dataclasses.replace(config, forward_only=True)
+        got = fj.simulate_batch("adrc", None, sc, masses, config=fast).metrics
+        assert np.asarray(ref.diverged)[:2].all() and not np.asarray(ref.diverged)[2:].any()
+        for field in fj.Metrics._fields:
+            np.testing.assert_array_equal(
+                np.asarray(getattr(got, field)), np.asarray(getattr(ref, field)), err_msg=field
+            )
+    # traces always freeze the state after the divergence
+    traced = fj.simulate("adrc", None, sc, 0.05, config=fast, trace=True).trace
+    valid = np.asarray(traced.valid)
+    assert not valid.all() and np.all(np.diff(np.asarray(traced.theta_t)[~valid]) == 0)
