@@ -103,7 +103,10 @@ def forward_vs_batch(args, scenario, loops=True):
         if loops and b <= args.numba_max:
             calls["numba"] = functools.partial(numba_loop.simulate_numba, prob, m)
         reps = 3 if b * n_steps <= 2e7 else 1
-        best = interleaved(calls, reps)  # warm-up call first: compilation is not timed
+        for name, call in calls.items():  # compile (numba already is): not timed
+            if name != "numba":
+                jax.block_until_ready(call())
+        best = interleaved(calls, reps, warm=False)
         if loops and b <= args.numpy_max:
             w, cpu, out = timed(numpy_loop.simulate_numpy, prob, m, repeats=1, warm=False)
             best["numpy"] = (w, cpu, out)

@@ -1,8 +1,6 @@
 """No recompilation when only gains, masses or eps change (trace counts and jit cache sizes)."""
 
 import importlib
-import os
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -65,13 +63,19 @@ def test_simulate_batch_cache_does_not_grow_with_new_gains_and_masses():
     assert core._batch_mass._cache_size() == first
 
 
-def test_optimised_benchmark_variant_does_not_recompile():
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
-    bench = importlib.import_module("run")
-    controller = SMADRC()
-    f = bench.fast_batch(controller, fj.PAPER_CONFIG)
-    for scale in (1.0, 1.3):
-        f(scaled_gains(controller, scale), SCENARIO, jnp.asarray([scale, 2.0]), fj.PAPER_PLANT)
+def test_constant_model_does_not_recompile_for_new_gains_masses_or_equal_scenarios():
+    """The constant model (used by the sweep) keys its program on the scenario's and plant's
+    values: new gains, masses and an equal, newly built scenario reuse it."""
+    core._constant_batch.cache_clear()
+    for scale in (1.0, 1.3, 0.7):
+        sc = fj.make_scenario("tracking", 0.0517)
+        gains = {"wc": 5.0 * scale, "wo": 40.0 * scale}
+        fj.simulate_batch("sm-adrc", gains, sc, [scale, 2.0], constant_model=True)
+    info = core._constant_batch.cache_info()
+    assert info.currsize == 1 and info.hits == 2
+    f = core._constant_batch(
+        core.Constant((SCENARIO, fj.PAPER_PLANT)), fj.PAPER_CONFIG, False, False
+    )
     assert f._cache_size() == 1
 
 
