@@ -55,6 +55,12 @@ class Plant(abc.ABC):
         """The actuator (inner-loop) state at rest; default: no state."""
         return ()
 
+    def check(self) -> None:
+        """Raise ValidationError (naming the field and its allowed range) for concrete
+        parameter values the plant cannot run; called by `simulate` / `simulate_batch`.
+        Default: no check."""
+        return None
+
     @abc.abstractmethod
     def measure(self, state) -> Any:
         """Sensor values at a sample: a NamedTuple with at least ``tip_angle`` (rad), the

@@ -309,6 +309,9 @@ _batch_mass = jax.jit(
 _batch_gains = jax.jit(
     jax.vmap(_simulate, in_axes=(None, 0, None, 0, None, None, None)), static_argnums=(5, 6)
 )
+_batch_plants = jax.jit(
+    jax.vmap(_simulate, in_axes=(None, 0, None, 0, 0, None, None)), static_argnums=(5, 6)
+)
 
 
 def _check_gain_shapes(gains, n=None):
@@ -385,6 +388,7 @@ def simulate(
             f"mass_ratio must be a scalar; got shape {np.shape(mass_ratio)} (use simulate_batch)"
         )
     mass_ratio = jnp.asarray(mass_ratio, _float_dtype())
+    plant.check()
     return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
 
 
@@ -396,23 +400,35 @@ def simulate_batch(
     *,
     gains_batched: bool = False,
     plant: Plant = PAPER_PLANT,
+    plants_batched: bool = False,
     config: SimConfig = PAPER_CONFIG,
     trace: bool = False,
 ) -> SimResult:
     """Vmapped `simulate` over ``mass_ratios`` (shape (B,)); with ``gains_batched`` each gain is
     a scalar (shared) or has shape (B,) (run i uses gains[i] at mass_ratios[i]; a single mass
-    ratio is then shared by all runs)."""
+    ratio is then shared by all runs). With ``plants_batched`` every leaf of ``plant`` has a
+    leading axis B (run i simulates plant i, e.g. `realism.stack_plants`); gains and mass
+    ratios are then broadcast to B as with ``gains_batched``."""
     controller, gains, scenario = _resolve(controller, gains, scenario)
     controller.check_gains(gains, config.ts)
     _check_mass_ratio(mass_ratios, "mass_ratios")
+    plant.check()
     dtype = _float_dtype()
     mass_ratios = jnp.atleast_1d(jnp.asarray(mass_ratios, dtype))
     if mass_ratios.ndim != 1:
         raise ValidationError(f"mass_ratios must be 1-D; got shape {mass_ratios.shape}")
-    if not gains_batched:
+    if not (gains_batched or plants_batched):
         _check_gain_shapes(gains)
     else:
         sizes = {np.shape(g)[0] for g in gains if np.ndim(g) == 1}
+        if plants_batched:
+            plant_sizes = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(plant)}
+            if None in plant_sizes or len(plant_sizes) != 1:
+                raise ValidationError(
+                    "with plants_batched=True every leaf of the plant needs one leading axis "
+                    f"of the same length B; got leading lengths {sorted(map(str, plant_sizes))}"
+                )
+            sizes |= plant_sizes
         n = max(sizes | {mass_ratios.shape[0]})
         if mass_ratios.shape[0] == 1:
             mass_ratios = jnp.broadcast_to(mass_ratios, (n,))
@@ -421,6 +437,10 @@ def simulate_batch(
                 f"mass_ratios has {mass_ratios.shape[0]} values but the batched gains {n}"
             )
         gains = _check_gain_shapes(gains, n)
+        if plants_batched:
+            if any(np.shape(x)[0] != n for x in jax.tree.leaves(plant)):
+                raise ValidationError(f"the batched plant's leaves must have length {n}")
+            return _batch_plants(controller, gains, scenario, mass_ratios, plant, config, trace)
         return _batch_gains(controller, gains, scenario, mass_ratios, plant, config, trace)
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 
