@@ -17,10 +17,16 @@ from .errors import ValidationError
 from .io import write_atomic
 from .params import FRICTION_MODES
 from .plant import PLANTS
+from .realism_cli import add_realism_options, wrap_plant
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
-SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce", "flexarm_jax.tune_cli")
+SUBCOMMAND_MODULES = (
+    "flexarm_jax.cli",
+    "flexarm_jax.reproduce",
+    "flexarm_jax.tune_cli",
+    "flexarm_jax.realism_cli",
+)
 
 TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
 
@@ -106,6 +112,7 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
     p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
     p.add_argument("--x64", action="store_true", help="simulate in float64")
+    add_realism_options(p)
 
 
 def add_mass_ratio_options(p: argparse.ArgumentParser):
@@ -129,11 +136,12 @@ def declared_options(cls, args) -> dict:
 
 
 def build_plant(args):
-    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio)."""
+    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio), wrapped
+    in a `realism.RealisticPlant` when a realism option (SPEC 11) is not neutral."""
     from .plant import make_plant
 
     name = getattr(args, "plant", "flexible-link")
-    return make_plant(name, **declared_options(PLANTS[name], args))
+    return wrap_plant(make_plant(name, **declared_options(PLANTS[name], args)), args)
 
 
 def build_model(args):
