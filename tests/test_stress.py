@@ -1,0 +1,129 @@
+"""`flexarm stress`: rows cross-checked against independent `simulate` calls; CLI, files, doc."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import flexarm_jax as fj
+from flexarm_jax import cli, stress
+from flexarm_jax.errors import ValidationError
+from flexarm_jax.realism import realistic_plant
+
+DURATION = 1.5  # s: the start of the move
+
+
+def _direct_worst(name, gains, options, seeds, substeps):
+    """Worst IAE and divergence over the benchmark runs, one `simulate` call per run."""
+    worst, diverged = -np.inf, False
+    for s in substeps:
+        config = fj.SimConfig(substeps=s, vmax=stress.BENCHMARK_VMAX, friction="exact")
+        for seed in seeds:
+            for r, run in enumerate(stress.benchmark_runs()):
+                plant = realistic_plant(seed=seed, stream=r, **options)
+                scenario = fj.make_scenario(run.scenario, duration=DURATION)
+                m = fj.simulate(name, gains, scenario, run.mass_ratio, plant=plant, config=config)
+                worst = max(worst, float(m.metrics.iae))
+                diverged |= bool(m.metrics.diverged)
+    return worst, diverged
+
+
+def test_stress_rows_equal_independent_simulations(tmp_path):
+    tuned = {"wc": 3.0, "wo": 120.0, "bhat": 80.0}
+    (tmp_path / "tuned_adrc.json").write_text(json.dumps({"gains": tuned, "free": ["wc"]}))
+    sets = stress.load_gain_sets(["adrc"], str(tmp_path))
+    assert [g.label for g in sets] == ["paper", "tuned"] and sets[1].gains["wo"] == 120.0
+    lines = []
+    result = stress.run_stress(
+        sets,
+        effects=("gauge_noise", "delay_samples", "stiffness_scale", "rig"),
+        seeds=(0, 1),
+        substeps=(1, 2),
+        duration=DURATION,
+        log=lines.append,
+        mesh=None,
+    )
+    assert lines and all(line.startswith("stress: adrc S=") for line in lines)
+    rows = result["rows"]
+    assert len(rows) == 2 * (1 + 3 + 3 + 4 + 1)
+    assert not result["settings"]["judge"]
+    checked = 0
+    for row in rows:
+        if row["effect"] not in ("nominal", "gauge_noise", "rig", "delay_samples"):
+            continue
+        if row["effect"] == "delay_samples" and row["level"] != 2:
+            continue
+        gains = dict(zip(sets[0].gains, sets[0].gains.values(), strict=True))
+        if row["gain_set"] == "tuned":
+            gains = sets[1].gains
+        seeds = (0, 1) if row["options"].get("gauge_noise", 0) > 0 else (0,)
+        worst, div = _direct_worst("adrc", gains, row["options"], seeds, (1, 2))
+        assert row["worst_iae"] == pytest.approx(worst, rel=1e-9), row["label"]
+        assert row["diverged"] == div, row["label"]
+        assert bool(row["diverged_runs"]) == div
+        checked += 1
+    assert checked == 2 * 6
+    # the effects really act: noise and delay change the worst IAE of the paper gains
+    paper = {(r["effect"], r["level"]): r for r in rows if r["gain_set"] == "paper"}
+    assert paper[("gauge_noise", 0.01)]["worst_iae"] != paper[("nominal", None)]["worst_iae"]
+    table = stress.stress_table(result)
+    assert table.count("\n") == 3 and "| ADRC | tuned |" in table
+    summary = stress.survival(result)
+    assert set(summary) == {"adrc/paper", "adrc/tuned"}
+    for key, s in summary.items():
+        failed = [r for r in rows if f"{r['controller']}/{r['gain_set']}" == key and r["diverged"]]
+        assert s["survives_all"] == (not failed)
+
+
+def test_stress_cli_writes_json_figure_and_doc(tmp_path, capsys):
+    out, doc = tmp_path / "s.json", tmp_path / "realism.md"
+    doc.write_text(
+        "# Title\n\nhand-written intro\n\n"
+        + stress.DOC_MARKERS[0]
+        + "\nold\n"
+        + stress.DOC_MARKERS[1]
+        + "\n\nhand-written outro\n"
+    )
+    argv = [
+        "stress",
+        "--out",
+        str(out),
+        "--controllers",
+        "pid",
+        "--effects",
+        "delay_samples",
+        "--substeps",
+        "1",
+        "--duration",
+        str(DURATION),
+        "--doc",
+        str(doc),
+        "--devices",
+        "1",
+        "--tuned",
+        str(tmp_path),
+    ]
+    assert cli.main(argv) == 0
+    printed = capsys.readouterr()
+    assert "| PID | paper |" in printed.out
+    assert "stress: pid S=1" in printed.err
+    result = json.loads(out.read_text())
+    assert [r["effect"] for r in result["rows"]] == ["nominal"] + ["delay_samples"] * 3
+    assert all(np.isfinite(r["worst_iae"]) for r in result["rows"])
+    assert os.path.getsize(tmp_path / "s.png") > 1000
+    text = doc.read_text()
+    assert "hand-written intro" in text and "hand-written outro" in text and "old" not in text
+    assert stress.stress_table(result) in text
+
+
+def test_stress_bad_input():
+    with pytest.raises(ValidationError, match="--controllers"):
+        stress.load_gain_sets(["lqr"], None)
+    with pytest.raises(ValidationError, match="--substeps"):
+        stress.parse_substeps("50,x")
+    with pytest.raises(ValidationError, match="effect must be one of"):
+        stress.run_stress(stress.load_gain_sets(["pid"], None), effects=("wind",))
+    assert cli.main(["stress", "--out", "x.txt"]) == 2
