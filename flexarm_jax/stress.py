@@ -270,8 +270,9 @@ def _rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s):
     for si, gs in enumerate(sets):
         for vi, v in enumerate(variants):
             sel = np.flatnonzero((set_idx == si) & np.array([index[p][0] == vi for p in plant_idx]))
-            worst_per_s, bad = {}, []
+            worst_per_s, bad, total = {}, [], 0
             for s, (iae, div) in per_s.items():
+                total += sel.size
                 worst_per_s[str(s)] = float(np.max(iae[sel]))
                 for j in sel[div[sel]]:
                     _, seed, r = index[plant_idx[j]]
@@ -287,6 +288,8 @@ def _rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s):
                     "worst_iae": max(worst_per_s.values()),
                     "worst_iae_per_substeps": worst_per_s,
                     "diverged": bool(bad),
+                    "n_diverged": len(bad),
+                    "n_runs": int(total),
                     "diverged_runs": bad,
                 }
             )
@@ -371,6 +374,71 @@ def survival_text(result) -> str:
             continue
         rig = "survives" if s["rig"] else "does not survive" if s["rig"] is not None else "-"
         lines.append(f"- {who}: diverges under {', '.join(s['failed'])}; {rig} the realistic rig.")
+    return "\n".join(lines)
+
+
+def _mildness(effect, level) -> float:
+    """Sort key: the mildest level of an effect first (most counts, least noise, shortest
+    delay, scale nearest 1)."""
+    if effect == "encoder_counts":
+        return -float(level)
+    if effect.endswith("_scale"):
+        return abs(math.log(float(level)))
+    return float(level)
+
+
+def breaking_levels(result) -> dict:
+    """Per (controller, gain set) and effect: the levels (mildest first) at which more benchmark
+    runs diverge than in the nominal model ([]: no level does), and for the rig whether it
+    does."""
+    out = {}
+    nominal = {
+        (r["controller"], r["gain_set"]): r["n_diverged"]
+        for r in result["rows"]
+        if r["effect"] == "nominal"
+    }
+    for r in sorted(result["rows"], key=lambda r: _mildness(r["effect"], r["level"] or 0)):
+        key = (r["controller"], r["gain_set"])
+        if r["effect"] == "nominal":
+            continue
+        entry = out.setdefault(key, {})
+        worse = r["n_diverged"] > nominal.get(key, 0)
+        if r["effect"] == "rig":
+            entry["rig"] = worse
+        else:
+            entry.setdefault(r["effect"], [])
+            if worse:
+                entry[r["effect"]].append(r["level"])
+    return out
+
+
+def breaking_table(result) -> str:
+    """Markdown: per gain set, the levels of each effect (mildest first) that make more
+    benchmark runs diverge than the nominal model does ("-": no stress level does)."""
+    levels = breaking_levels(result)
+    effects = [e for e in (*EFFECTS, "rig") if any(e in v for v in levels.values())]
+    head = "| controller | gains | nominal diverged | " + " | ".join(
+        EFFECTS[e].label if e in EFFECTS else "realistic rig" for e in effects
+    )
+    lines = [head + " |", "|---|---|---:|" + "---:|" * len(effects)]
+    nominal = {
+        (r["controller"], r["gain_set"]): f"{r['n_diverged']}/{r['n_runs']}"
+        for r in result["rows"]
+        if r["effect"] == "nominal"
+    }
+    for (c, g), entry in levels.items():
+        cells = []
+        for e in effects:
+            v = entry.get(e)
+            if e == "rig":
+                cells.append("breaks" if v else "-")
+            else:
+                cells.append(", ".join(f"{x:g}" for x in v) if v else "-")
+        lines.append(
+            f"| {controller_label(c)} | {g} | {nominal.get((c, g), '-')} | "
+            + " | ".join(cells)
+            + " |"
+        )
     return "\n".join(lines)
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from .controllers import CONTROLLERS
 from .io import savefig_atomic, write_text_atomic
 from .realism import EFFECTS
-from .stress import DOC_MARKERS, controller_label, stress_table, survival_text
+from .stress import DOC_MARKERS, breaking_table, controller_label, stress_table, survival_text
 
 BEGIN, END = DOC_MARKERS
 LOG_X = {"encoder_counts", "gauge_noise"}
@@ -126,13 +126,20 @@ def generated_section(result, plot, command, doc_dir) -> str:
         f"Realistic rig: {rig}. Gains: paper (SPEC 1) and {tuned_text}.",
         "",
         "Each cell: the worst IAE (rad s) over the benchmark runs, seeds and substep counts; "
-        "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite).",
+        "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite); a diverged "
+        "setting's IAE (up to the divergence) is not a score.",
         "",
         stress_table(result),
         "",
         _levels_text(),
         "",
         f"![worst-case IAE vs stress level]({rel})",
+        "",
+        "The stress levels of each effect (mildest first) at which more benchmark runs "
+        "diverge than in the nominal model (`-`: none of the levels does; nominal diverged: "
+        "runs diverged / runs simulated, over runs, seeds and substep counts):",
+        "",
+        breaking_table(result),
         "",
         "Which gains survive (no benchmark run diverges):",
         "",

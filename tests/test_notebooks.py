@@ -7,7 +7,12 @@ import pytest
 
 NB_DIR = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
-EXPECTED = ("01_paper_reproduction.ipynb", "02_gradient_tuning.ipynb", "03_robustness_sweeps.ipynb")
+EXPECTED = (
+    "01_paper_reproduction.ipynb",
+    "02_gradient_tuning.ipynb",
+    "03_robustness_sweeps.ipynb",
+    "04_realism.ipynb",
+)
 
 
 def _generator():

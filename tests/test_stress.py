@@ -127,3 +127,34 @@ def test_stress_bad_input():
     with pytest.raises(ValidationError, match="effect must be one of"):
         stress.run_stress(stress.load_gain_sets(["pid"], None), effects=("wind",))
     assert cli.main(["stress", "--out", "x.txt"]) == 2
+
+
+def _row(effect, level, n_div, c="pid", g="paper"):
+    return {
+        "controller": c,
+        "gain_set": g,
+        "effect": effect,
+        "level": level,
+        "n_diverged": n_div,
+        "n_runs": 12,
+        "worst_iae": 1.0,
+        "diverged": n_div > 0,
+        "label": effect,
+    }
+
+
+def test_breaking_levels_are_the_settings_worse_than_nominal_mildest_first():
+    rows = [
+        _row("nominal", None, 2),
+        _row("encoder_counts", 1024, 5),
+        _row("encoder_counts", 16384, 2),
+        _row("encoder_counts", 4096, 3),
+        _row("stiffness_scale", 0.9, 2),
+        _row("stiffness_scale", 1.1, 4),
+        _row("stiffness_scale", 1.03, 3),
+        _row("rig", None, 2),
+    ]
+    levels = stress.breaking_levels({"rows": rows})[("pid", "paper")]
+    assert levels == {"encoder_counts": [4096, 1024], "stiffness_scale": [1.03, 1.1], "rig": False}
+    table = stress.breaking_table({"rows": rows})
+    assert "| PID | paper | 2/12 | 4096, 1024 | 1.03, 1.1 | - |" in table
