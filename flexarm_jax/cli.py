@@ -105,6 +105,13 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument(
         "--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2"
     )
+    p.add_argument(
+        "--derivative-filter",
+        type=float,
+        default=0.0,
+        metavar="WD",
+        help="PID / PID+DOB: low-pass bandwidth of the derivative, rad/s (0 = raw difference)",
+    )
     p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)

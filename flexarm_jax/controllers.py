@@ -87,6 +87,7 @@ class PIDState(NamedTuple):
     integral: jax.Array  # rad s
     e_prev: jax.Array  # rad
     started: jax.Array  # 0 at k = 0 (no derivative yet), 1 afterwards
+    d_filt: jax.Array  # rad/s: the low-pass filtered derivative (unused when the filter is off)
 
 
 class DOBState(NamedTuple):
@@ -207,11 +208,29 @@ class Controller(abc.ABC):
         return self.gains_type(**merged)
 
 
-def _pid_step(gains, state: PIDState, e, ts):
+def _pid_step(gains, state: PIDState, e, ts, wd=0.0):
+    """PID with the backward-difference derivative, low-pass filtered by wd / (s + wd)
+    (backward Euler: Df_k = Df_{k-1} + a (D_k - Df_{k-1}), a = Ts wd / (1 + Ts wd)) when the
+    filter bandwidth wd (rad/s) is > 0; wd = 0: the raw difference (SPEC 6, bit for bit)."""
     integral = state.integral + ts * e
-    deriv = state.started * (e - state.e_prev) / ts
+    raw = state.started * (e - state.e_prev) / ts
+    wd = jnp.asarray(wd, raw.dtype)
+    a = ts * wd / (1.0 + ts * wd)
+    d_filt = state.d_filt + a * (raw - state.d_filt)
+    deriv = jnp.where(wd > 0, d_filt, raw)
     u = gains.kp * e + gains.ki * integral + gains.kd * deriv
-    return u, PIDState(integral, e, jnp.ones_like(state.started))
+    return u, PIDState(integral, e, jnp.ones_like(state.started), d_filt)
+
+
+def _check_derivative_filter(wd):
+    if isinstance(wd, jax.core.Tracer):
+        return
+    arr = np.ravel(np.asarray(wd, dtype=float))
+    if not (np.all(np.isfinite(arr)) and np.all(arr >= 0)):
+        raise ValidationError(
+            f"derivative_filter (--derivative-filter) must be finite and >= 0 (the derivative's "
+            f"low-pass bandwidth in rad/s; 0 = raw difference); got {wd!r}"
+        )
 
 
 def _eso_update(gains, z: ESOState, y, u, ts):
@@ -234,19 +253,29 @@ def _adrc_u0(gains, z: ESOState, reference):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PID(Controller):
-    """PID on the tip error, backward-difference derivative (D = 0 at k = 0)."""
+    """PID on the tip error, backward-difference derivative (D = 0 at k = 0).
 
+    ``derivative_filter`` (traced, rad/s): bandwidth wd of a first-order low-pass filter
+    wd / (s + wd) on the derivative (beyond the article: a remedy for encoder quantisation and
+    gauge noise, SPEC 11); 0 (default) = the article's raw difference, bit for bit.
+    """
+
+    derivative_filter: float = 0.0
     name = "pid"
     label = "PID"
     color = "#1f77b4"
     gains_type = PIDGains
+    cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {"kp": (0.01, 200.0), "ki": (0.01, 500.0), "kd": (1e-3, 10.0)}
 
+    def check_gains(self, gains, ts):
+        _check_derivative_filter(self.derivative_filter)
+
     def init(self, gains) -> PIDState:
-        return PIDState(*_zeros(3))
+        return PIDState(*_zeros(4))
 
     def step(self, gains, state, y, reference, ts):
-        u, state = _pid_step(gains, state, reference[0] - y, ts)
+        u, state = _pid_step(gains, state, reference[0] - y, ts, self.derivative_filter)
         return u, state, {"kappa": jnp.zeros_like(u)}
 
 
@@ -255,19 +284,23 @@ class PID(Controller):
 class PIDDOB(Controller):
     """PID plus a disturbance observer on the nominal link Pn = w0^2 / (s^2 + w0^2).
 
-    ``omega0_nominal`` (rad/s) is the nominal natural frequency of the inverse model.
+    ``omega0_nominal`` (rad/s) is the nominal natural frequency of the inverse model;
+    ``derivative_filter`` as in `PID` (0 = raw difference).
     """
 
     omega0_nominal: float = dataclasses.field(default_factory=nominal_omega0)
+    derivative_filter: float = 0.0
     name = "pid-dob"
     label = "PID+DOB"
     color = "#2ca02c"
     gains_type = PIDDOBGains
+    cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
 
     def check_gains(self, gains, ts):
         """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter
         only for 0 < wq < 1 / Ts (beyond, it rings at the Nyquist rate and the loop blows up)."""
+        _check_derivative_filter(self.derivative_filter)
         wq = gains.wq
         if isinstance(wq, jax.core.Tracer):
             return
@@ -279,10 +312,11 @@ class PIDDOB(Controller):
             )
 
     def init(self, gains) -> DOBState:
-        return DOBState(PIDState(*_zeros(3)), *_zeros(4))
+        return DOBState(PIDState(*_zeros(4)), *_zeros(4))
 
     def step(self, gains, state, y, reference, ts):
-        u_pid, pid = _pid_step(gains, state.pid, reference[0] - y, ts)
+        e = reference[0] - y
+        u_pid, pid = _pid_step(gains, state.pid, e, ts, self.derivative_filter)
         wq, w02 = gains.wq, self.omega0_nominal**2
         qpy = (wq**2 / w02) * ((w02 - wq**2) * state.qa1 - 2.0 * wq * state.qa2 + y)
         dhat = qpy - wq**2 * state.qb1

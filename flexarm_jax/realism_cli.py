@@ -105,6 +105,8 @@ def cmd_stress(args):
     if tuned_dir is None and os.path.isdir(stress.DEFAULT_TUNED_DIR):
         tuned_dir = stress.DEFAULT_TUNED_DIR
     gain_sets = stress.load_gain_sets(args.controllers.split(","), tuned_dir)
+    if args.derivative_filter is not None:
+        gain_sets = stress.with_derivative_filter(gain_sets, args.derivative_filter)
     substeps = stress.parse_substeps(args.substeps)
     effects = [e.strip() for e in args.effects.split(",") if e.strip()]
     seeds = list(range(args.seed, args.seed + args.seeds))
@@ -167,6 +169,14 @@ def register(sub):
         default="50,100",
         help="plant substeps per 1 ms (comma-separated; the worst counts). Default: the "
         "SPEC 10 judge's 50,100; a smaller value is a cheaper, non-judge setting",
+    )
+    p.add_argument(
+        "--derivative-filter",
+        type=positive_float("--derivative-filter"),
+        default=None,
+        metavar="WD",
+        help="also run every PID / PID+DOB gain set with its derivative low-pass filtered at "
+        "WD rad/s (the remedy; label +DfWD)",
     )
     p.add_argument("--seed", type=_number("seed", True), default=0, help=SEED_HELP)
     p.add_argument(

@@ -48,9 +48,10 @@ CHUNK = 128  # runs per compiled chunk (a multiple of 16 and of the device count
 
 class GainSet(NamedTuple):
     controller: str
-    label: str  # "paper" or "tuned"
+    label: str  # "paper" or "tuned", + "+Df<wd>" with a derivative filter
     gains: dict
     source: str
+    options: tuple = ()  # controller options as (name, value) pairs (e.g. derivative_filter)
 
 
 class BenchmarkRun(NamedTuple):
@@ -81,6 +82,19 @@ def parse_substeps(text: str) -> tuple[int, ...]:
             f"--substeps must be a comma-separated list of integers >= 1; got {text!r}"
         )
     return tuple(dict.fromkeys(values))
+
+
+def with_derivative_filter(sets: Sequence[GainSet], wd: float) -> list[GainSet]:
+    """``sets`` plus, for every PID / PID+DOB set, the same gains with the derivative low-pass
+    filter of bandwidth ``wd`` rad/s (the remedy of docs/realism.md)."""
+    if not (math.isfinite(wd) and wd > 0):
+        raise ValidationError(f"--derivative-filter must be finite and > 0 (rad/s); got {wd!r}")
+    out = list(sets)
+    for gs in sets:
+        if "derivative_filter" in CONTROLLERS[gs.controller].cli_options:
+            label = f"{gs.label}+Df{wd:g}"
+            out.append(gs._replace(label=label, options=(("derivative_filter", float(wd)),)))
+    return out
 
 
 def load_gain_sets(controllers: Sequence[str], tuned_dir: str | None) -> list[GainSet]:
@@ -206,11 +220,13 @@ def run_stress(
         plants, index = _plan(variants, seeds, runs)
         stacked = stack_plants(plants)
         scen_all = stack_scenarios([r.scenario for r in runs], duration)
-        by_controller: dict[str, list[GainSet]] = {}
+        groups: dict[tuple, list[GainSet]] = {}
         for gs in gain_sets:
-            by_controller.setdefault(gs.controller, []).append(gs)
-        for name, sets in by_controller.items():
-            controller = make_controller(name)
+            key = (gs.controller, tuple(sorted(gs.options)))
+            groups.setdefault(key, []).append(gs)
+        for (name, options), sets in groups.items():
+            controller = make_controller(name, **dict(options))
+            controller.check_gains(controller.default_gains(), 1e-3)
             n_p = len(plants)
             # run layout: gain set-major, then plant entry (variant, seed, run)
             set_idx = np.repeat(np.arange(len(sets)), n_p)
@@ -227,7 +243,7 @@ def run_stress(
             per_s = {}
             for s in substeps:
                 config = SimConfig(substeps=s, friction="exact", vmax=BENCHMARK_VMAX)
-                label = f"{name} S={s}"
+                label = f"{name}{''.join(f' {k}={v:g}' for k, v in options)} S={s}"
                 per_s[s] = _evaluate(
                     controller, gains_rows, scen, ratios, plant_rows, config, mesh, log, label
                 )
@@ -247,7 +263,7 @@ def run_stress(
             "effects": list(effects),
             "rig": dict(RIG),
             "tuned_dir": tuned_dir,
-            "gain_sets": [gs._asdict() for gs in gain_sets],
+            "gain_sets": [{**gs._asdict(), "options": dict(gs.options)} for gs in gain_sets],
             "judge": bool(float64 and tuple(substeps) == JUDGE_SUBSTEPS and duration == 15.0),
         },
         "rows": rows,

@@ -30,7 +30,8 @@ def _series(result):
 
 def plot_stress(result, path):
     """Worst-case IAE vs level, one panel per effect (and one for nominal vs rig), one line
-    per controller and gain set (solid: paper gains, dashed: tuned); x marks a diverged
+    per controller and gain set (solid: paper gains, dashed: tuned; dotted / dash-dotted: the
+    same with the derivative filter); x marks a diverged
     setting (its IAE is only up to the divergence)."""
     series = _series(result)
     effects = [e for e in EFFECTS if any(e in s for s in series.values())]
@@ -41,7 +42,7 @@ def plot_stress(result, path):
     for ax, effect in zip(axes.flat, panels, strict=False):
         for (c, g), by_effect in series.items():
             color = CONTROLLERS[c].color
-            style = "-" if g == "paper" else "--"
+            style = {"paper": "-", "tuned": "--"}.get(g, ":" if g.startswith("paper") else "-.")
             nominal = by_effect.get("nominal", [])
             if effect == "rig":
                 rows = nominal + by_effect.get("rig", [])

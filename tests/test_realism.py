@@ -378,3 +378,57 @@ def test_realism_plants_lists_every_variant_seed_and_run():
     assert all(e.levels for e in EFFECTS.values())
     with pytest.raises(ValidationError, match="effect must be one of"):
         realism_variants(("latency",))
+
+
+# ------------------------------------------------------------ remedy: derivative filter
+def test_pid_derivative_filter_is_a_first_order_low_pass_of_the_difference():
+    """A ramp error e = k Ts: raw difference 1 from k = 1 on; the filtered one 1 - p^k with
+    p = 1 / (1 + Ts wd) (backward Euler of wd / (s + wd))."""
+    wd, ts = 80.0, 1e-3
+    gains = fj.PIDGains(kp=0.0, ki=0.0, kd=1.0)
+    for cls in (fj.PID, fj.PIDDOB):
+        ctrl = cls(derivative_filter=wd)
+        g = gains if cls is fj.PID else fj.PIDDOBGains(kp=0.0, ki=0.0, kd=1.0)
+        state = ctrl.init(g)
+        p = 1.0 / (1.0 + ts * wd)
+        for k in range(30):
+            r = (k * ts, 0.0, 0.0)
+            u, state, _ = ctrl.step(g, state, jnp.float64(0.0), r, ts)
+            pid = state if cls is fj.PID else state.pid
+            assert float(pid.d_filt) == pytest.approx(
+                1.0 - p**k if k else 0.0, rel=1e-12, abs=1e-15
+            )
+        if cls is fj.PID:
+            assert float(u) == pytest.approx(1.0 - p**29, rel=1e-12)
+    raw = fj.PID()
+    state = raw.init(gains)
+    for k in range(3):
+        u, state, _ = raw.step(gains, state, jnp.float64(0.0), (k * ts, 0.0, 0.0), ts)
+    assert float(u) == pytest.approx(1.0, rel=1e-12)  # wd = 0: the raw difference
+
+
+def test_derivative_filter_cuts_the_encoder_chatter_at_equal_iae():
+    plant = realistic_plant(encoder_counts=4096)
+    raw = fj.simulate(fj.PID(), None, "tracking", plant=plant).metrics
+    filt = fj.simulate(fj.PID(derivative_filter=50.0), None, "tracking", plant=plant).metrics
+    assert float(filt.rms_voltage) < 0.1 * float(raw.rms_voltage)
+    assert float(filt.tv_u) < 0.1 * float(raw.tv_u)
+    assert float(filt.iae) == pytest.approx(float(raw.iae), rel=0.01)
+
+
+def test_derivative_filter_is_differentiable_and_validated(capsys):
+    config = fj.SimConfig(friction="smooth")
+
+    def f(wd):
+        ctrl = fj.PID(derivative_filter=wd)
+        plant = realistic_plant(gauge_noise=1e-4, seed=2)
+        return fj.simulate(ctrl, None, SHORT, plant=plant, config=config).metrics.iae
+
+    ad = float(jax.grad(f)(jnp.float64(100.0)))
+    h = 1e-4
+    fd = (float(f(100.0 + h)) - float(f(100.0 - h))) / (2 * h)
+    assert ad != 0 and ad == pytest.approx(fd, rel=1e-4)
+    with pytest.raises(ValidationError, match="derivative_filter"):
+        fj.simulate(fj.PIDDOB(derivative_filter=-1.0), None, SHORT)
+    assert cli.main(["simulate", "--controller", "pid", "--derivative-filter", "-5"]) == 2
+    assert "derivative_filter" in capsys.readouterr().err

@@ -36,7 +36,7 @@ def test_rest_is_a_fixed_point_and_state_layout():
     np.testing.assert_array_equal(np.asarray(step(x)), np.asarray(x))
     loop = unravel(x)
     assert float(loop.inner.started) == 1.0 and float(loop.controller.pid.started) == 1.0
-    assert x.shape == (4 + 7 + 2,)
+    assert x.shape == (4 + 8 + 2,)  # plant, PID+DOB (PID with its derivative filter + 4), inner
 
 
 CONTROLLER_CASES = [

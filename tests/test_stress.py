@@ -127,6 +127,16 @@ def test_stress_bad_input():
     with pytest.raises(ValidationError, match="effect must be one of"):
         stress.run_stress(stress.load_gain_sets(["pid"], None), effects=("wind",))
     assert cli.main(["stress", "--out", "x.txt"]) == 2
+    with pytest.raises(ValidationError, match="--derivative-filter"):
+        stress.with_derivative_filter([], -1.0)
+    sets = stress.with_derivative_filter(
+        stress.load_gain_sets(["pid", "adrc", "pid-dob"], None), 40
+    )
+    assert [(g.controller, g.label) for g in sets][3:] == [
+        ("pid", "paper+Df40"),
+        ("pid-dob", "paper+Df40"),
+    ]
+    assert sets[3].options == (("derivative_filter", 40.0),)
 
 
 def _row(effect, level, n_div, c="pid", g="paper"):
