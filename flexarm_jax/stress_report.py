@@ -6,6 +6,7 @@ import datetime
 import os
 
 import matplotlib
+import matplotlib.transforms
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
@@ -28,58 +29,91 @@ def _series(result):
     return out
 
 
+def _panel_rows(by_effect, effect):
+    nominal = by_effect.get("nominal", [])
+    if effect == "rig":
+        rows = nominal + by_effect.get("rig", [])
+        return rows, np.arange(len(rows), dtype=float)
+    rows = by_effect.get(effect, [])
+    return rows, np.array([r["level"] for r in rows], float)
+
+
 def plot_stress(result, path):
-    """Worst-case IAE vs level, one panel per effect (and one for nominal vs rig), one line
-    per controller and gain set (solid: paper gains, dashed: tuned; dotted / dash-dotted: the
-    same with the derivative filter); x marks a diverged
-    setting (its IAE is only up to the divergence)."""
+    """One column per effect (and one for nominal vs the rig), one line per controller and gain
+    set (solid: paper gains, dashed: tuned; dotted / dash-dotted: the same with the derivative
+    filter). Top: worst-case IAE vs level over the settings where no run diverged (a diverged
+    setting's IAE is only up to the divergence, so not a score: a cross in its line's colour at
+    the top of the panel marks it). Bottom: the share of benchmark runs that diverged."""
     series = _series(result)
     effects = [e for e in EFFECTS if any(e in s for s in series.values())]
     panels = [*effects, "rig"] if any("rig" in s for s in series.values()) else effects
-    ncols = min(4, len(panels))
-    nrows = int(np.ceil(len(panels) / ncols))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 3.4 * nrows), squeeze=False)
-    for ax, effect in zip(axes.flat, panels, strict=False):
-        for (c, g), by_effect in series.items():
-            color = CONTROLLERS[c].color
-            style = {"paper": "-", "tuned": "--"}.get(g, ":" if g.startswith("paper") else "-.")
-            nominal = by_effect.get("nominal", [])
-            if effect == "rig":
-                rows = nominal + by_effect.get("rig", [])
-                x = np.arange(len(rows))
-            else:
-                rows = by_effect.get(effect, [])
-                x = np.array([r["level"] for r in rows], float)
+    ncols = len(panels)
+    fig, axes = plt.subplots(
+        2, ncols, figsize=(3.1 * ncols, 6.2), squeeze=False, height_ratios=(3, 2), sharex="col"
+    )
+    for col, effect in enumerate(panels):
+        ax, ax_div = axes[0, col], axes[1, col]
+        marks = matplotlib.transforms.blended_transform_factory(ax.transData, ax.transAxes)
+        finite = []
+        for i, ((c, g), by_effect) in enumerate(series.items()):
+            rows, x = _panel_rows(by_effect, effect)
             if not rows:
                 continue
-            y = np.array([r["worst_iae"] for r in rows], float)
+            color = CONTROLLERS[c].color
+            style = {"paper": "-", "tuned": "--"}.get(g, ":" if g.startswith("paper") else "-.")
+            label = f"{controller_label(c)} {g}"
             div = np.array([r["diverged"] for r in rows])
-            ax.plot(x, y, style, color=color, marker="o", ms=3, label=f"{controller_label(c)} {g}")
-            ax.plot(x[div], y[div], "x", color="k", ms=8, mew=2)
+            y = np.array([np.nan if d else r["worst_iae"] for r, d in zip(rows, div, strict=True)])
+            finite.extend(y[np.isfinite(y) & (y > 0)])
+            ax.plot(x, y, style, color=color, marker="o", ms=3, label=label)
+            yy = np.full(int(div.sum()), 0.97 - 0.025 * i)
+            ax.plot(x[div], yy, "x", color=color, ms=4, mew=1.2, transform=marks)
+            share = np.array([r["n_diverged"] / max(r["n_runs"], 1) for r in rows])
+            ax_div.plot(x, 100 * share, style, color=color, marker="o", ms=3)
+        if finite:
+            ax.set_yscale("log")
+            lo, hi = np.log10(min(finite)), np.log10(max(finite))
+            ax.set_ylim(10 ** (lo - 0.2), 10 ** (hi + 0.25 * max(hi - lo, 1.0) + 0.2))
+        else:
+            ax.set_yticks([])
+            ax.text(
+                0.5,
+                0.4,
+                "no setting\nwithout divergence",
+                transform=ax.transAxes,
+                ha="center",
+                fontsize=8,
+            )
         if effect == "rig":
-            ax.set_xticks([0, 1], ["nominal", "realistic rig"])
-            ax.set_title("combined realistic rig", fontsize=9)
+            ax.set_title("nominal vs realistic rig", fontsize=9)
+            ax_div.set_xticks([0, 1], ["nominal", "rig"])
         else:
             e = EFFECTS[effect]
             ax.set_title(e.label, fontsize=9)
-            ax.set_xlabel(f"{e.field} ({e.unit})")
+            ax_div.set_xlabel(f"{e.field} ({e.unit})", fontsize=8)
             if effect in LOG_X:
-                ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
-    for ax in axes.flat[len(panels) :]:
-        ax.axis("off")
-    axes.flat[0].set_ylabel("worst IAE over the benchmark (rad s)")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
+                ax_div.set_xscale("log")
+        ax_div.set_ylim(-5, 105)
+        for a in (ax, ax_div):
+            a.grid(True, which="both", alpha=0.3)
+            a.tick_params(labelsize=7)
+    axes[0, 0].set_ylabel("worst IAE, no run diverged (rad s)", fontsize=8)
+    axes[1, 0].set_ylabel("benchmark runs diverged (%)", fontsize=8)
+    handles, labels = [], []
+    for a in axes[0]:
+        for h, lab in zip(*a.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=8, frameon=False)
     s = result["settings"]
     fig.suptitle(
         "SPEC 10 benchmark under SPEC 11 effects (S = "
         + ", ".join(map(str, s["substeps"]))
-        + f", {'float64' if s['float64'] else 'float32'}; x: diverged)",
+        + f", {'float64' if s['float64'] else 'float32'}; x: a run diverged)",
         fontsize=10,
     )
-    fig.tight_layout(rect=(0, 0.08, 1, 0.96))
+    fig.subplots_adjust(left=0.04, right=0.99, top=0.9, bottom=0.2, wspace=0.3, hspace=0.12)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     savefig_atomic(fig, path, dpi=90)
     plt.close(fig)
