@@ -279,7 +279,7 @@ def sweep_cases(args):
     for name in controllers:
         per_controller[name] = CONTROLLERS[name]().make_gains(user_gains) if user_gains else None
     sm_options = {"eps": args.eps, "gain_law": args.gain_law, "surface": args.surface}
-    return make_cases(
+    cases = make_cases(
         controllers,
         scenarios,
         signs=signs,
@@ -289,6 +289,12 @@ def sweep_cases(args):
         plant=plant,
         duration=args.duration,
     )
+    wd = getattr(args, "derivative_filter", 0.0)
+    for i, case in enumerate(cases):  # the PID-family option of the listed controllers
+        if wd and "derivative_filter" in case.controller.cli_options:
+            ctrl = dataclasses.replace(case.controller, derivative_filter=wd)
+            cases[i] = dataclasses.replace(case, controller=ctrl)
+    return cases
 
 
 def _plot_sweep(result, path):
@@ -523,6 +529,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = build_parser().parse_args(argv)
+        args.argv = list(argv)  # the command line as given (for provenance in written docs)
         if getattr(args, "x64", False):
             import jax
 

@@ -134,7 +134,12 @@ def cmd_stress(args):
     print()
     print(stress.survival_text(result))
     if args.doc:
-        stress.write_doc(result, args.doc, plot, command=" ".join(["flexarm", *sys.argv[2:]]))
+        stress.write_doc(
+            result,
+            args.doc,
+            plot,
+            command=" ".join(["flexarm", *getattr(args, "argv", sys.argv[1:])]),
+        )
     print(json.dumps({"out": args.out, "plot": plot, "doc": args.doc, "wall_s": result["wall_s"]}))
 
 

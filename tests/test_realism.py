@@ -432,3 +432,27 @@ def test_derivative_filter_is_differentiable_and_validated(capsys):
         fj.simulate(fj.PIDDOB(derivative_filter=-1.0), None, SHORT)
     assert cli.main(["simulate", "--controller", "pid", "--derivative-filter", "-5"]) == 2
     assert "derivative_filter" in capsys.readouterr().err
+
+
+def test_sweep_with_controller_lists_takes_the_derivative_filter(capsys):
+    argv = [
+        "sweep",
+        "--controllers",
+        "pid,adrc",
+        "--duration",
+        "1.5",
+        "--encoder-counts",
+        "4096",
+        "--mass-ratios",
+        "1",
+        "--no-progress",
+        "--devices",
+        "1",
+    ]
+    out = []
+    for extra in ([], ["--derivative-filter", "50"]):
+        assert cli.main(argv + extra) == 0
+        out.append(json.loads(capsys.readouterr().out))
+    by = [{r["controller"]: r for r in rows} for rows in out]
+    assert by[1]["pid"]["tv_u"] < 0.5 * by[0]["pid"]["tv_u"]
+    assert by[1]["adrc"]["iae"] == by[0]["adrc"]["iae"]  # ADRC has no such option

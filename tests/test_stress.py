@@ -117,6 +117,7 @@ def test_stress_cli_writes_json_figure_and_doc(tmp_path, capsys):
     text = doc.read_text()
     assert "hand-written intro" in text and "hand-written outro" in text and "old" not in text
     assert stress.stress_table(result) in text
+    assert "Command: `flexarm stress --out " in text
 
 
 def test_stress_bad_input():
