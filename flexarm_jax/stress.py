@@ -381,6 +381,12 @@ def survival(result) -> dict:
 
 
 def survival_text(result) -> str:
+    """One line per gain set: the settings under which no benchmark run diverges."""
+    kept: dict[str, list[str]] = {}
+    for r in result["rows"]:
+        names = kept.setdefault(f"{r['controller']}/{r['gain_set']}", [])
+        if not r["diverged"]:
+            names.append(_short(r["effect"], r["level"]))
     lines = []
     for key, s in survival(result).items():
         c, g = key.split("/")
@@ -388,8 +394,9 @@ def survival_text(result) -> str:
         if s["survives_all"]:
             lines.append(f"- {who}: survives every setting (no run diverges).")
             continue
-        rig = "survives" if s["rig"] else "does not survive" if s["rig"] is not None else "-"
-        lines.append(f"- {who}: diverges under {', '.join(s['failed'])}; {rig} the realistic rig.")
+        ok = ", ".join(kept[key]) if kept[key] else "none"
+        rig = "yes" if s["rig"] else "no" if s["rig"] is not None else "-"
+        lines.append(f"- {who}: no run diverges under: {ok}. Survives the realistic rig: {rig}.")
     return "\n".join(lines)
 
 

@@ -71,6 +71,8 @@ def test_stress_rows_equal_independent_simulations(tmp_path):
     assert paper[("gauge_noise", 0.01)]["worst_iae"] != paper[("nominal", None)]["worst_iae"]
     table = stress.stress_table(result)
     assert table.count("\n") == 3 and "| ADRC | tuned |" in table
+    text = stress.survival_text(result).splitlines()
+    assert len(text) == 2 and text[1].startswith("- ADRC, tuned gains: ")
     summary = stress.survival(result)
     assert set(summary) == {"adrc/paper", "adrc/tuned"}
     for key, s in summary.items():
