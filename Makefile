@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint format tune tune-compare reproduce bench clean
+.PHONY: venv test lint format tune tune-compare tune-rig reproduce bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ tune: $(STAMP)
 
 tune-compare: $(STAMP)
 	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --out results/tune-compare --doc docs/tuning_results.md
+
+tune-rig: $(STAMP)
+	$(PY) optimize/tune_gains.py --config optimize/rig.toml --out results/tune-rig
+	$(VENV)/bin/flexarm stress --tuned results/tune-rig --out results/tune-rig/stress.json --plot results/tune-rig/stress.png
 
 reproduce: $(STAMP)
 	$(VENV)/bin/flexarm reproduce --out docs --preset both

@@ -23,7 +23,9 @@ from flexarm_jax.tuning.evaluate import (
     Budget,
     Case,
     Model,
+    benchmark_cases,
     evaluate,
+    realism_cases,
     worst_score,
 )
 from flexarm_jax.tuning.judge import judge
@@ -252,6 +254,40 @@ def test_global_search_injects_the_natural_gradient_step_at_the_mean():
         d = pipeline.gradient_direction(ctx, x0, 0) * width  # same (seed, step): same copies
         cos[gradient] = first @ d / (np.linalg.norm(first) * np.linalg.norm(d))
     assert cos[True] > 0.999 and abs(cos[False]) < 0.99
+
+
+def test_realism_scenarios_join_the_benchmark_with_common_noise():
+    """``[benchmark] realism``: every benchmark run again under each effect level (noisy ones
+    per seed, run r on noise stream r); a neutral realism case equals the nominal run, and a
+    delayed one does not."""
+    config = config_from_dict(
+        {**TINY, "targets": ["pid"], "benchmark": {**TINY["benchmark"], "realism": ["rig"]}}
+    )
+    ctx = pipeline.Context(config, "pid", 0, None, lambda s: None)
+    nominal = [c for c in ctx.cases if not c.realism]
+    rig = [c for c in ctx.cases if c.realism]
+    assert len(nominal) == 3 and len(rig) == 3  # one seed
+    assert [dict(c.realism)["stream"] for c in rig] == [0, 1, 2]
+    assert all("realistic rig" in c.label for c in rig)
+    seeds = config_from_dict(
+        {"benchmark": {"realism": ["gauge_noise", "delay_samples"], "realism_seeds": 2}}
+    )
+    cases = benchmark_cases(seeds.benchmark.mass_ratios, True)
+    extra = realism_cases(cases, ["gauge_noise", "delay_samples"], 2)
+    assert len(extra) == 6 * (3 * 2 + 3)  # noise levels x seeds + delay levels (no noise)
+    space = GainSpace.default("pid")
+    model = Model(substeps=2, x64=True)
+    neutral = tuple(c._replace(realism=(("seed", 3), ("stream", 1))) for c in CASES)
+    delayed = tuple(c._replace(realism=(("delay_samples", 5),)) for c in CASES)
+    m = [
+        evaluate(space, space.encode()[None], cs, model, duration=SHORT)
+        for cs in (CASES, neutral, delayed)
+    ]
+    # (to rounding: the nominal path folds the paper plant in as constants)
+    np.testing.assert_allclose(m[1].iae, m[0].iae, rtol=1e-12)
+    assert np.all(np.abs(m[2].iae - m[0].iae) > 1e-6)
+    with pytest.raises(ConfigError, match="realism"):
+        config_from_dict({"benchmark": {"realism": ["wind"]}})
 
 
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_path):

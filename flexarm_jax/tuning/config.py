@@ -13,7 +13,10 @@ import tomllib
 from typing import Any
 
 from ..controllers import GAIN_RANGES
+from ..realism import EFFECTS as REALISM_EFFECTS
 from .targets import GainSpace, target_names
+
+REALISM_CHOICES = (*REALISM_EFFECTS, "rig")
 
 
 class ConfigError(ValueError):
@@ -36,6 +39,13 @@ class BenchmarkConfig:
     mass_ratios: tuple = _f((0.1, 0.3, 1.0, 4.0, 18.0), 1e-3, 1e3, lo_open=True, kind="floats")
     varying_mass: bool = _f(True, kind="bool")
     vmax: float = _f(10.0, 0.0, 1e6, lo_open=True, doc="voltage limit, V")
+    realism: tuple = _f(
+        (),
+        kind="strs",
+        choices=REALISM_CHOICES,
+        doc="SPEC 11 effects added as scenarios (each at its stress levels; rig: combined)",
+    )
+    realism_seeds: int = _f(1, 1, 64, kind="int", doc="noise seeds of the noisy realism runs")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -31,13 +31,18 @@ DIVERGED_PENALTY = 100.0
 
 class Case(NamedTuple):
     """One run: a scenario at a tip-mass ratio, on a plant whose stiffness c, motor inertia J
-    and Coulomb friction are scaled (1 = nominal; the inner loop sees the same plant)."""
+    and Coulomb friction are scaled (1 = nominal; the inner loop sees the same plant), with
+    optional SPEC 11 realism: ``realism`` is a sorted tuple of (option, value) pairs of
+    `realism.realistic_plant` (sensors, delay, mismatch of the true plant, noise seed and
+    stream); empty = ideal sensors, no delay, the plant the controllers know."""
 
     scenario: str
     mass_ratio: float = 1.0
     stiffness: float = 1.0
     inertia: float = 1.0
     friction: float = 1.0
+    realism: tuple = ()
+    realism_label: str = ""
 
     @property
     def label(self) -> str:
@@ -47,7 +52,13 @@ class Case(NamedTuple):
         scales = (self.stiffness, self.inertia, self.friction)
         if scales != (1.0, 1.0, 1.0):
             base += " (c x{:.3g}, J x{:.3g}, Fc x{:.3g})".format(*scales)
+        if self.realism:
+            base += f" [{self.realism_label or 'realism'}]"
         return base
+
+    @property
+    def nominal(self) -> bool:
+        return self[2:5] == (1.0, 1.0, 1.0) and not self.realism
 
 
 def benchmark_cases(mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True):
@@ -61,13 +72,35 @@ def benchmark_cases(mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True):
 def jittered_cases(cases, copies: int, spread: float, seed: int):
     """``copies`` jittered copies of each case: mass ratio, c, J and Coulomb friction each
     scaled by an independent factor uniform in [1 - spread, 1 + spread] (fixed by the seed, so
-    every gain set meets the same copies: common random numbers)."""
+    every gain set meets the same copies: common random numbers); realism is kept."""
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(copies):
         for c in cases:
             f = 1.0 + spread * rng.uniform(-1.0, 1.0, 4)
-            out.append(Case(c.scenario, c.mass_ratio * f[0], f[1], f[2], f[3]))
+            out.append(
+                c._replace(
+                    mass_ratio=c.mass_ratio * f[0], stiffness=f[1], inertia=f[2], friction=f[3]
+                )
+            )
+    return tuple(out)
+
+
+def realism_cases(cases, effects, seeds: int):
+    """The SPEC 11 realism scenarios of ``effects`` (`realism.EFFECTS` names, each at every
+    stress level, or "rig": the combined realistic rig) for each benchmark case and each of
+    ``seeds`` noise seeds: case r of seed s draws noise stream r of seed s, the same for every
+    gain set (common random numbers)."""
+    from ..realism import realism_variants
+
+    out = []
+    for v in realism_variants(tuple(effects), nominal=False):
+        noisy = any(k == "gauge_noise" and x for k, x in v.options.items())
+        for s in range(seeds if noisy else 1):
+            for r, c in enumerate(cases):
+                opts = {**v.options, "seed": s, "stream": r}
+                label = v.label + (f", seed {s}" if noisy and seeds > 1 else "")
+                out.append(c._replace(realism=tuple(sorted(opts.items())), realism_label=label))
     return tuple(out)
 
 
@@ -124,7 +157,8 @@ class Budget:
 
 
 def case_arrays(cases, duration: float, plant: PlantParams = PAPER_PLANT):
-    """(scenario pytree (R,), mass ratios (R,), PlantParams with leaves (R,)) as NumPy."""
+    """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: PlantParams,
+    or, if any case has realism, a stacked `realism.RealisticPlant` around them."""
     scen = stack_scenarios([c.scenario for c in cases], duration)
     ratios = np.array([c.mass_ratio for c in cases], float)
     scale = {
@@ -134,7 +168,17 @@ def case_arrays(cases, duration: float, plant: PlantParams = PAPER_PLANT):
     }
     fields = {f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)}
     leaves = {k: np.full(len(cases), float(v)) * scale.get(k, 1.0) for k, v in fields.items()}
-    return scen, ratios, PlantParams(**leaves)
+    if not any(c.realism for c in cases):
+        return scen, ratios, PlantParams(**leaves)
+    from ..realism import realistic_plant, stack_plants
+
+    plants = [
+        realistic_plant(
+            PlantParams(**{k: float(v[i]) for k, v in leaves.items()}), **dict(c.realism)
+        )
+        for i, c in enumerate(cases)
+    ]
+    return scen, ratios, stack_plants(plants)
 
 
 @contextlib.contextmanager
@@ -197,7 +241,7 @@ def evaluate(
     t0 = time.perf_counter()
     with precision(model.x64):
         dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
-        nominal = all(c[2:] == (1.0, 1.0, 1.0) for c in cases)
+        nominal = all(c.nominal for c in cases)
         fn = _flat_fn(space, model, mesh, nominal)
         size = round_up(min(chunk, bucket(n)), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
@@ -207,7 +251,7 @@ def evaluate(
             idx = np.arange(start, min(start + size, n))
             pad = np.concatenate([idx, np.full(size - idx.size, idx[-1])])
             batched = jax.tree.map(
-                lambda x: jnp.asarray(x, dtype),
+                lambda x: as_float(x, dtype),
                 (
                     thetas[set_idx[pad]],
                     jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], scen),
@@ -223,6 +267,13 @@ def evaluate(
     if budget is not None:
         budget.add(stage, n, time.perf_counter() - t0)
     return metrics
+
+
+def as_float(x, dtype):
+    """A JAX array of ``x``: floating leaves in ``dtype``; integer leaves (realism's seeds,
+    streams, delays) keep their type."""
+    x = np.asarray(x)
+    return jnp.asarray(x, dtype) if x.dtype.kind == "f" else jnp.asarray(x)
 
 
 def bucket(n: int) -> int:

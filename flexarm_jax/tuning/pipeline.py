@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from .evaluate import Budget, benchmark_cases, distinct_best, fmt
+from .evaluate import Budget, benchmark_cases, distinct_best, fmt, realism_cases
 from .judge import judge, judge_runs
 from .margin import MarginObjective
 from .polish import PolishState, init_polish, minimax_direction, polish_step, smoothed_gradients
@@ -36,6 +36,7 @@ class Context:
         self.space = config.gains[target]
         b = config.benchmark
         self.cases = benchmark_cases(b.mass_ratios, b.varying_mass)
+        self.cases += realism_cases(self.cases, b.realism, b.realism_seeds)
         self.kw = {"vmax": b.vmax, "duration": b.duration, "mesh": mesh}
         self.budget = Budget()
         self.margin = MarginObjective(

@@ -38,7 +38,7 @@ import numpy as np
 
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import _simulate
-from .evaluate import Budget, Model, bucket, case_arrays
+from .evaluate import Budget, Model, as_float, bucket, case_arrays
 from .targets import GainSpace, build_controller
 
 
@@ -89,7 +89,7 @@ def smoothed_gradients(
     pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
     batched = jax.tree.map(
-        lambda x: jnp.asarray(np.asarray(x)[pad], dtype), (theta, scen, ratios, plant)
+        lambda x: as_float(np.asarray(x)[pad], dtype), (theta, scen, ratios, plant)
     )
     t0 = time.perf_counter()
     loss, grad = fn((jnp.asarray(cfg.eps, dtype),), batched)
