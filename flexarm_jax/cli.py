@@ -17,10 +17,16 @@ from .errors import ValidationError
 from .io import write_atomic
 from .params import FRICTION_MODES
 from .plant import PLANTS
+from .realism_cli import add_realism_options, wrap_plant
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
-SUBCOMMAND_MODULES = ("flexarm_jax.cli", "flexarm_jax.reproduce", "flexarm_jax.tune_cli")
+SUBCOMMAND_MODULES = (
+    "flexarm_jax.cli",
+    "flexarm_jax.reproduce",
+    "flexarm_jax.tune_cli",
+    "flexarm_jax.realism_cli",
+)
 
 TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
 
@@ -99,6 +105,13 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument(
         "--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2"
     )
+    p.add_argument(
+        "--derivative-filter",
+        type=float,
+        default=0.0,
+        metavar="WD",
+        help="PID / PID+DOB: low-pass bandwidth of the derivative, rad/s (0 = raw difference)",
+    )
     p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
@@ -106,6 +119,7 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
     p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
     p.add_argument("--x64", action="store_true", help="simulate in float64")
+    add_realism_options(p)
 
 
 def add_mass_ratio_options(p: argparse.ArgumentParser):
@@ -129,11 +143,12 @@ def declared_options(cls, args) -> dict:
 
 
 def build_plant(args):
-    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio)."""
+    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio), wrapped
+    in a `realism.RealisticPlant` when a realism option (SPEC 11) is not neutral."""
     from .plant import make_plant
 
     name = getattr(args, "plant", "flexible-link")
-    return make_plant(name, **declared_options(PLANTS[name], args))
+    return wrap_plant(make_plant(name, **declared_options(PLANTS[name], args)), args)
 
 
 def build_model(args):
@@ -264,7 +279,7 @@ def sweep_cases(args):
     for name in controllers:
         per_controller[name] = CONTROLLERS[name]().make_gains(user_gains) if user_gains else None
     sm_options = {"eps": args.eps, "gain_law": args.gain_law, "surface": args.surface}
-    return make_cases(
+    cases = make_cases(
         controllers,
         scenarios,
         signs=signs,
@@ -274,6 +289,12 @@ def sweep_cases(args):
         plant=plant,
         duration=args.duration,
     )
+    wd = getattr(args, "derivative_filter", 0.0)
+    for i, case in enumerate(cases):  # the PID-family option of the listed controllers
+        if wd and "derivative_filter" in case.controller.cli_options:
+            ctrl = dataclasses.replace(case.controller, derivative_filter=wd)
+            cases[i] = dataclasses.replace(case, controller=ctrl)
+    return cases
 
 
 def _plot_sweep(result, path):
@@ -508,6 +529,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         args = build_parser().parse_args(argv)
+        args.argv = list(argv)  # the command line as given (for provenance in written docs)
         if getattr(args, "x64", False):
             import jax
 
