@@ -41,15 +41,7 @@ def parse_args(argv=None):
     q = args.quick
 
     def ints(text, default):
-        if text is None:
-            return default
-        try:
-            vals = [int(x) for x in text.split(",") if x.strip()]
-        except ValueError:
-            vals = []
-        if not vals or min(vals) < 1:
-            p.error(f"expected comma-separated integers >= 1; got {text!r}")
-        return vals
+        return bench.comma_ints(p, text, default)
 
     args.duration = args.duration or (0.2 if q else 15.0)
     args.batches = ints(args.batches, [1, 16] if q else [1, 1024, 16384, 65536, 262144, 10**6])

@@ -71,6 +71,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONTROLLER = SMADRC(sign="exact")
 
 
+def comma_ints(parser, text, default):
+    """Comma-separated integers >= 1 from an option (``default`` when not given)."""
+    if text is None:
+        return default
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        vals = []
+    if not vals or min(vals) < 1:
+        parser.error(f"expected comma-separated integers >= 1; got {text!r}")
+    return vals
+
+
 def _rel(a, b):
     a, b = np.asarray(a, float), np.asarray(b, float)
     rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
@@ -354,15 +367,7 @@ def parse_args(argv=None):
     q = args.quick
 
     def ints(text, default):
-        if text is None:
-            return default
-        try:
-            vals = [int(x) for x in text.split(",") if x.strip()]
-        except ValueError:
-            vals = []
-        if not vals or min(vals) < 1:
-            p.error(f"expected comma-separated integers >= 1; got {text!r}")
-        return vals
+        return comma_ints(p, text, default)
 
     args.duration = args.duration or (1.5 if q else 15.0)
     if not (math.isfinite(args.duration) and args.duration > 0):

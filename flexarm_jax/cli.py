@@ -75,6 +75,16 @@ def positive_int(name):
     return int_at_least(name, 1)
 
 
+def add_devices_option(p, what: str = "XLA CPU devices"):
+    """``--devices N`` (the commands that use every core by default; 1 turns sharding off)."""
+    p.add_argument(
+        "--devices",
+        type=int_at_least("--devices", 1),
+        default=None,
+        help=f"{what} (default: one per core; 1 turns it off)",
+    )
+
+
 def parse_gains(text: str) -> dict:
     """'wc=5,wo=40' -> {'wc': 5.0, 'wo': 40.0}."""
     gains = {}
@@ -470,12 +480,7 @@ def register(sub):
     p.add_argument(
         "--chunk-size", type=positive_int("--chunk-size"), default=4096, help="runs per chunk"
     )
-    p.add_argument(
-        "--devices",
-        type=positive_int("--devices"),
-        default=None,
-        help="XLA devices to shard over (default: one per core; 1 turns sharding off)",
-    )
+    add_devices_option(p, "XLA devices to shard over")
     p.add_argument(
         "--distributed", action="store_true", help="jax.distributed.initialize() (auto-detect)"
     )

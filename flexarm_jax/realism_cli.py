@@ -144,7 +144,7 @@ def cmd_stress(args):
 
 
 def register(sub):
-    from .cli import int_at_least, positive_float
+    from .cli import add_devices_option, int_at_least, positive_float
     from .controllers import CONTROLLERS
     from .stress import DEFAULT_TUNED_DIR, STRESS_CONTROLLERS
 
@@ -194,12 +194,7 @@ def register(sub):
         "--duration", type=positive_float("--duration"), default=15.0, help="scenario length, s"
     )
     p.add_argument("--float32", action="store_true", help="cheaper, non-judge precision")
-    p.add_argument(
-        "--devices",
-        type=int_at_least("--devices", 1),
-        default=None,
-        help="XLA CPU devices (default: one per core)",
-    )
+    add_devices_option(p, "XLA CPU devices")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="default: OUT with .png")
     p.add_argument("--doc", default=None, metavar="FILE.md", help="also write this markdown page")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

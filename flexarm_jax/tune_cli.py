@@ -34,7 +34,7 @@ def use_all_cores(n: int | None = None):
 
 
 def add_arguments(p: argparse.ArgumentParser):
-    from .cli import int_at_least
+    from .cli import add_devices_option, int_at_least
     from .tuning.targets import target_names
 
     p.add_argument("--out", default=None, help="output folder (default results/tune)")
@@ -63,12 +63,7 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
     p.add_argument("--duration", type=float, default=None, help="scenario length, s")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
-    p.add_argument(
-        "--devices",
-        type=int_at_least("--devices", 1),
-        default=None,
-        help="XLA CPU devices (default: one per core)",
-    )
+    add_devices_option(p, "XLA CPU devices")
     p.add_argument(
         "--compare",
         action="store_true",

@@ -205,7 +205,7 @@ def cmd_reproduce(args):
 
 
 def register(sub):
-    from ..cli import int_at_least, positive_float
+    from ..cli import add_devices_option, positive_float
 
     p = sub.add_parser(
         "reproduce",
@@ -231,10 +231,5 @@ def register(sub):
         "else report.md)",
     )
     p.add_argument("--float32", action="store_true", help="simulate in float32 (default float64)")
-    p.add_argument(
-        "--devices",
-        type=int_at_least("--devices", 1),
-        default=None,
-        help="XLA devices to split the runs over (default: one per core; 1 turns it off)",
-    )
+    add_devices_option(p, "XLA devices to split the runs over")
     p.set_defaults(func=cmd_reproduce)
