@@ -38,7 +38,7 @@ tune-compare: $(STAMP)
 
 tune-rig: $(STAMP)
 	$(PY) optimize/tune_gains.py --config optimize/rig.toml --out results/tune-rig
-	$(VENV)/bin/flexarm stress --tuned results/tune-rig --out results/tune-rig/stress.json --plot results/tune-rig/stress.png
+	$(VENV)/bin/flexarm stress --tuned $$(test -d results/tune && echo results/tune,)results/tune-rig --out results/tune-rig/stress.json --plot results/tune-rig/stress.png
 
 reproduce: $(STAMP)
 	$(VENV)/bin/flexarm reproduce --out docs --preset both

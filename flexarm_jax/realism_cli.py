@@ -101,9 +101,9 @@ def cmd_stress(args):
         raise ValidationError(f"--out must end in .json; got {args.out!r}")
     if args.plot and not args.plot.endswith(".png"):
         raise ValidationError(f"--plot must end in .png; got {args.plot!r}")
-    tuned_dir = args.tuned
+    tuned_dir = None if args.tuned is None else [d for d in args.tuned.split(",") if d]
     if tuned_dir is None and os.path.isdir(stress.DEFAULT_TUNED_DIR):
-        tuned_dir = stress.DEFAULT_TUNED_DIR
+        tuned_dir = [stress.DEFAULT_TUNED_DIR]
     gain_sets = stress.load_gain_sets(args.controllers.split(","), tuned_dir)
     if args.derivative_filter is not None:
         gain_sets = stress.with_derivative_filter(gain_sets, args.derivative_filter)
@@ -158,7 +158,13 @@ def register(sub):
         "levels and under the combined realistic rig. Prints a table, writes JSON and a figure.",
     )
     p.add_argument("--out", required=True, metavar="FILE.json")
-    p.add_argument("--tuned", default=None, metavar="DIR", help="tuned_<controller>.json files")
+    p.add_argument(
+        "--tuned",
+        default=None,
+        metavar="DIR[,DIR...]",
+        help="folders of tuned_<controller>.json files (several: e.g. nominal- and "
+        "realism-tuned; the first is labelled 'tuned', the others 'tuned (<folder>)')",
+    )
     p.add_argument(
         "--controllers",
         default=",".join(STRESS_CONTROLLERS),

@@ -97,9 +97,15 @@ def with_derivative_filter(sets: Sequence[GainSet], wd: float) -> list[GainSet]:
     return out
 
 
-def load_gain_sets(controllers: Sequence[str], tuned_dir: str | None) -> list[GainSet]:
+def load_gain_sets(controllers: Sequence[str], tuned_dir) -> list[GainSet]:
     """The paper gains of each controller and, from ``tuned_dir/tuned_<name>.json`` (its
-    ``"gains"`` dict) where that file exists, the tuned gains."""
+    ``"gains"`` dict) where that file exists, the tuned gains. ``tuned_dir`` may be a list of
+    folders (e.g. nominal-tuned and realism-tuned): the first one's sets are labelled
+    ``tuned``, the others' ``tuned (<folder name>)``."""
+    dirs = [] if tuned_dir is None else [tuned_dir] if isinstance(tuned_dir, str) else tuned_dir
+    for d in dirs:
+        if not os.path.isdir(d):
+            raise ValidationError(f"--tuned: {d!r} is not a directory")
     out = []
     for name in controllers:
         name = name.strip()
@@ -107,22 +113,22 @@ def load_gain_sets(controllers: Sequence[str], tuned_dir: str | None) -> list[Ga
             raise ValidationError(f"--controllers: {name!r} is not one of {', '.join(CONTROLLERS)}")
         ctrl = make_controller(name)
         out.append(GainSet(name, "paper", ctrl.default_gains()._asdict(), "SPEC 1"))
-        if tuned_dir is None:
-            continue
-        if not os.path.isdir(tuned_dir):
-            raise ValidationError(f"--tuned: {tuned_dir!r} is not a directory")
-        path = os.path.join(tuned_dir, f"tuned_{name}.json")
-        if not os.path.exists(path):
-            continue
-        try:
-            with open(path) as f:
-                gains = json.load(f)["gains"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ValidationError(f"--tuned: {path} has no readable 'gains' dict ({exc})") from None
-        known = {k: float(v) for k, v in gains.items() if k in ctrl.gain_names}
-        gains = ctrl.make_gains(known)
-        ctrl.check_gains(gains, 1e-3)
-        out.append(GainSet(name, "tuned", gains._asdict(), path))
+        for i, d in enumerate(dirs):
+            path = os.path.join(d, f"tuned_{name}.json")
+            if not os.path.exists(path):
+                continue
+            try:
+                with open(path) as f:
+                    gains = json.load(f)["gains"]
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValidationError(
+                    f"--tuned: {path} has no readable 'gains' dict ({exc})"
+                ) from None
+            known = {k: float(v) for k, v in gains.items() if k in ctrl.gain_names}
+            gains = ctrl.make_gains(known)
+            ctrl.check_gains(gains, 1e-3)
+            label = "tuned" if i == 0 else f"tuned ({os.path.basename(os.path.normpath(d))})"
+            out.append(GainSet(name, label, gains._asdict(), path))
     return out
 
 

@@ -140,7 +140,7 @@ def generated_section(result, plot, command, doc_dir) -> str:
     s = result["settings"]
     rel = os.path.relpath(plot, doc_dir)
     rig = ", ".join(f"{EFFECTS[k].option} {v:g}" for k, v in s["rig"].items())
-    tuned = [gs for gs in s["gain_sets"] if gs["label"] == "tuned"]
+    tuned = [gs for gs in s["gain_sets"] if gs["label"].startswith("tuned")]
     tuned_text = (
         "tuned gains from " + ", ".join(f"`{gs['source']}`" for gs in tuned)
         if tuned

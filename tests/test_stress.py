@@ -31,6 +31,24 @@ def _direct_worst(name, gains, options, seeds, substeps):
     return worst, diverged
 
 
+def test_several_tuned_folders_give_one_labelled_gain_set_each(tmp_path):
+    for folder, wc in (("tune", 3.0), ("tune-rig", 2.0)):
+        (tmp_path / folder).mkdir()
+        gains = {"wc": wc, "wo": 120.0, "bhat": 80.0}
+        (tmp_path / folder / "tuned_adrc.json").write_text(json.dumps({"gains": gains}))
+    dirs = [str(tmp_path / "tune"), str(tmp_path / "tune-rig")]
+    sets = stress.load_gain_sets(["adrc", "pid"], dirs)
+    assert [(g.controller, g.label) for g in sets] == [
+        ("adrc", "paper"),
+        ("adrc", "tuned"),
+        ("adrc", "tuned (tune-rig)"),
+        ("pid", "paper"),
+    ]
+    assert [g.gains["wc"] for g in sets[1:3]] == [3.0, 2.0]
+    with pytest.raises(ValidationError, match="--tuned"):
+        stress.load_gain_sets(["adrc"], [str(tmp_path / "missing")])
+
+
 def test_stress_rows_equal_independent_simulations(tmp_path):
     tuned = {"wc": 3.0, "wo": 120.0, "bhat": 80.0}
     (tmp_path / "tuned_adrc.json").write_text(json.dumps({"gains": tuned, "free": ["wc"]}))
