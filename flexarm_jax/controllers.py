@@ -158,6 +158,9 @@ class Controller(abc.ABC):
     default_bounds: ClassVar[dict] = {}
     # Gains the tuner leaves at their initial values unless asked (unused by the default law).
     frozen_by_default: tuple = ()
+    # Tuning targets "<name>-<suffix>" that also tune a traced option of the controller:
+    # suffix -> (option field, log-box bounds). E.g. PID's "df": its derivative filter.
+    option_targets: ClassVar[dict] = {}
     # Whether the controller has a discontinuous switching law with a tanh(s/eps) variant.
     has_switching_law: bool = False
 
@@ -267,6 +270,7 @@ class PID(Controller):
     gains_type = PIDGains
     cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {"kp": (0.01, 200.0), "ki": (0.01, 500.0), "kd": (1e-3, 10.0)}
+    option_targets: ClassVar[dict] = {"df": ("derivative_filter", (5.0, 5000.0))}
 
     def check_gains(self, gains, ts):
         _check_derivative_filter(self.derivative_filter)
@@ -296,6 +300,7 @@ class PIDDOB(Controller):
     gains_type = PIDDOBGains
     cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
+    option_targets: ClassVar[dict] = PID.option_targets
 
     def check_gains(self, gains, ts):
         """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter

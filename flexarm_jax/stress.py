@@ -113,22 +113,30 @@ def load_gain_sets(controllers: Sequence[str], tuned_dir) -> list[GainSet]:
             raise ValidationError(f"--controllers: {name!r} is not one of {', '.join(CONTROLLERS)}")
         ctrl = make_controller(name)
         out.append(GainSet(name, "paper", ctrl.default_gains()._asdict(), "SPEC 1"))
+        # the controller's own target, then its option targets (e.g. tuned_pid-df.json: the
+        # gains and the derivative filter tuned together)
+        files = [(f"tuned_{name}.json", "", None)] + [
+            (f"tuned_{name}-{suffix}.json", f"+{suffix}", field)
+            for suffix, (field, _) in type(ctrl).option_targets.items()
+        ]
         for i, d in enumerate(dirs):
-            path = os.path.join(d, f"tuned_{name}.json")
-            if not os.path.exists(path):
-                continue
-            try:
-                with open(path) as f:
-                    gains = json.load(f)["gains"]
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                raise ValidationError(
-                    f"--tuned: {path} has no readable 'gains' dict ({exc})"
-                ) from None
-            known = {k: float(v) for k, v in gains.items() if k in ctrl.gain_names}
-            gains = ctrl.make_gains(known)
-            ctrl.check_gains(gains, 1e-3)
-            label = "tuned" if i == 0 else f"tuned ({os.path.basename(os.path.normpath(d))})"
-            out.append(GainSet(name, label, gains._asdict(), path))
+            for file, tag, field in files:
+                path = os.path.join(d, file)
+                if not os.path.exists(path):
+                    continue
+                try:
+                    with open(path) as f:
+                        gains = json.load(f)["gains"]
+                    options = () if field is None else ((field, float(gains[field])),)
+                except (OSError, ValueError, KeyError, TypeError) as exc:
+                    raise ValidationError(
+                        f"--tuned: {path} has no readable 'gains' dict ({exc})"
+                    ) from None
+                known = {k: float(v) for k, v in gains.items() if k in ctrl.gain_names}
+                gains = ctrl.make_gains(known)
+                ctrl.check_gains(gains, 1e-3)
+                label = "tuned" if i == 0 else f"tuned ({os.path.basename(os.path.normpath(d))})"
+                out.append(GainSet(name, label + tag, gains._asdict(), path, options))
     return out
 
 

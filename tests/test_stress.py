@@ -36,6 +36,8 @@ def test_several_tuned_folders_give_one_labelled_gain_set_each(tmp_path):
         (tmp_path / folder).mkdir()
         gains = {"wc": wc, "wo": 120.0, "bhat": 80.0}
         (tmp_path / folder / "tuned_adrc.json").write_text(json.dumps({"gains": gains}))
+    pid_df = {"kp": 2.0, "ki": 3.0, "kd": 0.2, "derivative_filter": 40.0}
+    (tmp_path / "tune-rig" / "tuned_pid-df.json").write_text(json.dumps({"gains": pid_df}))
     dirs = [str(tmp_path / "tune"), str(tmp_path / "tune-rig")]
     sets = stress.load_gain_sets(["adrc", "pid"], dirs)
     assert [(g.controller, g.label) for g in sets] == [
@@ -43,8 +45,10 @@ def test_several_tuned_folders_give_one_labelled_gain_set_each(tmp_path):
         ("adrc", "tuned"),
         ("adrc", "tuned (tune-rig)"),
         ("pid", "paper"),
+        ("pid", "tuned (tune-rig)+df"),  # the pid-df target: gains and filter tuned together
     ]
     assert [g.gains["wc"] for g in sets[1:3]] == [3.0, 2.0]
+    assert sets[4].options == (("derivative_filter", 40.0),) and sets[4].gains["kd"] == 0.2
     with pytest.raises(ValidationError, match="--tuned"):
         stress.load_gain_sets(["adrc"], [str(tmp_path / "missing")])
 

@@ -107,8 +107,13 @@ def test_sobol_candidates_fill_the_box_and_start_with_the_initial_gains():
     assert not np.allclose(sobol_candidates(space, 100, seed=4)[1:], th[1:100])
 
 
-def test_forward_mode_gradient_matches_central_differences():
-    space = GainSpace.default("pid")
+@pytest.mark.parametrize("target", ["pid", "pid-df"])
+def test_forward_mode_gradient_matches_central_differences(target):
+    """Also for an option target: ``pid-df`` tunes PID's derivative filter (rad/s) too."""
+    space = GainSpace.default(target)
+    if target == "pid-df":
+        assert space.free[-1] == "derivative_filter"
+        space = GainSpace.default(target, initial={"derivative_filter": 100.0})
     cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2, "friction": "smooth"}})
     cfg = cfg.polish
     theta = space.encode()[None]

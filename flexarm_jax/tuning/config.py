@@ -14,7 +14,7 @@ from typing import Any
 
 from ..controllers import GAIN_RANGES
 from ..realism import EFFECTS as REALISM_EFFECTS
-from .targets import GainSpace, target_names
+from .targets import GainSpace, default_targets, target_names
 
 REALISM_CHOICES = (*REALISM_EFFECTS, "rig")
 
@@ -135,7 +135,7 @@ class JudgeConfig:
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
     seed: int = _f(0, 0, 2**31 - 1, kind="int")
-    targets: tuple = _f(target_names(), kind="strs", choices=target_names)
+    targets: tuple = _f(default_targets(), kind="strs", choices=target_names)
     benchmark: BenchmarkConfig = dataclasses.field(default_factory=BenchmarkConfig)
     screen: ScreenConfig = dataclasses.field(default_factory=ScreenConfig)
     margin: MarginConfig = dataclasses.field(default_factory=MarginConfig)

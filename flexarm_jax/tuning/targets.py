@@ -3,8 +3,9 @@
 A target's parameter vector theta holds log(gain) of its free gains. For a controller with a
 switching law (`Controller.has_switching_law`) there are two targets: ``<name>`` keeps the
 exact law (the deployed and judged law is the exact sign), and ``<name>-bl`` deploys the
-boundary-layer law tanh(s / eps) with ``eps`` a tuned gain (judged with its own eps). Nothing
-here names a specific controller.
+boundary-layer law tanh(s / eps) with ``eps`` a tuned gain (judged with its own eps). A
+controller's `option_targets` add ``<name>-<suffix>`` targets that also tune a traced option
+(PID's ``pid-df``: its derivative filter, rad/s). Nothing here names a specific controller.
 """
 
 from __future__ import annotations
@@ -21,30 +22,52 @@ EPS = "eps"
 
 
 def target_names() -> tuple[str, ...]:
-    """Every tunable target: each controller, plus ``<name>-bl`` for switching laws."""
+    """Every tunable target: each controller, plus ``<name>-bl`` for switching laws and
+    ``<name>-<suffix>`` for each of its `Controller.option_targets` (e.g. ``pid-df``)."""
     names = []
     for name, cls in CONTROLLERS.items():
         names.append(name)
         if cls.has_switching_law:
             names.append(name + BL_SUFFIX)
+        names.extend(f"{name}-{suffix}" for suffix in cls.option_targets)
     return tuple(names)
+
+
+def default_targets() -> tuple[str, ...]:
+    """What `make tune` tunes: each controller, plus ``<name>-bl`` (not the option targets)."""
+    return tuple(t for t in target_names() if _parse(t)[2] is None)
+
+
+def _parse(target: str):
+    """(controller name, boundary layer?, (option field, bounds) or None) of a target."""
+    if target not in target_names():
+        raise ValueError(f"target must be one of {', '.join(target_names())}; got {target!r}")
+    if target in CONTROLLERS:
+        return target, False, None
+    if target.endswith(BL_SUFFIX) and target[: -len(BL_SUFFIX)] in CONTROLLERS:
+        return target[: -len(BL_SUFFIX)], True, None
+    for name, cls in CONTROLLERS.items():
+        for suffix, option in cls.option_targets.items():
+            if target == f"{name}-{suffix}":
+                return name, False, option
+    raise AssertionError(target)
 
 
 def split_target(target: str) -> tuple[str, bool]:
     """(controller name, boundary layer?) of a target name."""
-    if target not in target_names():
-        raise ValueError(f"target must be one of {', '.join(target_names())}; got {target!r}")
-    if target.endswith(BL_SUFFIX) and target not in CONTROLLERS:
-        return target[: -len(BL_SUFFIX)], True
-    return target, False
+    name, bl, _ = _parse(target)
+    return name, bl
 
 
 def target_label(target: str) -> str:
-    """ "SM-ADRC (exact sign)", "SM-ADRC (boundary layer)", "PID", ..."""
-    name, bl = split_target(target)
+    """ "SM-ADRC (exact sign)", "SM-ADRC (boundary layer)", "PID", "PID (derivative filter
+    tuned)", ..."""
+    name, bl, option = _parse(target)
     cls = CONTROLLERS[name]
     if bl:
         return f"{cls.label} (boundary layer)"
+    if option:
+        return f"{cls.label} ({option[0].replace('_', ' ')} tuned)"
     return f"{cls.label} (exact sign)" if cls.has_switching_law else cls.label
 
 
@@ -67,7 +90,7 @@ class GainSpace:
     @classmethod
     def default(cls, target: str, free=None, bounds=None, initial=None) -> GainSpace:
         """The box of a target from its controller's declared bounds (overridable)."""
-        name, bl = split_target(target)
+        name, bl, option = _parse(target)
         ctrl = make_controller(name)
         values = dict(ctrl.default_gains()._asdict())
         box = dict(ctrl.default_bounds)
@@ -76,6 +99,10 @@ class GainSpace:
             values[EPS] = float(ctrl.eps)
             box[EPS] = tuple(ctrl.eps_bounds)
             names.append(EPS)
+        if option:  # starts at the box's top (e.g. the widest filter: nearly the raw law)
+            field, box_of_option = option
+            values[field], box[field] = float(box_of_option[1]), tuple(box_of_option)
+            names.append(field)
         missing = [n for n in names if n not in box]
         if missing:
             raise ValueError(
@@ -148,10 +175,12 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
     the exact switching law differentiated as tanh(s / smooth_eps). Boundary-layer targets
     always keep their own tanh law.
     """
-    name, bl = split_target(target)
+    name, bl, option = _parse(target)
     ctrl = make_controller(name)
     n = len(ctrl.gain_names)
     gains = ctrl.gains_type(*(vector[i] for i in range(n)))
+    if option:
+        ctrl = dataclasses.replace(ctrl, **{option[0]: vector[n]})
     if bl:
         ctrl = ctrl.smoothed(vector[n])
     elif law == "smooth" and ctrl.has_switching_law:
