@@ -86,12 +86,14 @@ def parse_substeps(text: str) -> tuple[int, ...]:
 
 def with_derivative_filter(sets: Sequence[GainSet], wd: float) -> list[GainSet]:
     """``sets`` plus, for every PID / PID+DOB set, the same gains with the derivative low-pass
-    filter of bandwidth ``wd`` rad/s (the remedy of docs/realism.md)."""
+    filter of bandwidth ``wd`` rad/s (the remedy of docs/realism.md); sets whose filter was
+    tuned with their gains (``pid-df`` targets) keep their own."""
     if not (math.isfinite(wd) and wd > 0):
         raise ValidationError(f"--derivative-filter must be finite and > 0 (rad/s); got {wd!r}")
     out = list(sets)
     for gs in sets:
-        if "derivative_filter" in CONTROLLERS[gs.controller].cli_options:
+        tuned_filter = "derivative_filter" in dict(gs.options)
+        if "derivative_filter" in CONTROLLERS[gs.controller].cli_options and not tuned_filter:
             label = f"{gs.label}+Df{wd:g}"
             out.append(gs._replace(label=label, options=(("derivative_filter", float(wd)),)))
     return out

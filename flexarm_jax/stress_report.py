@@ -142,7 +142,7 @@ def generated_section(result, plot, command, doc_dir) -> str:
     rig = ", ".join(f"{EFFECTS[k].option} {v:g}" for k, v in s["rig"].items())
     tuned = [gs for gs in s["gain_sets"] if gs["label"].startswith("tuned")]
     tuned_text = (
-        "tuned gains from " + ", ".join(f"`{gs['source']}`" for gs in tuned)
+        "tuned gains from " + ", ".join(dict.fromkeys(f"`{gs['source']}`" for gs in tuned))
         if tuned
         else "no tuned gain files found (paper gains only)"
     )
