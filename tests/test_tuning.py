@@ -32,7 +32,7 @@ from flexarm_jax.tuning.judge import judge
 from flexarm_jax.tuning.polish import minimax_direction, smoothed_gradients
 from flexarm_jax.tuning.run import CHECKPOINT, TuningInterrupted, run_tuning
 from flexarm_jax.tuning.screen import sobol_candidates
-from flexarm_jax.tuning.targets import GainSpace, target_names
+from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHORT = 2.5  # s: covers the start of the move (1 s) and the first mass change (2 s)
@@ -51,7 +51,10 @@ TINY = {
 
 
 def test_targets_include_a_boundary_layer_variant_with_eps_tuned():
-    assert target_names() == ("pid", "pid-dob", "adrc", "sm-adrc", "sm-adrc-bl")
+    assert default_targets() == ("pid", "pid-dob", "adrc", "sm-adrc", "sm-adrc-bl")
+    # option targets (a controller option tuned with the gains) exist but are not defaults
+    assert set(target_names()) - set(default_targets()) == {"pid-df", "pid-dob-df"}
+    assert config_from_dict({}).targets == default_targets()
     bl = GainSpace.default("sm-adrc-bl")
     assert bl.names[-1] == "eps" and "eps" in bl.free
     assert "eps" not in GainSpace.default("sm-adrc").names
