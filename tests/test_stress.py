@@ -49,6 +49,9 @@ def test_several_tuned_folders_give_one_labelled_gain_set_each(tmp_path):
     ]
     assert [g.gains["wc"] for g in sets[1:3]] == [3.0, 2.0]
     assert sets[4].options == (("derivative_filter", 40.0),) and sets[4].gains["kd"] == 0.2
+    # --derivative-filter adds a filtered copy of unfiltered PID sets only: a tuned filter stays
+    labels = [g.label for g in stress.with_derivative_filter(sets, 50.0) if g.controller == "pid"]
+    assert labels == ["paper", "tuned (tune-rig)+df", "paper+Df50"]
     with pytest.raises(ValidationError, match="--tuned"):
         stress.load_gain_sets(["adrc"], [str(tmp_path / "missing")])
 
