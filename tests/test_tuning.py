@@ -29,7 +29,13 @@ from flexarm_jax.tuning.evaluate import (
     worst_score,
 )
 from flexarm_jax.tuning.judge import judge
-from flexarm_jax.tuning.polish import minimax_direction, smoothed_gradients
+from flexarm_jax.tuning.polish import (
+    PolishState,
+    _halve,
+    _restart_converged,
+    minimax_direction,
+    smoothed_gradients,
+)
 from flexarm_jax.tuning.run import CHECKPOINT, TuningInterrupted, run_tuning
 from flexarm_jax.tuning.screen import sobol_candidates
 from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names
@@ -140,6 +146,33 @@ def test_minimax_direction_weights_the_worst_run():
     np.testing.assert_allclose(d[0], -np.array([1.0, 1.0]) / np.sqrt(2), atol=1e-6)
     _, w_hot = minimax_direction(losses, grads, tau=100.0)
     assert np.ptp(w_hot) < 0.01  # high temperature: about the mean
+
+
+def test_successive_halving_keeps_the_better_half_and_never_restarts_it():
+    cfg = load_config(overrides={"polish": {"halve_every": 2}}).polish
+    scores = np.array([5.0, 1.0, 7.0, 3.0, 2.0, 8.0, 4.0, 6.0])
+    state = PolishState(
+        np.arange(8.0)[:, None] * np.ones((1, 3)),
+        scores.copy(),
+        np.full(8, cfg.radius),
+        step=1,
+        queue=[[0.5, [9.0, 9.0, 9.0]]],
+    )
+    _halve(state, cfg)  # step 1: not a halving step
+    assert np.all(state.radius == cfg.radius)
+    state.step = 2
+    _halve(state, cfg)
+    active = np.nonzero(state.radius >= cfg.min_radius)[0]
+    assert sorted(active) == [1, 3, 4, 6]  # scores 1, 3, 2, 4
+    assert sorted(c[0] for c in state.converged) == [5.0, 6.0, 7.0, 8.0]
+    _restart_converged(state, cfg)  # the stopped ones are not converged: no restart
+    assert len(state.queue) == 1 and state.radius[0] < 0
+    state.radius[1] = cfg.min_radius / 2  # a survivor that converged is restarted
+    _restart_converged(state, cfg)
+    assert not state.queue and state.score[1] == 0.5 and state.radius[1] == cfg.radius
+    state.step = 4
+    _halve(state, cfg)  # 4 active -> 2; odd counts keep the larger half
+    assert np.count_nonzero(state.radius >= cfg.min_radius) == 2
 
 
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():

@@ -96,6 +96,9 @@ class PolishConfig:
     starts: int = _f(8, 1, 4096, kind="int", doc="candidates polished at a time")
     queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
     steps: int = _f(8, 0, 100000, kind="int")
+    halve_every: int = _f(
+        0, 0, 100000, kind="int", doc="every this many steps the worse half stops (0: never)"
+    )
     copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
     mass_spread: float = _f(0.0, 0.0, 0.9, doc="extra mass jitter of the copies (fraction)")

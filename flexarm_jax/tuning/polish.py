@@ -183,10 +183,23 @@ def init_polish(thetas, scores, cfg) -> PolishState:
     )
 
 
+def _halve(state: PolishState, cfg):
+    """Successive halving: after every ``halve_every`` steps the worse half of the candidates
+    still being polished (by margin score) stops (radius -1: recorded, not restarted), so the
+    later, finer steps go to the best basins."""
+    if not cfg.halve_every or state.step % cfg.halve_every:
+        return
+    active = np.nonzero(state.radius >= cfg.min_radius)[0]
+    worse = active[np.argsort(state.score[active], kind="stable")][(active.size + 1) // 2 :]
+    for k in worse:
+        state.converged.append([float(state.score[k]), state.theta[k].tolist()])
+        state.radius[k] = -1.0
+
+
 def _restart_converged(state: PolishState, cfg):
     """A candidate whose radius fell under ``min_radius`` is recorded and replaced by the next
     start in the queue (radius reset), so the budget keeps improving new basins."""
-    for k in np.nonzero(state.radius < cfg.min_radius)[0]:
+    for k in np.nonzero((state.radius >= 0.0) & (state.radius < cfg.min_radius))[0]:
         if not state.queue:
             break
         state.converged.append([float(state.score[k]), state.theta[k].tolist()])
@@ -257,6 +270,7 @@ def polish_step(
             state.radius[k] *= cfg.shrink
     _restart_converged(state, cfg)
     state.step += 1
+    _halve(state, cfg)
     state.history.append(
         {
             "step": state.step,
