@@ -27,6 +27,11 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
+# notebooks/NN_name.ipynb from their jupytext sources notebooks/NN_name.py (outputs stripped)
+.PHONY: notebooks
+notebooks: $(STAMP)
+	$(PY) notebooks/sync.py
+
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache results
 

@@ -15,8 +15,8 @@ EXPECTED = (
 )
 
 
-def _generator():
-    spec = importlib.util.spec_from_file_location("build_notebooks", NB_DIR / "build_notebooks.py")
+def _sync():
+    spec = importlib.util.spec_from_file_location("notebook_sync", NB_DIR / "sync.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -26,15 +26,54 @@ def test_all_notebooks_present():
     assert tuple(p.name for p in NOTEBOOKS) == EXPECTED
 
 
-def test_committed_notebooks_match_their_generator():
-    """notebooks/*.ipynb are written by notebooks/build_notebooks.py: edit it and rerun it."""
-    gen = _generator()
-    assert tuple(gen.NOTEBOOKS) == EXPECTED
-    for name in EXPECTED:
-        committed = (NB_DIR / name).read_text()
-        assert committed == gen.render(name), (
-            f"{name} differs from its source: run .venv/bin/python notebooks/build_notebooks.py"
+def test_every_notebook_has_its_percent_source():
+    """notebooks/NN_name.py (jupytext py:percent) is the source of NN_name.ipynb."""
+    sources = _sync().sources(NB_DIR)
+    assert tuple(p.with_suffix(".ipynb").name for p in sources) == EXPECTED
+    for path in sources:
+        text = path.read_text()
+        assert "format_name" not in text and "jupytext_version" not in text  # stable header
+        assert "\n# %% [markdown]\n" in text and "\n# %%\n" in text, path.name
+
+
+def test_committed_notebooks_match_their_sources():
+    """Each .ipynb is what notebooks/sync.py generates from its .py: edit the .py and rerun it."""
+    sync = _sync()
+    for path in sync.sources(NB_DIR):
+        committed = path.with_suffix(".ipynb").read_text()
+        assert committed == sync.render_ipynb(path), (
+            f"{path.with_suffix('.ipynb').name} differs from {path.name}: "
+            "run .venv/bin/python notebooks/sync.py (make notebooks)"
         )
+
+
+def test_sources_round_trip_through_the_notebooks():
+    """.py -> .ipynb -> .py is the identity (so sync.py --to-py after a Jupyter edit is safe)."""
+    sync = _sync()
+    for path in sync.sources(NB_DIR):
+        assert sync.render_py(path.with_suffix(".ipynb")) == path.read_text(), path.name
+
+
+def test_sync_detects_an_edited_source(tmp_path, capsys):
+    """A cell edited in the .py and not regenerated is caught (--check) and then rewritten."""
+    sync = _sync()
+    for path in sync.sources(NB_DIR):
+        (tmp_path / path.name).write_text(path.read_text())
+        (tmp_path / path.with_suffix(".ipynb").name).write_text(
+            path.with_suffix(".ipynb").read_text()
+        )
+    src = tmp_path / "02_gradient_tuning.py"
+    src.write_text(src.read_text().replace("\n# %%\n", "\n# %%\nx_edited = 1\n", 1))
+    assert sync.main(["--check", "--dir", str(tmp_path)]) == 1
+    assert "02_gradient_tuning.ipynb" in capsys.readouterr().out
+    assert sync.main(["--dir", str(tmp_path)]) == 0
+    assert sync.main(["--check", "--dir", str(tmp_path)]) == 0
+    import nbformat
+
+    nb = nbformat.read(tmp_path / "02_gradient_tuning.ipynb", as_version=4)
+    first_code = next(c for c in nb.cells if c.cell_type == "code")
+    assert first_code.source.startswith("x_edited = 1\n")
+    assert [c.id for c in nb.cells] == [f"nb02-{i:02d}" for i in range(len(nb.cells))]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
