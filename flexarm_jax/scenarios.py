@@ -323,10 +323,33 @@ def batchable_scenario(name: str, duration: float = 15.0) -> Scenario:
 
 def stack_scenarios(names, duration: float = 15.0) -> Scenario:
     """One Scenario whose leaves have a leading axis, entry i being `batchable_scenario(names[i])`
-    (NumPy leaves; cast to JAX's precision when used)."""
+    (NumPy leaves; cast to JAX's precision when used). The one batching of the built-in
+    scenarios: the tuner, `flexarm stress` and `flexarm reproduce` all use it."""
     names = list(names)
     unique = list(dict.fromkeys(names))
     index = np.array([unique.index(n) for n in names], int)
     scenarios = [batchable_scenario(n, duration) for n in unique]
     stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x, float) for x in xs]), *scenarios)
     return jax.tree.map(lambda x: x[index], stacked)
+
+
+def split_stacked(stacked: Scenario) -> tuple[Scenario, tuple[int, ...], tuple]:
+    """(shared, varying, values) of a `stack_scenarios` result: ``shared`` is its entry 0 (NumPy
+    leaves), ``varying`` the positions (in `jax.tree.leaves` order) of the leaves that differ
+    between entries and ``values`` those leaves, still stacked. `join_stacked` rebuilds entry i
+    from ``shared`` and the rows i of ``values``; compiling ``shared`` in as constants (as
+    `flexarm reproduce` does) lets XLA fold the arithmetic on what every entry shares."""
+    leaves, treedef = jax.tree.flatten(stacked)
+    leaves = [np.asarray(x) for x in leaves]
+    varying = tuple(i for i, x in enumerate(leaves) if np.any(x != x[:1]))
+    shared = jax.tree.unflatten(treedef, [x[0] for x in leaves])
+    return shared, varying, tuple(leaves[i] for i in varying)
+
+
+def join_stacked(shared: Scenario, varying: tuple[int, ...], values) -> Scenario:
+    """``shared`` with its leaves at positions ``varying`` replaced by ``values`` (inverse of
+    `split_stacked`, one entry or, under `jax.vmap`, a batch of them)."""
+    leaves, treedef = jax.tree.flatten(shared)
+    for i, value in zip(varying, values, strict=True):
+        leaves[i] = value
+    return jax.tree.unflatten(treedef, leaves)

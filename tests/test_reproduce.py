@@ -2,6 +2,7 @@
 `simulate`, the trace-derived metrics, and the command end to end on a short horizon."""
 
 import copy
+import dataclasses
 import json
 import os
 
@@ -264,6 +265,38 @@ def test_batched_runs_match_simulate_with_make_scenario():
             trace["mass_ratio"], np.asarray(ref.trace.mass_ratio), rtol=1e-13
         )
     assert got[3][0]["diverged"]  # ADRC at 0.1 m0 diverges (SPEC 9 claim 3)
+
+
+def test_batched_substep_runs_sample_the_mass_like_simulate():
+    """At S = 10 (the substep samplers of the disturbance and the mass) the batched runs on
+    `scenarios.stack_scenarios` agree with `simulate` on `make_scenario` to rounding."""
+    duration = 3.0  # across the mass steps at 2-2.5 s
+    variant = rp.VARIANTS[rp.VARIANT_NAMES.index("substeps10")]
+    jobs = [
+        rp.Job("paper", variant, "pid", "none", "varying-mass", 1.0),
+        rp.Job("paper", variant, "pid", "none", "sine", 1.0),
+    ]
+    got = rp.run_group(jobs, duration, eps=0.01)
+    config = dataclasses.replace(fj.PAPER_CONFIG, substeps=10)
+    for job, (metrics, trace) in zip(jobs, got, strict=True):
+        controller = fj.make_controller("pid")
+        ref = fj.simulate(
+            controller,
+            controller.make_gains({}),
+            fj.make_scenario(job.scenario, duration),
+            1.0,
+            config=config,
+            trace=True,
+        )
+        want = fj.metrics_to_dict(ref.metrics)
+        for key in ("iae", "max_abs_error", "max_abs_voltage", "tv_u"):
+            assert metrics[key] == pytest.approx(want[key], rel=1e-12), (job.scenario, key)
+        np.testing.assert_allclose(
+            trace["mass_ratio"], np.asarray(ref.trace.mass_ratio), rtol=1e-14
+        )
+        np.testing.assert_allclose(
+            trace["theta_t"], np.asarray(ref.trace.theta_t), rtol=0, atol=1e-12
+        )
 
 
 # ---------------------------------------------------------------------------- end to end

@@ -9,11 +9,14 @@ sliding-surface form, DOB filter bandwidth, ideal vs PD inner loop, plant subste
 
 Batching: all runs that share a `SimConfig` are one vmapped `jax.lax.scan`; the controller
 choice, scenario signals, mass ratio, gains and plant parameters are batched leaves. The three
-scenarios are written as one scenario pytree (an impact pulse plus a sine disturbance, and the
-log-linear mass profile raised to a weight: 1 for varying mass, 0 for a constant one); with the
-amplitude of the absent disturbance at 0, every signal equals `make_scenario`'s to rounding
-(tested). The controllers are one `MultiController` whose traced index picks the one applied,
-so each preset / inner-loop / sampling combination is a single compilation.
+scenarios come from `scenarios.stack_scenarios`, the one batched scenario shape the tuner and
+`flexarm stress` use too (an impact pulse plus a sine disturbance, the absent one at amplitude 0,
+and a log-linear mass profile, all ratios 1 for a constant mass): every signal equals
+`make_scenario`'s (tested in tests/test_scenarios.py). What every run of a batch shares is
+compiled in as constants (`scenarios.split_stacked`); only the pulse and sine amplitudes and the
+mass profile's log-ratios are per-run leaves. The controllers are one `MultiController` whose
+traced index picks the one applied, so each preset / inner-loop / sampling combination is a
+single compilation.
 
 Outputs (``--out DIR``): ``DIR/results.json`` (every run's metrics, the tables, the verdicts),
 ``DIR/report.md`` (or ``DIR/reproduction.md`` when DIR is named ``docs``) and ``DIR/figures/``.
@@ -69,7 +72,6 @@ from .runs import (
     Job,
     MultiController,
     MultiGains,
-    ScenarioParams,
     Variant,
     claims_table,
     derived_metrics,
@@ -80,9 +82,7 @@ from .runs import (
     member_of,
     run_all,
     run_group,
-    scenario_params,
     table3,
-    unified_scenario,
 )
 
 __all__ = [
@@ -119,7 +119,6 @@ __all__ = [
     "Job",
     "MultiController",
     "MultiGains",
-    "ScenarioParams",
     "Variant",
     "analyse",
     "article_ratios",
@@ -149,8 +148,6 @@ __all__ = [
     "reproduce",
     "run_all",
     "run_group",
-    "scenario_params",
     "table3",
-    "unified_scenario",
     "verdict_codes",
 ]

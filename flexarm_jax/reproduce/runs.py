@@ -1,5 +1,5 @@
 """The run layout (cases, variants, jobs) and the batched runs: every job sharing a
-`SimConfig` is one vmapped scan of a `MultiController` on a unified scenario pytree."""
+`SimConfig` is one vmapped scan of a `MultiController` on `scenarios.stack_scenarios`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,6 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from ..errors import ValidationError
 from .article import ARTICLE_TABLE3, CONTROLLER_ORDER, article_ratios
 
 # --------------------------------------------------------------------------- run layout
@@ -177,86 +176,25 @@ def make_multi_controller(members: Sequence[tuple], eps: float) -> MultiControll
     return MultiController(tuple(built))
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class _WeightedMassProfile:
-    """exp(weight * log-profile(t)): the varying-mass profile (weight 1) or exactly 1 (weight 0)."""
-
-    profile: Any
-    weight: Any
-
-    def __call__(self, t):
-        import jax.numpy as jnp
-
-        return jnp.exp(self.weight * jnp.interp(t, self.profile.times, self.profile.log_ratios))
-
-
-class ScenarioParams(NamedTuple):
-    """The batched numbers of one SPEC 7 scenario: pulse and sine amplitudes (rad), mass weight."""
-
-    pulse: Any
-    sine: Any
-    mass_weight: Any
-
-
-def scenario_params(name: str) -> ScenarioParams:
-    """`ScenarioParams` of "tracking", "sine" or "varying-mass" (SPEC 7 amplitudes)."""
-    from ..scenarios import PulseDisturbance, SineDisturbance
-
-    if name not in ("tracking", "sine", "varying-mass"):
-        raise ValidationError(f"scenario must be tracking, sine or varying-mass; got {name!r}")
-    pulse = PulseDisturbance().amplitude if name != "sine" else 0.0
-    sine = SineDisturbance().amplitude if name == "sine" else 0.0
-    return ScenarioParams(pulse, sine, 1.0 if name == "varying-mass" else 0.0)
-
-
-def unified_scenario(params: ScenarioParams, duration: float):
-    """A `Scenario` in the common pytree shape; the same samples as `make_scenario`."""
-    from ..scenarios import (
-        VARYING_MASS_RATIOS,
-        VARYING_MASS_TIMES,
-        LogLinearMassProfile,
-        PulseDisturbance,
-        QuinticReference,
-        Scenario,
-        SineDisturbance,
-        SumSignal,
-    )
-
-    profile = LogLinearMassProfile.from_knots(VARYING_MASS_TIMES, VARYING_MASS_RATIOS)
-    disturbance = SumSignal(
-        PulseDisturbance(amplitude=params.pulse), SineDisturbance(amplitude=params.sine)
-    )
-    return Scenario(
-        reference=QuinticReference(),
-        disturbance=disturbance,
-        mass_profile=_WeightedMassProfile(profile, params.mass_weight),
-        duration=duration,
-        name="reproduce",
-    )
-
-
-def _simulate_params(controller, gains, params, mass_ratio, plant, config, duration):
+@functools.lru_cache(maxsize=32)
+def _batch_simulate(config, shared, varying: tuple, mesh=None):
+    """One jitted, vmapped simulation per model and scenario layout: ``shared`` (a
+    `simulate.Constant` of what every run's scenario shares) is compiled in as constants, the
+    scenario leaves ``varying`` are per run (`scenarios.split_stacked`); with a ``mesh`` the
+    batch is split over its devices. Called as ``run(controller, (gains, values, masses,
+    plants))``, every leaf of the second argument with a leading batch axis."""
+    from .. import sharding
+    from ..scenarios import join_stacked
     from ..simulate import _simulate
 
-    scenario = unified_scenario(params, duration)
-    return _simulate(controller, gains, scenario, mass_ratio, plant, config, True)
+    template = shared.value()
 
-
-_batch_simulate = jax.jit(
-    jax.vmap(_simulate_params, in_axes=(None, 0, 0, 0, 0, None, None)), static_argnums=(5, 6)
-)
-
-
-@functools.lru_cache(maxsize=32)
-def _sharded_simulate(config, duration: float, mesh):
-    """`_batch_simulate` with the batch split over ``mesh`` (one jitted function per model)."""
-    from .. import sharding
+    def one(controller, gains, values, mass_ratio, plant):
+        scenario = join_stacked(template, varying, values)
+        return _simulate(controller, gains, scenario, mass_ratio, plant, config, True)
 
     def fn(controller, batched):
-        gains, params, masses, plants = batched
-        run = jax.vmap(_simulate_params, in_axes=(None, 0, 0, 0, 0, None, None))
-        return run(controller, gains, params, masses, plants, config, duration)
+        return jax.vmap(one, in_axes=(None, 0, 0, 0, 0))(controller, *batched)
 
     return sharding.batch_jit(fn, mesh)
 
@@ -280,7 +218,8 @@ def run_group(
     """
     from .. import sharding
     from ..params import PlantParams, SimConfig
-    from ..simulate import metrics_to_dict
+    from ..scenarios import split_stacked, stack_scenarios
+    from ..simulate import Constant, metrics_to_dict
 
     n_dev = sharding.mesh_size(mesh)
 
@@ -308,20 +247,21 @@ def run_group(
             member_gains = jax.tree.map(lambda x: np.asarray(x, dtype), member_gains)
             gains.append(MultiGains(np.int32(members.index(member_of(job))), member_gains))
             plants.append(PlantParams(gear_ratio=job.variant.gear_ratio))
-        params = _stack([scenario_params(job.scenario) for job in chunk])
-        params = jax.tree.map(lambda x: x.astype(dtype), params)
+        # the SPEC 7 scenarios in their one batched shape (as the tuner and stress use them);
+        # what the chunk's runs share is compiled in, so XLA folds its arithmetic
+        scenarios = stack_scenarios([job.scenario for job in chunk], duration)
+        shared, varying, values = split_stacked(scenarios)
+        shared = Constant(shared)  # leaves in the current float precision
+        values = tuple(np.asarray(v, dtype) for v in values)
         masses = np.array([job.mass_ratio for job in chunk], dtype)
         plants = jax.tree.map(lambda x: x.astype(dtype), _stack(plants))
+        batched = (_stack(gains), values, masses, plants)
         if n_dev > 1:
-            run = _sharded_simulate(config, float(duration), mesh)
-            shared = sharding.put_replicated(sharding.host_leaves(controller), mesh)
-            batched = sharding.put_batched((_stack(gains), params, masses, plants), mesh)
-            res = sharding.to_host(run(shared, batched))
+            run = _batch_simulate(config, shared, varying, mesh)
+            on_devices = sharding.put_replicated(sharding.host_leaves(controller), mesh)
+            res = sharding.to_host(run(on_devices, sharding.put_batched(batched, mesh)))
         else:
-            res = _batch_simulate(
-                controller, _stack(gains), params, masses, plants, config, float(duration)
-            )
-            res = jax.device_get(res)
+            res = jax.device_get(_batch_simulate(config, shared, varying)(controller, batched))
         for i in range(n_real):
             metrics = metrics_to_dict(res.metrics, i)
             trace = {k: np.asarray(getattr(res.trace, k)[i]) for k in res.trace._fields}
