@@ -222,7 +222,9 @@ class LogLinearMassProfile:
         times, ratios = _check_samples("mass_profile", times, ratios)
         if np.any(ratios <= 0):
             raise ValidationError("mass_profile ratios must be > 0")
-        return cls(jnp.asarray(times), jnp.asarray(np.log(ratios)))
+        # NumPy float64 leaves: cast to JAX's precision where used, so that a float64 run
+        # (the tuner's judge) sees the exact knots even if the profile was made under float32
+        return cls(np.asarray(times, float), np.log(np.asarray(ratios, float)))
 
     def __call__(self, t):
         return jnp.exp(jnp.interp(t, self.times, self.log_ratios))

@@ -9,6 +9,7 @@ import pytest
 from flexarm_jax import reproduce as rp
 from flexarm_jax.scenarios import (
     SCENARIOS,
+    VARYING_MASS_RATIOS,
     batchable_scenario,
     join_stacked,
     make_scenario,
@@ -123,3 +124,14 @@ def test_reproduce_batches_with_stack_scenarios():
     assert not hasattr(rp, "unified_scenario") and not hasattr(rp, "ScenarioParams")
     with pytest.raises(Exception, match="scenario must be one of"):
         stack_scenarios(["tracking", "bogus"])
+
+
+def test_batched_mass_profile_keeps_float64_knots_when_made_under_float32():
+    """The tuner's float64 judge uses scenarios stacked while float32 is the default: the
+    varying-mass knots must not have been rounded to float32 on the way."""
+    with jax.enable_x64(False):
+        stacked = stack_scenarios(["tracking", "varying-mass"])
+    logs = np.asarray(stacked.mass_profile.log_ratios)
+    assert logs.dtype == np.float64
+    np.testing.assert_array_equal(logs[1], np.log(np.asarray(VARYING_MASS_RATIOS, float)))
+    np.testing.assert_array_equal(logs[0], np.zeros(len(VARYING_MASS_RATIOS)))

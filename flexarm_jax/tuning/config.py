@@ -93,11 +93,11 @@ class SearchConfig:
 class PolishConfig:
     """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
 
-    starts: int = _f(8, 1, 4096, kind="int", doc="candidates polished at a time")
+    starts: int = _f(16, 1, 4096, kind="int", doc="candidates polished at a time")
     queue: int = _f(16, 0, 4096, kind="int", doc="further distinct starts for restarts")
     steps: int = _f(8, 0, 100000, kind="int")
     halve_every: int = _f(
-        0, 0, 100000, kind="int", doc="every this many steps the worse half stops (0: never)"
+        2, 0, 100000, kind="int", doc="every this many steps the worse half stops (0: never)"
     )
     copies: int = _f(2, 1, 4096, kind="int", doc="perturbed copies per gradient")
     sigma: float = _f(0.03, 0.0, 2.0, doc="gain jitter of the copies, log units")
