@@ -252,13 +252,17 @@ def test_cli_evaluation_path_accepts_the_registered_controller_and_plant(registe
     assert [r["mass_ratio"] for r in rows] == [0.5, 4.0]
 
 
-def test_short_tuning_run_of_the_registered_controller(registered):
+@pytest.mark.parametrize("plant", ["flexible-link", "rigid-link"])
+def test_short_tuning_run_of_the_registered_controller(registered, plant):
     from flexarm_jax.tuning import config_from_dict, run_method, target_names  # imported before
 
     assert "pd-ff" in target_names()
     tiny = {
         "targets": ["pd-ff"],  # a controller registered after import is a valid target
-        "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0]},
+        # a plant registered after import is a valid benchmark plant
+        # (no voltage limit: under it the rigid link's stiff inner loop chatters on the limit
+        # and its IAE moves by 0.1 % with the rounding of how it was compiled)
+        "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0], "plant": plant, "vmax": 1e6},
         "screen": {"candidates": 16, "keep": 3, "second_round": 0.5, "substeps": 1},
         "margin": {"copies": 1, "substeps": 2},
         "polish": {"starts": 1, "queue": 1, "steps": 1, "copies": 1, "trials": 2, "substeps": 2},
@@ -272,6 +276,21 @@ def test_short_tuning_run_of_the_registered_controller(registered):
     for name, (lo, hi) in PDFF.default_bounds.items():
         assert lo * (1 - 1e-9) <= gains[name] <= hi * (1 + 1e-9), name
     assert result["runs"] > 0
+    # the judged IAE is that of the picked gains on the benchmark's plant (float64, S = 4)
+    model = PLANTS[plant]()
+    cfg = fj.SimConfig(substeps=4, vmax=1e6)
+    judged = result["judge"]["iae"]["4"]
+    for case, m in (("tracking m=0.5", 0.5), ("tracking m=4", 4.0)):
+        ref = fj.simulate(PDFF(), gains, _scenario(), m, plant=model, config=cfg)
+        assert judged[case] == pytest.approx(float(ref.metrics.iae), rel=1e-8), case
+
+
+def test_tuning_realism_needs_the_article_plant(registered):
+    from flexarm_jax.tuning import config_from_dict
+    from flexarm_jax.tuning.config import ConfigError
+
+    with pytest.raises(ConfigError, match='realism needs plant = "flexible-link"'):
+        config_from_dict({"benchmark": {"plant": "rigid-link", "realism": ["rig"]}})
 
 
 def test_registration_checks_what_tuning_needs():

@@ -367,6 +367,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
         ({"gains": {"sm-adrc": {"free": ["eps"]}}}, "unknown gain 'eps'"),
         ({"gains": {"pid": {"bounds": {"kp": [2.0, 1.0]}}}}, "bounds.kp must be [lo, hi]"),
         ({"verify": {}}, "unknown key 'verify'"),
+        ({"benchmark": {"plant": "two-mode"}}, "[benchmark] plant must be one of flexible-link"),
     ],
 )
 def test_bad_configs_give_clear_errors(data, message):

@@ -13,6 +13,7 @@ import tomllib
 from typing import Any
 
 from ..controllers import GAIN_RANGES
+from ..plant import PLANTS
 from ..realism import EFFECTS as REALISM_EFFECTS
 from .targets import GainSpace, default_targets, target_names
 
@@ -46,6 +47,12 @@ class BenchmarkConfig:
         doc="SPEC 11 effects added as scenarios (each at its stress levels; rig: combined)",
     )
     realism_seeds: int = _f(1, 1, 64, kind="int", doc="noise seeds of the noisy realism runs")
+    plant: str = _f(
+        "flexible-link",
+        kind="str",
+        choices=lambda: tuple(PLANTS),  # plants registered after import count too
+        doc="the plant (`plant.PLANTS` name) at its default parameters",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +165,11 @@ class TuneConfig:
             raise ConfigError("targets must name at least one of " + ", ".join(target_names()))
         if not self.benchmark.mass_ratios and not self.benchmark.varying_mass:
             raise ConfigError("[benchmark] needs at least one mass ratio or varying_mass = true")
+        if self.benchmark.realism and self.benchmark.plant != "flexible-link":
+            raise ConfigError(
+                '[benchmark] realism needs plant = "flexible-link" (the SPEC 11 rig wraps '
+                f"the article's plant); got plant = {self.benchmark.plant!r}"
+            )
         if not self.judge.substeps:
             raise ConfigError("[judge] substeps must list at least one substep count")
         full = {t: gain_space(t, self.gains.get(t)) for t in target_names()}

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PAPER_PLANT, PlantParams, SimConfig
+from ..plant import Plant, make_plant
 from ..scenarios import stack_scenarios
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import Metrics, _simulate
@@ -34,7 +35,9 @@ class Case(NamedTuple):
     and Coulomb friction are scaled (1 = nominal; the inner loop sees the same plant), with
     optional SPEC 11 realism: ``realism`` is a sorted tuple of (option, value) pairs of
     `realism.realistic_plant` (sensors, delay, mismatch of the true plant, noise seed and
-    stream); empty = ideal sensors, no delay, the plant the controllers know."""
+    stream); empty = ideal sensors, no delay, the plant the controllers know. ``plant`` names
+    a registered plant (`plant.PLANTS`) at its default parameters; a scale of a parameter the
+    plant does not have (a rigid link has no stiffness) is ignored."""
 
     scenario: str
     mass_ratio: float = 1.0
@@ -43,6 +46,7 @@ class Case(NamedTuple):
     friction: float = 1.0
     realism: tuple = ()
     realism_label: str = ""
+    plant: str = PlantParams.name
 
     @property
     def label(self) -> str:
@@ -58,14 +62,17 @@ class Case(NamedTuple):
 
     @property
     def nominal(self) -> bool:
-        return self[2:5] == (1.0, 1.0, 1.0) and not self.realism
+        """The article's plant, unscaled, without realism (compiled in as a constant)."""
+        return self[2:5] == (1.0, 1.0, 1.0) and not self.realism and self.plant == PlantParams.name
 
 
-def benchmark_cases(mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True):
-    """SPEC 10: `tracking` at each mass ratio, then `varying-mass`."""
-    cases = [Case("tracking", float(m)) for m in mass_ratios]
+def benchmark_cases(
+    mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True, plant=PlantParams.name
+):
+    """SPEC 10: `tracking` at each mass ratio, then `varying-mass` (on ``plant``)."""
+    cases = [Case("tracking", float(m), plant=plant) for m in mass_ratios]
     if varying_mass:
-        cases.append(Case("varying-mass"))
+        cases.append(Case("varying-mass", plant=plant))
     return tuple(cases)
 
 
@@ -104,8 +111,8 @@ def realism_cases(cases, effects, seeds: int):
     return tuple(out)
 
 
-def grid_cases(lo=0.1, hi=18.0, n=64):
-    return tuple(Case("tracking", float(m)) for m in np.geomspace(lo, hi, n))
+def grid_cases(lo=0.1, hi=18.0, n=64, plant=PlantParams.name):
+    return tuple(Case("tracking", float(m), plant=plant) for m in np.geomspace(lo, hi, n))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,9 +163,16 @@ class Budget:
         return {"runs": dict(self.runs), "wall_s": dict(self.wall), "total_runs": self.total}
 
 
-def case_arrays(cases, duration: float, plant: PlantParams = PAPER_PLANT):
-    """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: PlantParams,
-    or, if any case has realism, a stacked `realism.RealisticPlant` around them."""
+def case_arrays(cases, duration: float, plant: Plant | None = None):
+    """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: the cases'
+    plant (``plant``, else the registered plant they name, at its defaults) with c, J and
+    Coulomb friction scaled where it has them, or, if any case has realism, a stacked
+    `realism.RealisticPlant` around the article's plant."""
+    names = {c.plant for c in cases}
+    if len(names) != 1:
+        raise ValueError(f"cases of one batch must share one plant; got {sorted(names)}")
+    if plant is None:
+        plant = PAPER_PLANT if names == {PlantParams.name} else make_plant(names.pop())
     scen = stack_scenarios([c.scenario for c in cases], duration)
     ratios = np.array([c.mass_ratio for c in cases], float)
     scale = {
@@ -166,16 +180,18 @@ def case_arrays(cases, duration: float, plant: PlantParams = PAPER_PLANT):
         "motor_inertia": np.array([c.inertia for c in cases], float),
         "coulomb_friction": np.array([c.friction for c in cases], float),
     }
-    fields = {f.name: getattr(plant, f.name) for f in dataclasses.fields(PlantParams)}
-    leaves = {k: np.full(len(cases), float(v)) * scale.get(k, 1.0) for k, v in fields.items()}
+    stacked = jax.tree.map(lambda v: np.full(len(cases), float(v)), plant)
+    stacked = dataclasses.replace(
+        stacked, **{k: getattr(stacked, k) * s for k, s in scale.items() if hasattr(plant, k)}
+    )
     if not any(c.realism for c in cases):
-        return scen, ratios, PlantParams(**leaves)
+        return scen, ratios, stacked
     from ..realism import realistic_plant, stack_plants
 
+    if not isinstance(plant, PlantParams):
+        raise ValueError(f"realism wraps the article's plant; got {type(plant).__name__}")
     plants = [
-        realistic_plant(
-            PlantParams(**{k: float(v[i]) for k, v in leaves.items()}), **dict(c.realism)
-        )
+        realistic_plant(jax.tree.map(lambda v, i=i: float(v[i]), stacked), **dict(c.realism))
         for i, c in enumerate(cases)
     ]
     return scen, ratios, stack_plants(plants)

@@ -21,7 +21,9 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
     per_s = {}
     for s in cfg.substeps:
         per_s[s] = evaluate(space, thetas, cases, Model(substeps=s, x64=True, vmax=vmax), **kw)
-    grid = grid_cases(cfg.grid_min, cfg.grid_max, cfg.grid_points) if cfg.grid_points else ()
+    grid = ()
+    if cfg.grid_points:  # on the benchmark's plant
+        grid = grid_cases(cfg.grid_min, cfg.grid_max, cfg.grid_points, cases[0].plant)
     g = None
     if grid:
         g = evaluate(

@@ -35,7 +35,7 @@ class Context:
         self.config, self.target, self.seed, self.mesh, self.log = config, target, seed, mesh, log
         self.space = config.gains[target]
         b = config.benchmark
-        self.cases = benchmark_cases(b.mass_ratios, b.varying_mass)
+        self.cases = benchmark_cases(b.mass_ratios, b.varying_mass, b.plant)
         self.cases += realism_cases(self.cases, b.realism, b.realism_seeds)
         self.kw = {"vmax": b.vmax, "duration": b.duration, "mesh": mesh}
         self.budget = Budget()
