@@ -19,8 +19,10 @@ Per step and candidate k:
    length rho along the log-sum-exp direction; all candidates and trials scored as one batch
    by the margin score (`margin.MarginObjective`, exact laws, raced). The
    best trial is accepted if it beats the current score (radius: 1.5 x its length), otherwise
-   the candidate stays and its radius shrinks (x 0.25); a candidate whose radius falls under
+   the candidate stays and its radius shrinks (x ``shrink``); a candidate whose radius falls under
    ``min_radius`` has converged and leaves the batch.
+4. Successive halving (``halve_every``): after every ``halve_every`` steps the worse half of
+   the candidates still being polished stops, so the later steps go to the best basins.
 
 The state is plain NumPy (`PolishState`), checkpointed as JSON after every step; the random
 numbers of step i come from (seed, i), so a resumed run repeats an uninterrupted one.
