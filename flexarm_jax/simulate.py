@@ -511,6 +511,27 @@ def simulate_batch(
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 
 
+def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False):
+    """The one batched evaluation that sweeps, the tuner (and its judge), `flexarm stress` and
+    `flexarm reproduce` share: a jitted ``fn(shared, rows)`` that simulates run i from
+    ``assemble(shared, row_i) = (controller, gains, scenario, mass_ratio, plant)``, vmapped
+    over the leading axis of every leaf of ``rows`` and, with a ``mesh``, split over its
+    devices (`sharding.batch_jit`; ``shared`` is replicated). Returns the runs' `Metrics`, or
+    with ``trace`` their `SimResult`. What ``assemble`` closes over (a `Constant`'s value) is
+    compiled in; what it reads from ``shared`` or ``row`` is traced. Cache the result per
+    static configuration (it compiles on first call)."""
+    from .sharding import batch_jit
+
+    def fn(shared, rows):
+        def one(row):
+            result = _simulate(*assemble(shared, row), config, trace)
+            return result if trace else result.metrics
+
+        return jax.vmap(one)(rows)
+
+    return batch_jit(fn, mesh)
+
+
 def metrics_to_dict(metrics: Metrics, index=None) -> dict:
     """Plain-Python metrics (one run, or run ``index`` of a batch); t_diverged None if stable."""
     out = {}

@@ -15,6 +15,7 @@ controller and gain set (common random numbers); with ``seeds`` > 1 the worst se
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -32,7 +33,7 @@ from .errors import ValidationError
 from .params import SimConfig
 from .realism import EFFECTS, RIG, Variant, realism_variants, realistic_plant, stack_plants
 from .scenarios import stack_scenarios
-from .simulate import _simulate
+from .simulate import batched_runs
 
 STRESS_CONTROLLERS = ("pid", "pid-dob", "adrc", "sm-adrc")
 DEFAULT_TUNED_DIR = os.path.join("results", "tune")
@@ -158,17 +159,14 @@ def _plan(variants, seeds, runs):
     return plants, index
 
 
+@functools.lru_cache(maxsize=16)
 def _chunk_fn(config: SimConfig, mesh):
-    def run(shared, batched):
+    def assemble(shared, row):
         (controller,) = shared
-        gains, scen, ratio, plant = batched
+        gains, scen, ratio, plant = row
+        return controller, gains, scen, ratio, plant
 
-        def one(g, sc, m, pl):
-            return _simulate(controller, g, sc, m, pl, config, False).metrics
-
-        return jax.vmap(one)(gains, scen, ratio, plant)
-
-    return sharding.batch_jit(run, mesh)
+    return batched_runs(assemble, config, mesh)
 
 
 def _evaluate(controller, gains_rows, scen, ratios, plants, config, mesh, log, label):

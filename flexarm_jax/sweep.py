@@ -37,7 +37,7 @@ from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, Si
 from .progress import Progress as Progress  # re-exported
 from .progress import _make_progress
 from .scenarios import Scenario, make_scenario
-from .simulate import Constant, Metrics, _check_mass_ratio, _simulate, metrics_to_dict
+from .simulate import Constant, Metrics, _check_mass_ratio, batched_runs, metrics_to_dict
 from .sweep_result import CASE_FIELDS as CASE_FIELDS  # re-exported
 from .sweep_result import MASS_AXIS, SweepResult
 
@@ -246,30 +246,22 @@ def make_cases(
 
 
 # ------------------------------------------------------------------------------- the engine
-def _chunk_function(config: SimConfig, trace: bool = False, model: Constant | None = None):
-    if not trace:  # no gradients, no traces: the state need not be frozen after a divergence
-        config = dataclasses.replace(config, forward_only=True)
+@lru_cache(maxsize=64)
+def _evaluator(config: SimConfig, mesh, model: Constant | None = None):
+    """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
+    with ``model``, one constant scenario and plant): ``fn(shared, (gains, mass))``."""
+    # no gradients, no traces: the state need not be frozen after a divergence
+    config = dataclasses.replace(config, forward_only=True)
 
-    def run(shared, batched):
+    def assemble(shared, row):
         if model is None:
             controller, scenario, plant = shared
         else:  # scenario and plant compiled in as constants (faster, equal to rounding)
             (controller,), (scenario, plant) = shared, model.value()
-        gains, mass = batched
+        gains, mass = row
+        return controller, gains, scenario, mass, plant
 
-        def one(g, m):
-            return _simulate(controller, g, scenario, m, plant, config, trace).metrics
-
-        return jax.vmap(one)(gains, mass)
-
-    return run
-
-
-@lru_cache(maxsize=64)
-def _evaluator(config: SimConfig, mesh, model: Constant | None = None):
-    """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
-    with ``model``, one constant scenario and plant)."""
-    return sharding.batch_jit(_chunk_function(config, model=model), mesh)
+    return batched_runs(assemble, config, mesh)
 
 
 @dataclasses.dataclass

@@ -178,25 +178,21 @@ def make_multi_controller(members: Sequence[tuple], eps: float) -> MultiControll
 
 @functools.lru_cache(maxsize=32)
 def _batch_simulate(config, shared, varying: tuple, mesh=None):
-    """One jitted, vmapped simulation per model and scenario layout: ``shared`` (a
-    `simulate.Constant` of what every run's scenario shares) is compiled in as constants, the
-    scenario leaves ``varying`` are per run (`scenarios.split_stacked`); with a ``mesh`` the
-    batch is split over its devices. Called as ``run(controller, (gains, values, masses,
-    plants))``, every leaf of the second argument with a leading batch axis."""
-    from .. import sharding
+    """One jitted, vmapped simulation per model and scenario layout (`simulate.batched_runs`,
+    traced): ``shared`` (a `simulate.Constant` of what every run's scenario shares) is compiled
+    in as constants, the scenario leaves ``varying`` are per run (`scenarios.split_stacked`);
+    with a ``mesh`` the batch is split over its devices. Called as ``run(controller, (gains,
+    values, masses, plants))``, every leaf of the second argument with a leading batch axis."""
     from ..scenarios import join_stacked
-    from ..simulate import _simulate
+    from ..simulate import batched_runs
 
     template = shared.value()
 
-    def one(controller, gains, values, mass_ratio, plant):
-        scenario = join_stacked(template, varying, values)
-        return _simulate(controller, gains, scenario, mass_ratio, plant, config, True)
+    def assemble(controller, row):
+        gains, values, mass_ratio, plant = row
+        return controller, gains, join_stacked(template, varying, values), mass_ratio, plant
 
-    def fn(controller, batched):
-        return jax.vmap(one, in_axes=(None, 0, 0, 0, 0))(controller, *batched)
-
-    return sharding.batch_jit(fn, mesh)
+    return batched_runs(assemble, config, mesh, trace=True)
 
 
 MAX_SAMPLES_PER_CALL = 4_000_000  # batch x samples per vmapped call (bounds the trace memory)

@@ -22,8 +22,8 @@ import numpy as np
 from ..params import PAPER_PLANT, PlantParams, SimConfig
 from ..plant import Plant, make_plant
 from ..scenarios import stack_scenarios
-from ..sharding import batch_jit, mesh_size, round_up
-from ..simulate import Metrics, _simulate
+from ..sharding import mesh_size, round_up
+from ..simulate import Metrics, batched_runs
 from .targets import GainSpace, build_controller
 
 # Added to the worst IAE of a gain set with a diverged run: it ranks after every passing set.
@@ -213,22 +213,14 @@ def _flat_fn(space: GainSpace, model: Model, mesh, nominal_plant: bool):
     With ``nominal_plant`` the plant argument is ignored and the paper plant is a compile-time
     constant (its derived coefficients fold away: about 1.5x faster than a per-run plant).
     """
-    config = model.sim_config()
 
-    def flat(shared, batched):
+    def assemble(shared, row):
         (smooth_eps,) = shared
-        theta, scen, ratio, plant = batched
+        th, sc, m, pl = row
+        ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, smooth_eps)
+        return ctrl, gains, sc, m, PAPER_PLANT if nominal_plant else pl
 
-        def one(th, sc, m, pl):
-            ctrl, gains = build_controller(
-                space.target, space.full_vector(th), model.law, smooth_eps
-            )
-            pl = PAPER_PLANT if nominal_plant else pl
-            return _simulate(ctrl, gains, sc, m, pl, config, False).metrics
-
-        return jax.vmap(one)(theta, scen, ratio, plant)
-
-    return batch_jit(flat, mesh)
+    return batched_runs(assemble, model.sim_config(), mesh)
 
 
 def evaluate(
