@@ -128,6 +128,37 @@ def test_vmap_over_gains_equals_loop():
             )
 
 
+def test_batched_runs_equals_a_loop_of_simulate_with_and_without_a_mesh():
+    """`batched_runs`, the one batched evaluation: run i assembled from (shared, row i); a
+    constant the assembler closes over, a traced shared value and per-run rows."""
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.simulate import _resolve, batched_runs
+
+    ctrl, base, _ = _resolve("pid", None, SHORT)
+    kp = np.array([0.6, 1.0, 1.4, 2.0])
+    ratios = np.array([0.3, 1.0, 4.0, 18.0])
+    cfg = fj.SimConfig(substeps=2, vmax=10.0)
+
+    def assemble(shared, row):
+        (scale,) = shared  # traced, shared by every run
+        k, m = row
+        return ctrl, base._replace(kp=k * scale), SHORT, m, fj.PAPER_PLANT
+
+    rows = (jnp.asarray(kp), jnp.asarray(ratios))
+    for mesh in (None, resolve_mesh("auto")):
+        out = batched_runs(assemble, cfg, mesh)((jnp.asarray(0.5),), rows)
+        for i in range(4):
+            single = fj.simulate(
+                "pid", base._replace(kp=0.5 * kp[i]), SHORT, ratios[i], config=cfg
+            ).metrics
+            for name in fj.Metrics._fields:  # the plant compiled in folds: equal to rounding
+                np.testing.assert_allclose(
+                    getattr(out, name)[i], getattr(single, name), rtol=1e-8, err_msg=name
+                )
+    traced = batched_runs(assemble, cfg, None, trace=True)((jnp.asarray(0.5),), rows)
+    assert traced.trace.theta_t.shape == (4, SHORT.n_steps(cfg.ts))
+
+
 def test_adrc_diverges_at_light_payload_with_finite_metrics():
     res = _jax_run("adrc", "tracking", 0.1)
     m = res.metrics
