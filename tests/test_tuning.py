@@ -175,6 +175,34 @@ def test_successive_halving_keeps_the_better_half_and_never_restarts_it():
     assert np.count_nonzero(state.radius >= cfg.min_radius) == 2
 
 
+def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
+    calls = []
+
+    def fake_cma(ctx, x0, sigma0, popsize, seed, max_runs, stage, max_generations, gradient):
+        calls.append((np.asarray(x0), seed, max_generations))
+
+    class Ctx:
+        def __init__(self):
+            self.config = load_config(overrides={"search": {"starts": 2, "generations": 24}})
+            # the two best are within start_spacing (0.2): the second start is the third best
+            self.visited = [(0.5, [0, 0]), (0.3, [1.0, 1.0]), (0.31, [1.05, 1.0]), (0.4, [2, 0])]
+            self.labels, self.seed = [], 0
+
+        def monitor(self, label):
+            self.labels.append(label)
+
+    monkeypatch.setattr(pipeline, "cma_search", fake_cma)
+    ctx = Ctx()
+    pipeline._global_search(ctx, "global-search")
+    assert [c[0].tolist() for c in calls] == [[1.0, 1.0], [2.0, 0.0]]
+    assert [c[2] for c in calls] == [12, 12] and calls[0][1] != calls[1][1]
+    assert ctx.labels == ["global-search (2 x 12 generations)"]
+    calls.clear()
+    ctx.config = load_config()  # default: one search from the incumbent, all generations
+    pipeline._global_search(ctx, "global-search")
+    assert [(c[0].tolist(), c[2]) for c in calls] == [([1.0, 1.0], 24)]
+
+
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():
     """A step along the minimax direction lowers T logsumexp(L/T) of the smoothed runs."""
     space = GainSpace.default("adrc")

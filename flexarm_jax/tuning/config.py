@@ -81,6 +81,9 @@ class SearchConfig:
     """Global search: CMA-ES from the best gain set so far (after the polish by default)."""
 
     generations: int = _f(24, 0, 100000, kind="int", doc="0: none")
+    starts: int = _f(
+        1, 1, 64, kind="int", doc="searches from the best distinct gain sets, generations split"
+    )
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
     order: str = _f(

@@ -92,22 +92,30 @@ def _screen(ctx: Context, n: int, seed_offset: int):
 
 
 def _global_search(ctx: Context, label: str):
-    """CMA-ES from the incumbent (best margin score so far) for ``search.generations``."""
+    """CMA-ES for ``search.generations`` from the incumbent (best margin score so far), or,
+    with ``search.starts`` > 1, from that many best distinct gain sets (at least
+    ``polish.start_spacing`` apart), ``generations // starts`` generations each."""
     g = ctx.config.search
-    if g.generations:
-        x0 = np.asarray(ctx.incumbent()[1])
+    if not g.generations:
+        return
+    thetas = np.array([t for _, t in ctx.visited])
+    scores = np.array([v for v, _ in ctx.visited])
+    x0s = thetas[distinct_best(thetas, scores, g.starts, ctx.config.polish.start_spacing)]
+    each = max(1, g.generations // len(x0s))
+    for i, x0 in enumerate(x0s):
         cma_search(
             ctx,
             x0,
             g.sigma0,
             g.popsize,
-            ctx.seed,
+            ctx.seed + 1000 * i,
             10**12,
             label,
-            max_generations=g.generations,
+            max_generations=each,
             gradient=g.gradient,
         )
-        ctx.monitor(f"{label} ({g.generations} generations)")
+    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{each}"
+    ctx.monitor(f"{label} ({runs} generations)")
 
 
 def run_gradient(ctx: Context, state: dict, save):
