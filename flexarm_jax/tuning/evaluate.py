@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import PAPER_PLANT, PlantParams, SimConfig
-from ..plant import Plant, make_plant
+from ..plant import make_plant
 from ..scenarios import stack_scenarios
 from ..sharding import mesh_size, round_up
 from ..simulate import Metrics, batched_runs
@@ -163,16 +163,16 @@ class Budget:
         return {"runs": dict(self.runs), "wall_s": dict(self.wall), "total_runs": self.total}
 
 
-def case_arrays(cases, duration: float, plant: Plant | None = None):
-    """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: the cases'
-    plant (``plant``, else the registered plant they name, at its defaults) with c, J and
-    Coulomb friction scaled where it has them, or, if any case has realism, a stacked
-    `realism.RealisticPlant` around the article's plant."""
+def case_arrays(cases, duration: float):
+    """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: the
+    registered plant the cases name, at its defaults, with c, J and Coulomb friction scaled
+    where it has them, or, if any case has realism, a stacked `realism.RealisticPlant` around
+    the article's plant."""
     names = {c.plant for c in cases}
     if len(names) != 1:
         raise ValueError(f"cases of one batch must share one plant; got {sorted(names)}")
-    if plant is None:
-        plant = PAPER_PLANT if names == {PlantParams.name} else make_plant(names.pop())
+    name = names.pop()
+    plant = PAPER_PLANT if name == PlantParams.name else make_plant(name)
     scen = stack_scenarios([c.scenario for c in cases], duration)
     ratios = np.array([c.mass_ratio for c in cases], float)
     scale = {
