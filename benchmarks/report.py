@@ -7,12 +7,14 @@ import itertools
 import json
 import os
 
-IMPLS = ("simulate_batch", "constant model", "sweep engine", "numba", "numpy")
+SCORED = "sweep engine, score metrics"
+IMPLS = ("simulate_batch", "constant model", "sweep engine", SCORED, "numba", "numpy")
 LABELS = {
     "constant model, forward only": "constant model + SimConfig(forward_only=True)",
     "simulate_batch": "simulate_batch",
     "constant model": "simulate_batch(constant_model=True)",
     "sweep engine": "sweep engine (constant model, forward only, all devices)",
+    SCORED: "sweep engine, only iae and diverged (the tuner's metrics)",
     "numba": "numba prange loop",
     "numpy": "NumPy loop",
 }
@@ -44,7 +46,7 @@ def forward_table(rows):
         diffs = ", ".join(
             f"{i}: {fmt(r[i]['iae_vs_simulate_batch']['median'])} / "
             f"{fmt(r[i]['iae_vs_simulate_batch']['max'])}"
-            for i in ("constant model", "sweep engine")
+            for i in ("constant model", "sweep engine", SCORED)
             if r.get(i)
         )
         lines.append(f"| {r['batch']} | " + " | ".join(cells) + f" | {ratio} | {diffs} |")
@@ -53,15 +55,17 @@ def forward_table(rows):
 
 def substeps_table(rows):
     lines = [
-        "| S | B | simulate_batch runs/s | sweep engine runs/s | cost of S vs S = 1 (sweep) |",
-        "|---:|---:|---:|---:|---:|",
+        "| S | B | simulate_batch runs/s | sweep engine runs/s | cost of S vs S = 1 (sweep) "
+        "| sweep engine, only iae and diverged, runs/s |",
+        "|---:|---:|---:|---:|---:|---:|",
     ]
     base = next((r for r in rows if r["substeps"] == 1), None)
     for r in rows:
         rel = r["sweep engine"]["wall_s"] / base["sweep engine"]["wall_s"] if base else None
         lines.append(
             f"| {r['substeps']} | {r['batch']} | {fmt(r['simulate_batch']['runs_per_s'])} | "
-            f"{fmt(r['sweep engine']['runs_per_s'])} | {fmt(rel)} |"
+            f"{fmt(r['sweep engine']['runs_per_s'])} | {fmt(rel)} | "
+            f"{fmt(r[SCORED]['runs_per_s']) if r.get(SCORED) else '-'} |"
         )
     return "\n".join(lines)
 
@@ -176,6 +180,16 @@ def targets(res):
     if fw:
         best = max(r["sweep engine"]["runs_per_s"] for r in fw)
         out.append(("steady forward, S = 1, all cores: >= 30 000 runs/s", fmt(best), best >= 3e4))
+    fw = [r for r in fw if r.get(SCORED)]
+    if fw:
+        best = max(r[SCORED]["runs_per_s"] for r in fw)
+        out.append(
+            (
+                "the same, only iae and diverged (what the tuner reads): >= 30 000 runs/s",
+                fmt(best),
+                best >= 3e4,
+            )
+        )
     for r in res.get("substeps", []):
         if r["substeps"] == 50:
             v = r["sweep engine"]["runs_per_s"]
@@ -240,8 +254,8 @@ def plot(res, path):
     a.grid(True, which="both", alpha=0.3)
     a.legend(fontsize=7)
     sub = res.get("substeps", [])
-    for impl in ("simulate_batch", "sweep engine"):
-        pts = [(r["substeps"], r[impl]["runs_per_s"]) for r in sub]
+    for impl in ("simulate_batch", "sweep engine", SCORED):
+        pts = [(r["substeps"], r[impl]["runs_per_s"]) for r in sub if r.get(impl)]
         if pts:
             b.loglog(*zip(*pts, strict=True), "o-", label=LABELS[impl])
     if sub:

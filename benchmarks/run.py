@@ -218,7 +218,8 @@ def fusion_ablation(args):
 
 
 def forward_vs_substeps(args, scenario):
-    """runs/s of simulate_batch and of the sweep engine for each S, at one batch size."""
+    """runs/s of simulate_batch and of the sweep engine (all metrics, and the tuner's score
+    metrics) for each S, at one batch size."""
     rows = []
     m = masses_for(args.substep_batch, np.float32)
     for s in args.substeps:
@@ -226,7 +227,7 @@ def forward_vs_substeps(args, scenario):
         chunk = getattr(args, "chunk_size", None)
         calls = {
             v: shipped.forward_call(v, CONTROLLER, scenario, config, m, chunk)
-            for v in ("simulate_batch", "sweep engine")
+            for v in ("simulate_batch", "sweep engine", shipped.SCORED)
         }
         reps = 2 if args.substep_batch * scenario.n_steps(config.ts) * s <= 5e7 else 1
         best = interleaved(calls, reps)

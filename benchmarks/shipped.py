@@ -11,7 +11,10 @@ Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
   (O8: the state is not frozen after a divergence; same metrics);
 * ``sweep engine``: `flexarm_jax.sweep.evaluate_points` (what ``flexarm sweep`` runs: constant
   model, forward only, the batch split over every visible device, chunks of
-  `sweep.DEFAULT_CHUNK`), results fetched to the host.
+  `sweep.DEFAULT_CHUNK`), results fetched to the host;
+* ``sweep engine, score metrics``: the same with ``metrics=SCORE_METRICS`` (IAE and the
+  divergence flag, what every tuning stage and the judge read): XLA drops the other nine
+  metrics' bookkeeping from the loop.
 
 Gradient variants (`GRADIENT_VARIANTS`) of the mean IAE over the batch w.r.t. every gain:
 plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on the
@@ -29,8 +32,10 @@ import numpy as np
 
 import flexarm_jax as fj
 from flexarm_jax import sweep
+from flexarm_jax.tuning.evaluate import SCORE_METRICS
 
-FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine")
+SCORED = "sweep engine, score metrics"
+FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine", SCORED)
 # One engine option added at a time (the optimisations' effects), at one batch size.
 ABLATION_VARIANTS = (
     "simulate_batch",
@@ -45,7 +50,7 @@ def forward_call(variant, controller, scenario, config, masses, chunk_size=None)
     """A zero-argument callable running the batch ``masses`` with ``variant``; it returns
     the metrics (device arrays, or NumPy for the sweep engine, which runs chunks of
     ``chunk_size`` runs, default `sweep.DEFAULT_CHUNK`)."""
-    if variant == "sweep engine":
+    if variant in ("sweep engine", SCORED):
         masses = np.asarray(masses)
         chunk = chunk_size or sweep.DEFAULT_CHUNK
         return functools.partial(
@@ -56,6 +61,7 @@ def forward_call(variant, controller, scenario, config, masses, chunk_size=None)
             masses,
             config=config,
             chunk_size=chunk,
+            metrics=SCORE_METRICS if variant == SCORED else None,
         )
     masses = jnp.asarray(masses)
     constant = variant.startswith("constant model")

@@ -515,7 +515,7 @@ def simulate_batch(
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 
 
-def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False):
+def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False, metrics=None):
     """The one batched evaluation that sweeps, the tuner (and its judge), `flexarm stress` and
     `flexarm reproduce` share: a jitted ``fn(shared, rows)`` that simulates run i from
     ``assemble(shared, row_i) = (controller, gains, scenario, mass_ratio, plant)``, vmapped
@@ -523,13 +523,29 @@ def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False)
     devices (`sharding.batch_jit`; ``shared`` is replicated). Returns the runs' `Metrics`, or
     with ``trace`` their `SimResult`. What ``assemble`` closes over (a `Constant`'s value) is
     compiled in; what it reads from ``shared`` or ``row`` is traced. Cache the result per
-    static configuration (it compiles on first call)."""
+    static configuration (it compiles on first call).
+
+    ``metrics`` (static): the names of the `Metrics` fields to return; the others come back
+    as None, and XLA removes their bookkeeping from the loop (the tuner reads two of the
+    eleven: ``benchmarks/run.py`` measures the effect). None: all of them."""
     from .sharding import batch_jit
+
+    drop = {}
+    if metrics is not None:
+        unknown = sorted(set(metrics) - set(Metrics._fields))
+        if unknown or not metrics:
+            raise ValidationError(
+                f"metrics must be a non-empty subset of {', '.join(Metrics._fields)}; "
+                f"got {tuple(metrics)!r}"
+            )
+        drop = {f: None for f in Metrics._fields if f not in metrics}
 
     def fn(shared, rows):
         def one(row):
             result = _simulate(*assemble(shared, row), config, trace)
-            return result if trace else result.metrics
+            if trace:
+                return result._replace(metrics=result.metrics._replace(**drop))
+            return result.metrics._replace(**drop)
 
         return jax.vmap(one)(rows)
 

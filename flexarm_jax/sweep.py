@@ -249,9 +249,10 @@ def make_cases(
 
 # ------------------------------------------------------------------------------- the engine
 @lru_cache(maxsize=64)
-def _evaluator(config: SimConfig, mesh, model: Constant | None = None):
+def _evaluator(config: SimConfig, mesh, model: Constant | None = None, metrics=None):
     """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
-    with ``model``, one constant scenario and plant): ``fn(shared, (gains, mass))``."""
+    with ``model``, one constant scenario and plant): ``fn(shared, (gains, mass))``; with
+    ``metrics``, only those `Metrics` fields (`simulate.batched_runs`)."""
     # no gradients, no traces: the state need not be frozen after a divergence
     config = dataclasses.replace(config, forward_only=True)
 
@@ -263,7 +264,7 @@ def _evaluator(config: SimConfig, mesh, model: Constant | None = None):
         gains, mass = row
         return controller, gains, scenario, mass, plant
 
-    return batched_runs(assemble, config, mesh)
+    return batched_runs(assemble, config, mesh, metrics=metrics)
 
 
 @dataclasses.dataclass
@@ -286,12 +287,13 @@ def _evaluate_case(
     progress=None,
     done_before=0,
     timer: _Timer | None = None,
+    metrics=None,
 ) -> dict:
     """Metrics (NumPy, shape (n_points,)) of ``point_fn(indices) -> (gains, mass_ratios)``."""
     n_dev = sharding.mesh_size(mesh)
     size = sharding.round_up(min(chunk_size, n_points), PAD_MULTIPLE * n_dev)
     model = Constant.of((case.scenario, case.plant)) if CONSTANT_MODEL else None
-    evaluator = _evaluator(case.config, mesh, model)
+    evaluator = _evaluator(case.config, mesh, model, metrics)
     traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
     shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
     out: dict[str, np.ndarray] = {}
@@ -308,6 +310,8 @@ def _evaluate_case(
         now = time.perf_counter()
         n = stop - start
         for name, value in host._asdict().items():
+            if value is None:  # not in ``metrics``
+                continue
             if name not in out:
                 out[name] = np.empty(n_points, dtype=value.dtype)
             out[name][start:stop] = value[:n]
@@ -488,11 +492,14 @@ def evaluate_points(
     mesh="auto",
     progress=None,
     return_info: bool = False,
+    metrics: tuple[str, ...] | None = None,
 ):
     """Metrics (dict of NumPy arrays, shape (B,)) of B independent runs.
 
     Run i uses ``mass_ratios[i]`` and, with ``gains_batched``, gains whose every leaf has a
-    leading axis B (``gains[.][i]``); otherwise the same gains for every run.
+    leading axis B (``gains[.][i]``); otherwise the same gains for every run. With
+    ``metrics`` (names of `Metrics` fields) only those are computed and returned (faster:
+    the others' bookkeeping leaves the loop).
     """
     case = make_case(
         controller, None if gains_batched else gains, scenario, plant=plant, config=config
@@ -522,7 +529,14 @@ def evaluate_points(
     bar = _make_progress(progress, n)
     timer = _Timer()
     out = _evaluate_case(
-        case, n, point_fn, chunk_size=chunk_size, mesh=mesh, progress=bar, timer=timer
+        case,
+        n,
+        point_fn,
+        chunk_size=chunk_size,
+        mesh=mesh,
+        progress=bar,
+        timer=timer,
+        metrics=None if metrics is None else tuple(metrics),
     )
     if bar is not None:
         bar.close()

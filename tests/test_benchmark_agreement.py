@@ -18,6 +18,7 @@ import pytest
 import flexarm_jax as fj
 from flexarm_jax.controllers import SMADRC
 from flexarm_jax.params import SimConfig
+from flexarm_jax.tuning.evaluate import SCORE_METRICS
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
 
@@ -43,9 +44,11 @@ CASES = {
 
 
 def max_dev(metrics, jax_metrics):
-    """max over runs and metrics of |a - b| / max(|b|, 1)."""
+    """max over runs and metrics of |a - b| / max(|b|, 1) (the metrics ``metrics`` has)."""
     worst = 0.0
     for name in numpy_loop.METRICS:
+        if name not in metrics:  # a metrics selection
+            continue
         a = np.asarray(metrics[name], float)
         b = np.asarray(getattr(jax_metrics, name), float)
         assert a.shape == b.shape, name
@@ -118,6 +121,8 @@ def test_benchmarked_forward_calls_are_the_shipped_engine(short_reference, varia
     controller, config, scenario, ref = short_reference
     out = shipped.forward_call(variant, controller, scenario, config, MASSES, chunk_size=2)()
     out = out if isinstance(out, dict) else out._asdict()
+    if variant == shipped.SCORED:  # only what the tuner reads
+        assert sorted(out) == sorted(SCORE_METRICS)
     assert max_dev(out, ref) <= TOL
     np.testing.assert_allclose(shipped.iae_of(out), np.asarray(ref.iae), rtol=TOL)
 

@@ -157,6 +157,14 @@ def test_batched_runs_equals_a_loop_of_simulate_with_and_without_a_mesh():
                 )
     traced = batched_runs(assemble, cfg, None, trace=True)((jnp.asarray(0.5),), rows)
     assert traced.trace.theta_t.shape == (4, SHORT.n_steps(cfg.ts))
+    # a metrics selection returns those fields, equal to the full program's, the rest None
+    full = batched_runs(assemble, cfg, None)((jnp.asarray(0.5),), rows)
+    some = batched_runs(assemble, cfg, None, metrics=("iae", "diverged"))((jnp.asarray(0.5),), rows)
+    assert some.max_abs_voltage is None and some.iae_bounded is None
+    np.testing.assert_allclose(some.iae, full.iae, rtol=1e-12)
+    np.testing.assert_array_equal(some.diverged, full.diverged)
+    with pytest.raises(ValueError, match="metrics must be a non-empty subset of iae"):
+        batched_runs(assemble, cfg, None, metrics=("iae", "overshoot"))
 
 
 def test_adrc_diverges_at_light_payload_with_finite_metrics():

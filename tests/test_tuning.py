@@ -255,6 +255,30 @@ def test_judge_rejects_a_gain_set_stable_at_10_substeps_but_not_at_50():
     assert any("S=50" in d for d in out["diverged"])
 
 
+def test_gain_sensitivity_is_the_judge_on_perturbed_copies():
+    """The report of the picked gains under gain errors, against `judge` on the same copies."""
+    from flexarm_jax.tuning.judge import gain_sensitivity
+
+    space = GainSpace.default("pid")
+    theta = space.encode({"kp": 30.07, "ki": 18.34, "kd": 0.2169})
+    cases = (Case("tracking", 0.5), Case("tracking", 4.0))
+    over = {"substeps": [4, 8], "grid_points": 0, "sensitivity": [1e-9, 0.3]}
+    cfg = load_config(overrides={"judge": {**over, "sensitivity_samples": 6}}).judge
+    kw = {"vmax": 10.0, "duration": SHORT, "mesh": None}
+    tiny, wide = gain_sensitivity(space, theta, cases, cfg, seed=3, **kw)
+    ref = judge(space, theta[None], cases, cfg, budget=Budget(), **kw)[0]
+    assert tiny["diverged_fraction"] == 0.0 and tiny["samples"] == 6
+    np.testing.assert_allclose(tiny["median"], ref["worst_iae"], rtol=1e-6)
+    rng = np.random.default_rng([3, 17])
+    rng.standard_normal((6, space.dim))  # the first size's draws
+    copies = space.clip(theta + 0.3 * rng.standard_normal((6, space.dim)))
+    judged = judge(space, copies, cases, cfg, budget=Budget(), **kw)
+    ok = [j["worst_iae"] for j in judged if j["passed"]]
+    assert wide["diverged_fraction"] == pytest.approx(1.0 - len(ok) / 6)
+    np.testing.assert_allclose(wide["median"], np.median(ok), rtol=1e-12)
+    assert wide["p10"] < wide["p90"]
+
+
 def test_diverged_gain_sets_rank_after_every_passing_one_with_finite_scores():
     space = GainSpace.default("pid")
     tuned = space.encode({"kp": 30.07, "ki": 18.34, "kd": 0.2169})

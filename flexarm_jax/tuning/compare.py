@@ -21,7 +21,7 @@ import numpy as np
 
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
 from .pipeline import METHODS, run_method
-from .report import METHOD_LABELS, plot_judged_vs_runs
+from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_cell, sensitivity_sizes
 from .run import result_name
 from .targets import target_label
 
@@ -134,6 +134,30 @@ def gains_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def sensitivity_compare_table(results: dict) -> str:
+    """Per target and method: the picked gains' sensitivity to gain errors, per seed."""
+    sizes = sensitivity_sizes(
+        r for by_method in results.values() for rs in by_method.values() for r in rs
+    )
+    if not sizes:
+        return ""
+    rows = [
+        "| target | method | seed | judged worst IAE | "
+        + " | ".join(f"gains off by ~{100 * z:g} %" for z in sizes)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(sizes),
+    ]
+    for target, by_method in results.items():
+        for method in METHODS:
+            for r in sorted(by_method.get(method, []), key=lambda r: r["seed"]):
+                cells = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
+                rows.append(
+                    f"| {target_label(target)} | {METHOD_LABELS[method]} | {r['seed']} | "
+                    f"{r['judge']['score']:.4g} | " + " | ".join(cells) + " |"
+                )
+    return "\n".join(rows)
+
+
 def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) -> list[str]:
     os.makedirs(fig_dir, exist_ok=True)
     targets = list(results)
@@ -180,5 +204,18 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
         gains_table(results),
         "",
     ]
+    sens = sensitivity_compare_table(results)
+    if sens:
+        text += [
+            "## How the picked gains fare when they are slightly off",
+            "",
+            "Every picked gain set again under the judge (benchmark runs, no grid; after the",
+            "pick, outside the budget), with every free log-gain off by N(0, size^2), the",
+            "same draws for every method of a seed: the fraction of the perturbed copies with",
+            "a diverged run, and the median judged worst IAE of the others.",
+            "",
+            sens,
+            "",
+        ]
     write_text_atomic(md_path, "\n".join(text))
     return [md_path, fig_path]

@@ -143,6 +143,15 @@ class JudgeConfig:
     grid_substeps: int = _f(50, 1, 10000, kind="int")
     grid_min: float = _f(0.1, 0.0, 1e3, lo_open=True)
     grid_max: float = _f(18.0, 0.0, 1e3, lo_open=True)
+    sensitivity: tuple = _f(
+        (0.003, 0.01, 0.03),
+        0.0,
+        1.0,
+        lo_open=True,
+        kind="floats",
+        doc="log-gain error sizes of the picked gains' sensitivity report (after the pick)",
+    )
+    sensitivity_samples: int = _f(32, 0, 4096, kind="int", doc="perturbed gain sets per size")
 
 
 @dataclasses.dataclass(frozen=True)

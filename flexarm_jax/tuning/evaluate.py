@@ -206,9 +206,15 @@ def precision(x64: bool):
         yield
 
 
+# What the search stages and the judge read of a run (`worst_score`, `judge`): XLA drops the
+# other metrics' bookkeeping from the loop (`simulate.batched_runs`).
+SCORE_METRICS = ("iae", "diverged")
+
+
 @functools.lru_cache(maxsize=64)
-def _flat_fn(space: GainSpace, model: Model, mesh, nominal_plant: bool):
-    """Jitted (smooth_eps, (theta (N, d), scenario (N,), ratio (N,), plant (N,))) -> Metrics.
+def _flat_fn(space: GainSpace, model: Model, mesh, nominal_plant: bool, metrics=None):
+    """Jitted (smooth_eps, (theta (N, d), scenario (N,), ratio (N,), plant (N,))) -> Metrics
+    (forward only: no gradients through it), with only the fields in ``metrics`` (None: all).
 
     With ``nominal_plant`` the plant argument is ignored and the paper plant is a compile-time
     constant (its derived coefficients fold away: about 1.5x faster than a per-run plant).
@@ -220,7 +226,8 @@ def _flat_fn(space: GainSpace, model: Model, mesh, nominal_plant: bool):
         ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, smooth_eps)
         return ctrl, gains, sc, m, PAPER_PLANT if nominal_plant else pl
 
-    return batched_runs(assemble, model.sim_config(), mesh)
+    config = dataclasses.replace(model.sim_config(), forward_only=True)
+    return batched_runs(assemble, config, mesh, metrics=metrics)
 
 
 def evaluate(
@@ -236,8 +243,10 @@ def evaluate(
     chunk: int = 4096,
     smooth_eps: float = 0.01,
     progress=None,
+    metrics: tuple[str, ...] | None = None,
 ) -> Metrics:
-    """Metrics (NumPy, shape (P, R)) of P gain sets (theta rows) on every case.
+    """Metrics (NumPy, shape (P, R)) of P gain sets (theta rows) on every case; with
+    ``metrics`` (e.g. `SCORE_METRICS`) only those fields, the others None.
 
     The P x R runs are simulated in chunks of ``chunk`` runs (rounded to the device count);
     ``progress(done, total)`` is called after each chunk; ``budget`` counts the runs.
@@ -250,7 +259,7 @@ def evaluate(
     with precision(model.x64):
         dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
         nominal = all(c.nominal for c in cases)
-        fn = _flat_fn(space, model, mesh, nominal)
+        fn = _flat_fn(space, model, mesh, nominal, None if metrics is None else tuple(metrics))
         size = round_up(min(chunk, bucket(n)), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)

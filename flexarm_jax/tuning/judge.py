@@ -4,13 +4,16 @@ float64, exact sign (or the boundary-layer target's own tanh law) and exact stic
 friction; the score of a gain set is the worse of its worst benchmark IAE at S = 50 and at
 S = 100 substeps; it passes only if no benchmark run diverges at either and no `tracking` run
 on the 64-ratio grid in [0.1, 18] diverges at S = 50.
+
+`gain_sensitivity` reports (it selects nothing) how the judged score of a picked gain set
+moves when its gains are off by a small relative error, as an implemented controller's are.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .evaluate import DIVERGED_PENALTY, Budget, Model, evaluate, grid_cases
+from .evaluate import DIVERGED_PENALTY, SCORE_METRICS, Budget, Model, evaluate, grid_cases
 
 
 def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, stage="judge"):
@@ -18,6 +21,7 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
     divergence, ``passed`` and ``score`` (worst IAE; + DIVERGED_PENALTY when failed)."""
     thetas = np.atleast_2d(thetas)
     kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": stage}
+    kw["metrics"] = SCORE_METRICS
     per_s = {}
     for s in cfg.substeps:
         per_s[s] = evaluate(space, thetas, cases, Model(substeps=s, x64=True, vmax=vmax), **kw)
@@ -64,3 +68,41 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
 
 def judge_runs(n_sets: int, cfg, n_cases: int) -> int:
     return n_sets * (n_cases * len(cfg.substeps) + cfg.grid_points)
+
+
+def gain_sensitivity(space, theta, cases, cfg, *, seed, vmax, duration, mesh, budget=None):
+    """The judged benchmark score (worse of ``cfg.substeps``; float64, exact laws; no grid)
+    of ``cfg.sensitivity_samples`` copies of ``theta`` whose free log-gains are each off by
+    N(0, size^2), for each size in ``cfg.sensitivity`` (0.01: about 1 % gain error). Per
+    size: the score's quantiles over the passing copies and the fraction that diverged. The
+    draws are fixed by ``seed`` (common random numbers across methods)."""
+    n = cfg.sensitivity_samples
+    if not n or not cfg.sensitivity:
+        return []
+    rng = np.random.default_rng([seed, 17])
+    budget = budget if budget is not None else Budget()
+    kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": "sensitivity"}
+    out = []
+    for size in cfg.sensitivity:
+        thetas = np.asarray(theta, float) + size * rng.standard_normal((n, space.dim))
+        thetas = space.clip(thetas)
+        worst = np.zeros(n)
+        diverged = np.zeros(n, bool)
+        for s in cfg.substeps:
+            model = Model(substeps=s, x64=True, vmax=vmax)
+            m = evaluate(space, thetas, cases, model, metrics=SCORE_METRICS, **kw)
+            worst = np.maximum(worst, np.max(m.iae, axis=1))
+            diverged |= np.any(m.diverged, axis=1)
+        ok = worst[~diverged]
+        q = np.quantile(ok, [0.1, 0.5, 0.9]).tolist() if ok.size else [None] * 3
+        out.append(
+            {
+                "size": float(size),
+                "samples": n,
+                "diverged_fraction": float(diverged.mean()),
+                "p10": q[0],
+                "median": q[1],
+                "p90": q[2],
+            }
+        )
+    return out

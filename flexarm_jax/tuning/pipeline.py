@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from .evaluate import Budget, benchmark_cases, distinct_best, fmt, realism_cases
-from .judge import judge, judge_runs
+from .judge import gain_sensitivity, judge, judge_runs
 from .margin import MarginObjective
 from .polish import PolishState, init_polish, minimax_direction, polish_step, smoothed_gradients
 from .screen import hard_cases, screen, screen_runs, sobol_candidates
@@ -326,11 +326,25 @@ def run_method(
     ctx.curve.append(
         {"runs": ctx.budget.total, "label": "final pick", "judged": pick["score"], "margin": None}
     )
+    wall = time.perf_counter() - ctx.t0
     log(
         f"[{target}] {method}: judged worst IAE {fmt(pick['score'])} "
-        f"({'passed' if pick['passed'] else 'FAILED'}), {ctx.budget.total} runs, "
-        f"{time.perf_counter() - ctx.t0:.0f} s"
+        f"({'passed' if pick['passed'] else 'FAILED'}), {ctx.budget.total} runs, {wall:.0f} s"
     )
+    # after the pick, outside the method's budget: how the picked gains fare when off by ~1 %
+    extra = Budget()
+    sens = gain_sensitivity(
+        ctx.space, pick["theta"], ctx.cases, config.judge, seed=seed, budget=extra, **ctx.kw
+    )
+    if sens:
+        log(
+            f"[{target}] gain errors: "
+            + ", ".join(
+                f"{100 * e['size']:g} %: {100 * e['diverged_fraction']:.0f} % diverge, "
+                f"median {fmt(e['median']) if e['median'] is not None else '-'}"
+                for e in sens
+            )
+        )
     return {
         "target": target,
         "method": method,
@@ -341,7 +355,9 @@ def run_method(
         "pool": judged,
         "budget": ctx.budget.to_dict(),
         "runs": ctx.budget.total,
-        "wall_s": time.perf_counter() - ctx.t0,
+        "wall_s": wall,
+        "sensitivity": sens,
+        "sensitivity_runs": extra.total,
         "curve": ctx.curve,
         "polish_history": (state.get("polish") or {}).get("history", []),
     }

@@ -46,6 +46,37 @@ def tune_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def sensitivity_cell(entries: list, size: float) -> str:
+    """ "d % diverge, median m" of one result's sensitivity entry at ``size`` ("-": none)."""
+    e = next((e for e in entries or [] if abs(e["size"] - size) < 1e-12), None)
+    if e is None:
+        return "-"
+    med = "-" if e["median"] is None else f"{e['median']:.3g}"
+    return f"{100 * e['diverged_fraction']:.0f} % diverge, median {med}"
+
+
+def sensitivity_sizes(results) -> list:
+    return sorted({e["size"] for r in results for e in r.get("sensitivity") or []})
+
+
+def sensitivity_table(results: dict) -> str:
+    """Per target: the picked gains' judged score when every free gain is off by a random
+    relative error (log-gain N(0, size^2)), from the result's ``sensitivity`` entries."""
+    sizes = sensitivity_sizes(results.values())
+    if not sizes:
+        return ""
+    rows = [
+        "| target | judged worst IAE | "
+        + " | ".join(f"gains off by ~{100 * z:g} %" for z in sizes)
+        + " |",
+        "|---|---|" + "---|" * len(sizes),
+    ]
+    for t, r in results.items():
+        cells = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
+        rows.append(f"| {target_label(t)} | {_cell(r['judge'])} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def plot_iae_vs_mass(results: dict, path: str):
     fig, ax = plt.subplots(figsize=(7, 4))
     for t, r in results.items():
@@ -106,5 +137,18 @@ def write_tune_report(out_dir: str, results: dict) -> list[str]:
         "![IAE vs mass ratio](iae_vs_mass.png)",
         "",
     ]
+    sens = sensitivity_table(results)
+    if sens:
+        text += [
+            "## Sensitivity of the tuned gains to gain errors",
+            "",
+            "Each picked gain set again under the judge (benchmark runs, no grid; not part of",
+            "the pick), with every free log-gain off by N(0, size^2): the fraction of the",
+            "perturbed copies with a diverged run, and the median judged worst IAE of the",
+            "others.",
+            "",
+            sens,
+            "",
+        ]
     write_text_atomic(os.path.join(out_dir, "report.md"), "\n".join(text))
     return ["report.md", "iae_vs_mass.png"]

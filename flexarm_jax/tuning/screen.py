@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .evaluate import Budget, Model, distinct_best, evaluate, worst_score
+from .evaluate import SCORE_METRICS, Budget, Model, distinct_best, evaluate, worst_score
 from .targets import GainSpace
 
 
@@ -67,6 +67,7 @@ def screen(
         mesh=mesh,
         budget=budget,
         stage=stage,
+        metrics=SCORE_METRICS,
         progress=progress,
     )
     s1 = worst_score(m1)
@@ -83,6 +84,7 @@ def screen(
             mesh=mesh,
             budget=budget,
             stage=stage,
+            metrics=SCORE_METRICS,
         )
         scores = np.maximum(scores, worst_score(m2))
     keep = distinct_best(thetas[top], scores, cfg.keep)
