@@ -85,7 +85,7 @@ class SearchConfig:
         1, 1, 64, kind="int", doc="searches from the best distinct gain sets, generations split"
     )
     popsize: int = _f(16, 2, 4096, kind="int")
-    sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
+    sigma0: float = _f(0.05, 0.0, 10.0, lo_open=True, doc="initial step / box width")
     order: str = _f(
         "after-polish",
         kind="str",
