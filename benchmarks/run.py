@@ -272,7 +272,7 @@ def gradients(args, scenario):
         fwd = jax.jit(loss).lower(gains).compile()
         calls = {"forward": functools.partial(fwd, gains)}
         calls.update({v: functools.partial(fns[v], gains) for v in fns})
-        best = interleaved(calls, 2)
+        best = interleaved(calls, 5)  # ~1 s calls: 5 interleaved rounds ride out a busy moment
         tf = best["forward"][0]
         for v in fns:
             value, grad = best[v][2]
