@@ -21,7 +21,7 @@ import numpy as np
 
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
 from .pipeline import METHODS, run_method
-from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_cell, sensitivity_sizes
+from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_markdown
 from .run import result_name
 from .targets import target_label
 
@@ -136,26 +136,13 @@ def gains_table(results: dict) -> str:
 
 def sensitivity_compare_table(results: dict) -> str:
     """Per target and method: the picked gains' sensitivity to gain errors, per seed."""
-    sizes = sensitivity_sizes(
-        r for by_method in results.values() for rs in by_method.values() for r in rs
-    )
-    if not sizes:
-        return ""
     rows = [
-        "| target | method | seed | judged worst IAE | "
-        + " | ".join(f"gains off by ~{100 * z:g} %" for z in sizes)
-        + " |",
-        "|---|---|---|---|" + "---|" * len(sizes),
+        ([target_label(t), METHOD_LABELS[m], str(r["seed"]), f"{r['judge']['score']:.4g}"], r)
+        for t, by_method in results.items()
+        for m in METHODS
+        for r in sorted(by_method.get(m, []), key=lambda r: r["seed"])
     ]
-    for target, by_method in results.items():
-        for method in METHODS:
-            for r in sorted(by_method.get(method, []), key=lambda r: r["seed"]):
-                cells = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
-                rows.append(
-                    f"| {target_label(target)} | {METHOD_LABELS[method]} | {r['seed']} | "
-                    f"{r['judge']['score']:.4g} | " + " | ".join(cells) + " |"
-                )
-    return "\n".join(rows)
+    return sensitivity_markdown(["target", "method", "seed", "judged worst IAE"], rows)
 
 
 def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) -> list[str]:

@@ -59,22 +59,27 @@ def sensitivity_sizes(results) -> list:
     return sorted({e["size"] for r in results for e in r.get("sensitivity") or []})
 
 
+def sensitivity_markdown(head: list, rows: list) -> str:
+    """A table of ``rows`` = [(leading cells, result)], the ``head`` cells first, then one
+    column per sensitivity size ("" when no result has a sensitivity report)."""
+    sizes = sensitivity_sizes(r for _, r in rows)
+    if not sizes:
+        return ""
+    lines = [
+        "| " + " | ".join([*head, *(f"gains off by ~{100 * z:g} %" for z in sizes)]) + " |",
+        "|" + "---|" * (len(head) + len(sizes)),
+    ]
+    for cells, r in rows:
+        more = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
+        lines.append("| " + " | ".join([*cells, *more]) + " |")
+    return "\n".join(lines)
+
+
 def sensitivity_table(results: dict) -> str:
     """Per target: the picked gains' judged score when every free gain is off by a random
     relative error (log-gain N(0, size^2)), from the result's ``sensitivity`` entries."""
-    sizes = sensitivity_sizes(results.values())
-    if not sizes:
-        return ""
-    rows = [
-        "| target | judged worst IAE | "
-        + " | ".join(f"gains off by ~{100 * z:g} %" for z in sizes)
-        + " |",
-        "|---|---|" + "---|" * len(sizes),
-    ]
-    for t, r in results.items():
-        cells = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
-        rows.append(f"| {target_label(t)} | {_cell(r['judge'])} | " + " | ".join(cells) + " |")
-    return "\n".join(rows)
+    rows = [([target_label(t), _cell(r["judge"])], r) for t, r in results.items()]
+    return sensitivity_markdown(["target", "judged worst IAE"], rows)
 
 
 def plot_iae_vs_mass(results: dict, path: str):
