@@ -11,6 +11,8 @@ moves when its gains are off by a small relative error, as an implemented contro
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .evaluate import DIVERGED_PENALTY, SCORE_METRICS, Budget, Model, evaluate, grid_cases
@@ -21,7 +23,7 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
     divergence, ``passed`` and ``score`` (worst IAE; + DIVERGED_PENALTY when failed)."""
     thetas = np.atleast_2d(thetas)
     kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": stage}
-    kw["metrics"] = SCORE_METRICS
+    kw |= {"metrics": SCORE_METRICS}
     per_s = {}
     for s in cfg.substeps:
         per_s[s] = evaluate(space, thetas, cases, Model(substeps=s, x64=True, vmax=vmax), **kw)
@@ -71,35 +73,28 @@ def judge_runs(n_sets: int, cfg, n_cases: int) -> int:
 
 
 def gain_sensitivity(space, theta, cases, cfg, *, seed, vmax, duration, mesh, budget=None):
-    """The judged benchmark score (worse of ``cfg.substeps``; float64, exact laws; no grid)
-    of ``cfg.sensitivity_samples`` copies of ``theta`` whose free log-gains are each off by
-    N(0, size^2), for each size in ``cfg.sensitivity`` (0.01: about 1 % gain error). Per
-    size: the score's quantiles over the passing copies and the fraction that diverged. The
-    draws are fixed by ``seed`` (common random numbers across methods)."""
+    """`judge` (without the grid) of ``cfg.sensitivity_samples`` copies of ``theta`` whose
+    free log-gains are each off by N(0, size^2), for each size in ``cfg.sensitivity`` (0.01:
+    about 1 % gain error). Per size: the judged worst IAE's quantiles over the passing copies
+    and the fraction that failed. The draws are fixed by ``seed`` (common random numbers
+    across methods)."""
     n = cfg.sensitivity_samples
     if not n or not cfg.sensitivity:
         return []
     rng = np.random.default_rng([seed, 17])
-    budget = budget if budget is not None else Budget()
-    kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": "sensitivity"}
+    no_grid = dataclasses.replace(cfg, grid_points=0)
+    kw = {"vmax": vmax, "duration": duration, "mesh": mesh, "stage": "sensitivity"}
     out = []
     for size in cfg.sensitivity:
-        thetas = np.asarray(theta, float) + size * rng.standard_normal((n, space.dim))
-        thetas = space.clip(thetas)
-        worst = np.zeros(n)
-        diverged = np.zeros(n, bool)
-        for s in cfg.substeps:
-            model = Model(substeps=s, x64=True, vmax=vmax)
-            m = evaluate(space, thetas, cases, model, metrics=SCORE_METRICS, **kw)
-            worst = np.maximum(worst, np.max(m.iae, axis=1))
-            diverged |= np.any(m.diverged, axis=1)
-        ok = worst[~diverged]
+        thetas = space.clip(np.asarray(theta, float) + size * rng.standard_normal((n, space.dim)))
+        judged = judge(space, thetas, cases, no_grid, budget=budget or Budget(), **kw)
+        ok = np.array([j["worst_iae"] for j in judged if j["passed"]])
         q = np.quantile(ok, [0.1, 0.5, 0.9]).tolist() if ok.size else [None] * 3
         out.append(
             {
                 "size": float(size),
                 "samples": n,
-                "diverged_fraction": float(diverged.mean()),
+                "diverged_fraction": 1.0 - ok.size / n,
                 "p10": q[0],
                 "median": q[1],
                 "p90": q[2],

@@ -51,7 +51,7 @@ class MarginObjective:
         get the float64 runs (the others keep their lower bound)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
-        kw["metrics"] = SCORE_METRICS
+        kw |= {"metrics": SCORE_METRICS}
         (cases, model, w), *fine = self.models
         score = worst_score(evaluate(self.space, thetas, cases, model, **kw), w)
         todo = np.arange(len(score))
