@@ -70,6 +70,22 @@ def substeps_table(rows):
     return "\n".join(lines)
 
 
+def tuner_gradient_table(rows):
+    if not rows:
+        return "(not measured)"
+    out = [
+        "| target | free gains | mode | runs | S | wall s | runs/s | mean loss | default |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['target']} | {r['gains']} | {r['mode']} | {r['runs']} | {r['substeps']} | "
+            f"{fmt(r['wall_s'])} | {fmt(r['runs_per_s'])} | {fmt(r['mean_loss'])} | "
+            f"{'yes' if r['default'] else ''} |"
+        )
+    return "\n".join(out)
+
+
 def gradient_table(rows):
     lines = [
         "| B | variant | forward s | gradient s | gradient / forward | compile s | "
@@ -163,7 +179,8 @@ def effects(res):
             )
             out.append(
                 (
-                    f"gradient: {name} instead of plain reverse mode",
+                    f"gradient: {name} instead of plain reverse mode"
+                    + (" (O10)" if name == "reverse, checkpointed" else ""),
                     f"B = {g['batch']}",
                     f"speed-up {base['grad_s'] / g['grad_s']:.2f}x{mem}",
                 )
@@ -223,6 +240,17 @@ def targets(res):
                 bool(mem and mem <= 1024),
             )
         )
+    tuner = res.get("tuner_gradients", [])
+    if tuner:
+        by = {}
+        for r in tuner:
+            by.setdefault(r["target"], []).append(r)
+        ok = all(min(rs, key=lambda r: r["wall_s"])["default"] for rs in by.values())
+        speed = ", ".join(
+            f"{t}: " + " / ".join(f"{r['mode']} {fmt(r['wall_s'])} s" for r in rs)
+            for t, rs in by.items()
+        )
+        out.append(("the tuner's gradient uses the faster mode (polish batch, S = 10)", speed, ok))
     if not full:
         note = f" [{res['duration']:g} s runs, not the 15 s of the target]"
         out = [(name + note, value, False) for name, value, _ in out]
@@ -351,13 +379,25 @@ def write_page(res, path, figure):
         gradient_table(res.get("gradients", [])),
         "",
         "*reverse*: `jax.value_and_grad` through the scan (stores every period's intermediates);",
-        "*reverse, checkpointed*: `SimConfig(checkpoint=True)`, `jax.checkpoint` on the scan body",
-        "(stores only the carry, recomputes each period in the backward pass); *forward mode*:",
+        "*reverse, checkpointed*: `SimConfig(checkpoint=True)`, `jax.checkpoint` on chunks of 100",
+        "periods (stores the carry once per chunk; the backward pass recomputes one chunk at a",
+        "time, whose intermediates then stay in cache, O10); *forward mode*:",
         "`jax.jacfwd` over the gains, one tangent per gain carried alongside the forward pass",
         "(no stored trajectory: memory independent of the horizon). XLA buffers = argument +",
         "output + temporary buffers of the compiled executable. With the exact sign the gradient",
         "values of a 15 s IAE are not useful (chattering dynamics, see the max-abs column); the",
         "tuner uses smoothed laws. The timing is what the issue asks for.",
+        "",
+        "### The tuner's gradient model",
+        "",
+        tuner_gradient_table(res.get("tuner_gradients", [])),
+        "",
+        "One polish step's batch (`polish.smoothed_gradients`, the shipped code at the default",
+        "`[polish]` settings: 16 candidates x 2 smoothing copies x 18 runs of the margin's coarse",
+        "set, S = 10, exact friction, tanh sign, float32, every device): per-run gradients over",
+        "the free gains in forward mode (`jax.jacfwd`) and in checkpointed reverse mode",
+        "(`vmap` of `value_and_grad`). `[polish] mode` picks one; *default* marks the shipped",
+        "choice.",
         "",
         "## Where the time goes",
         "",

@@ -32,6 +32,7 @@ N_CORES = max(1, min(os.cpu_count() or 1, 8))
 host.use_all_cores(N_CORES)
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import datetime  # noqa: E402
 import functools  # noqa: E402
 import json  # noqa: E402
@@ -295,6 +296,63 @@ def gradients(args, scenario):
     return rows
 
 
+def tuner_gradients(args):
+    """The polish stage's smoothed per-run gradients (`polish.smoothed_gradients`, the shipped
+    code, default `[polish]` settings: S = 10, exact friction, tanh sign) in both of its modes
+    on one step's batch of 16 candidates, float32, every device: which mode the tuner should
+    use. Interleaved, best of 3."""
+    from flexarm_jax import sharding
+    from flexarm_jax.tuning import polish
+    from flexarm_jax.tuning.config import load_config
+    from flexarm_jax.tuning.evaluate import Budget
+    from flexarm_jax.tuning.pipeline import Context
+
+    cfg = load_config(overrides={"benchmark": {"duration": args.duration}})
+    mesh = sharding.resolve_mesh("auto")
+    rows = []
+    for target in ("pid", "sm-adrc"):
+        ctx = Context(cfg, target, 0, mesh, log=lambda m: None)
+        rng = np.random.default_rng(0)
+        lo, hi = ctx.space.log_lower, ctx.space.log_upper
+        thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (cfg.polish.starts, ctx.space.dim))
+        calls, budgets = {}, {}
+        for mode in ("forward", "reverse"):
+            pcfg = dataclasses.replace(cfg.polish, mode=mode)
+            budgets[mode] = Budget()
+            calls[mode] = functools.partial(
+                polish.smoothed_gradients,
+                ctx.space,
+                thetas,
+                ctx.margin.coarse,
+                pcfg,
+                seed=0,
+                step=0,
+                vmax=cfg.benchmark.vmax,
+                duration=args.duration,
+                mesh=mesh,
+                budget=budgets[mode],
+            )
+        best = interleaved(calls, 3)
+        runs = budgets["forward"].total // 4  # warm-up + 3 rounds
+        for mode in calls:
+            loss = best[mode][2][0]
+            rows.append(
+                {
+                    "target": target,
+                    "mode": mode,
+                    "gains": ctx.space.dim,
+                    "runs": runs,
+                    "substeps": cfg.polish.substeps,
+                    "wall_s": best[mode][0],
+                    "runs_per_s": runs / best[mode][0],
+                    "mean_loss": float(np.mean(loss)),
+                    "default": mode == cfg.polish.mode,
+                }
+            )
+            log(f"tuner gradient {target} {mode}: {best[mode][0]:.3g} s for {runs} runs")
+    return rows
+
+
 def sweep_vs_numba(args):
     """Whole-process `flexarm sweep` of N runs vs the numba loop on the same masses (median
     of repeats); both float32, the sweep with its default devices (one per core)."""
@@ -476,6 +534,7 @@ def main(argv=None):
     res["fusion"] = fusion_ablation(args)
     res["substeps"] = forward_vs_substeps(args, sc)
     res["gradients"] = gradients(args, sc)
+    res["tuner_gradients"] = tuner_gradients(args)
     res["sweep"] = sweep_vs_numba(args)
     jax.config.update("jax_enable_x64", True)
     b64 = 1024 if not args.quick else 64

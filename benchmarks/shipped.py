@@ -17,8 +17,9 @@ Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
   metrics' bookkeeping from the loop.
 
 Gradient variants (`GRADIENT_VARIANTS`) of the mean IAE over the batch w.r.t. every gain:
-plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on the
-scan body), and forward mode (`jax.jacfwd`: one tangent per gain, pushed with the forward pass).
+plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on
+chunks of 100 periods), and forward mode (`jax.jacfwd`: one tangent per gain, pushed with
+the forward pass).
 """
 
 from __future__ import annotations

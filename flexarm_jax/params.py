@@ -52,9 +52,11 @@ class SimConfig:
         "recurrence" (default; cheap recurrences between the period's edges, equal to the
         exact values to rounding when mass-profile knots lie on the sample grid) or "exact"
         (each signal evaluated at every substep time; ~10x slower at 50 substeps).
-      checkpoint: reverse-mode gradients recompute each control period instead of storing its
-        intermediate values (`jax.checkpoint` on the scan body): less memory, one extra
-        forward pass of time. No effect on the forward values.
+      checkpoint: reverse-mode gradients store the loop state once per 100 control periods
+        and recompute those periods in the backward pass (`jax.checkpoint` on chunks of the
+        scan) instead of storing every period's intermediate values: memory independent of
+        the horizon, and faster on CPU (the recomputed chunk's intermediates stay in cache).
+        No effect on the values.
       forward_only: do not freeze the state at its last good value after a divergence (the
         metrics are gated by the divergence flag and come out the same; the state of a
         diverged run may then overflow, so gradients through such a run can be NaN). Faster;

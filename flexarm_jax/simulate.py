@@ -193,6 +193,32 @@ def _window_bounds(ts, lo, hi):
     return math.floor(lo / ts + tol) + 1, math.floor(hi / ts + tol)
 
 
+CHECKPOINT_PERIODS = 100  # periods per recomputed chunk of `SimConfig(checkpoint=True)`
+
+
+def _scan_periods(step, init, n_steps, checkpoint):
+    """``lax.scan(step, init, length=n_steps)``; with ``checkpoint``, as chunks of
+    `CHECKPOINT_PERIODS` periods under `jax.checkpoint`: reverse mode stores the carry once per
+    chunk and, in the backward pass, recomputes one chunk at a time, whose intermediates then
+    fit in cache (docs/performance.md, O10). Same values."""
+    if not checkpoint:
+        return jax.lax.scan(step, init, None, length=n_steps)
+    n_chunks, rest = divmod(n_steps, CHECKPOINT_PERIODS)
+
+    @jax.checkpoint
+    def chunk(carry, _):
+        return jax.lax.scan(step, carry, None, length=CHECKPOINT_PERIODS)
+
+    carry, rec = jax.lax.scan(chunk, init, None, length=n_chunks)
+    carry, rec_rest = jax.lax.scan(step, carry, None, length=rest)
+    if rec is None:
+        return carry, None
+    rec = jax.tree.map(
+        lambda a, b: jnp.concatenate([a.reshape((-1, *a.shape[2:])), b]), rec, rec_rest
+    )
+    return carry, rec
+
+
 def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig, trace: bool):
     ts = config.ts
     n_steps = scenario.n_steps(ts)
@@ -291,10 +317,8 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         state, rec = body(state, k)
         return (state, k + 1), rec
 
-    if config.checkpoint:  # reverse mode stores only the carry of each period
-        step = jax.checkpoint(step)
     init = ((loop0, acc0), jnp.zeros((), jnp.int32))
-    ((_, acc), _), rec = jax.lax.scan(step, init, None, length=n_steps)
+    ((_, acc), _), rec = _scan_periods(step, init, n_steps, config.checkpoint)
     metrics = Metrics(
         iae=acc.iae,
         iae_6_7=acc.iae_6_7,

@@ -19,7 +19,15 @@ def _speed(wall, batch):
     }
 
 
-def _result(duration=15.0, sweep_s=2.0):
+def _tuner_rows(reverse_s):
+    row = {"target": "pid", "gains": 3, "runs": 576, "substeps": 10, "mean_loss": 0.1}
+    return [
+        dict(row, mode="forward", wall_s=1.0, runs_per_s=576.0, default=True),
+        dict(row, mode="reverse", wall_s=reverse_s, runs_per_s=576 / reverse_s, default=False),
+    ]
+
+
+def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
     b = 65536
     forward = [
         {
@@ -68,6 +76,7 @@ def _result(duration=15.0, sweep_s=2.0):
         ],
         "substeps": substeps,
         "gradients": gradients,
+        "tuner_gradients": _tuner_rows(reverse_s),
         "sweep": {
             "runs": b,
             "command": "flexarm sweep",
@@ -89,6 +98,9 @@ def test_targets_are_judged_from_the_rows():
     assert any(ok for name, ok in met.items() if name.startswith("whole-process"))
     grad = [(n, v, ok) for n, v, ok in report.targets(_result()) if "gradient" in n]
     assert grad[0][2] and "forward mode" in grad[0][0] and grad[0][1] == "3.50x"
+    assert met["the tuner's gradient uses the faster mode (polish batch, S = 10)"] is True
+    wrong = {n: ok for n, _, ok in report.targets(_result(reverse_s=0.5))}
+    assert wrong["the tuner's gradient uses the faster mode (polish batch, S = 10)"] is False
     slow = {n.split(":")[0]: ok for n, _, ok in report.targets(_result(sweep_s=20.0))}
     assert not any(ok for name, ok in slow.items() if name.startswith("whole-process"))
 
@@ -108,4 +120,5 @@ def test_page_and_plot_are_written(tmp_path):
     text = page.read_text()
     assert fig.stat().st_size > 1000 and "](figures/performance.png)" in text
     assert "do not edit by hand" in text and "| 65536 |" in text
+    assert "| pid | 3 | forward | 576 | 10 |" in text
     assert "speed-up 1.25x" in text and "speed-up 2.00x" in text  # ablation rows, in order

@@ -83,10 +83,11 @@ def test_exact_modes_differentiate_without_nan(name):
 
 
 def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
-    """SimConfig(checkpoint=True) (jax.checkpoint on the scan body) and forward mode (jacfwd
-    over the gains) give the plain reverse-mode gradient of the mean IAE of a batch."""
+    """SimConfig(checkpoint=True) (jax.checkpoint on chunks of 100 periods; 2.05 s = 20
+    chunks + 50 periods) and forward mode (jacfwd over the gains) give the plain reverse-mode
+    gradient of the mean IAE of a batch; the checkpointed scan's trace is the plain one."""
     controller = fj.SMADRC(sign="smooth", eps=0.05)
-    scenario = fj.make_scenario("tracking", duration=2.0)
+    scenario = fj.make_scenario("tracking", duration=2.05)
     masses = np.array([0.5, 1.0, 3.0])
 
     def loss(config):
@@ -107,3 +108,8 @@ def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
         assert abs(ref) > 0 or name in ("lam2", "kappa0"), name  # unused by the eq. 24 law
         assert float(getattr(ckpt, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
         assert float(getattr(fwd, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
+    trace = fj.simulate(controller, gains, scenario, 3.0, config=SMOOTH, trace=True).trace
+    trace_ckpt = fj.simulate(controller, gains, scenario, 3.0, config=ckpt_config, trace=True)
+    assert trace.t.shape == (2050,)
+    for a, b in zip(trace, trace_ckpt.trace, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -6,6 +6,7 @@ float64 (conftest).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -136,6 +137,13 @@ def test_forward_mode_gradient_matches_central_differences(target):
         plus = evaluate(space, theta + e, CASES, model, duration=SHORT).iae_bounded[0]
         minus = evaluate(space, theta - e, CASES, model, duration=SHORT).iae_bounded[0]
         np.testing.assert_allclose(grad[0, :, i], (plus - minus) / (2 * h), rtol=2e-4, atol=1e-9)
+    # reverse mode (checkpointed per 100 periods: 2.55 s = 25 chunks + 50) gives the same
+    kw["duration"] = SHORT + 0.05
+    loss_f, grad_f = smoothed_gradients(space, theta, CASES, cfg, budget=Budget(), **kw)
+    rev = dataclasses.replace(cfg, mode="reverse")
+    loss_r, grad_r = smoothed_gradients(space, theta, CASES, rev, budget=Budget(), **kw)
+    np.testing.assert_allclose(loss_r, loss_f, rtol=1e-12)
+    np.testing.assert_allclose(grad_r, grad_f, rtol=1e-9, atol=1e-12)
 
 
 def test_minimax_direction_weights_the_worst_run():
@@ -483,7 +491,8 @@ def test_polish_steps_share_one_compiled_gradient(tiny_methods):
     model = Model(law="smooth", friction="exact", substeps=2, vmax=10.0)
     # two batch shapes: the polish's 2 starts (both steps) and the global search's one mean
     # (both generations); a recompilation per step or generation would make it 4
-    assert _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None)._cache_size() == 2
+    fn = _loss_and_grad_fn(config.gains["sm-adrc-bl"], model, None, config.polish.mode)
+    assert fn._cache_size() == 2
 
 
 def test_surrogate_sign_simulates_the_exact_law_with_a_tanh_gradient():

@@ -123,6 +123,12 @@ class PolishConfig:
     substeps: int = _f(10, 1, 1000, kind="int", doc="plant substeps of the gradient model")
     friction: str = _f("exact", kind="str", choices=("exact", "smooth"), doc="gradient model")
     sign: str = _f("smooth", kind="str", choices=("smooth", "surrogate"), doc="gradient model")
+    mode: str = _f(
+        "forward",
+        kind="str",
+        choices=("forward", "reverse"),
+        doc="jacfwd over the gains, or reverse mode checkpointed per 100 periods",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,8 @@ Per step and candidate k:
    of the margin score's coarse set (benchmark + jittered plant copies). Each run's loss is the
    bounded IAE of the gradient model (switching law as tanh of width ``eps``; ``friction``
    exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
-   (`jax.jacfwd`, 3-7 gains: one pass with the tangents, no stored trajectory). Averaging over
+   (`jax.jacfwd`, 3-7 gains: one pass with the tangents, no stored trajectory), or with
+   ``mode = "reverse"`` in checkpointed reverse mode (slower on this batch). Averaging over
    the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
@@ -45,9 +46,15 @@ from .targets import GainSpace, build_controller
 
 
 @functools.lru_cache(maxsize=16)
-def _loss_and_grad_fn(space: GainSpace, model: Model, mesh):
-    """Jitted (eps, (theta (N, d), scen, ratio, plant)) -> (loss (N,), dloss/dtheta (N, d))."""
+def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward"):
+    """Jitted (eps, (theta (N, d), scen, ratio, plant)) -> (loss (N,), dloss/dtheta (N, d)).
+
+    ``mode`` "forward": `jax.jacfwd` (one tangent per free gain, nothing stored); "reverse":
+    `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; forward
+    is the faster at the tuner's S = 10 (benchmarks/run.py, "tuner's gradient model")."""
     config = model.sim_config()
+    if mode == "reverse":
+        config = dataclasses.replace(config, checkpoint=True)
 
     def flat(shared, batched):
         (eps,) = shared
@@ -58,6 +65,9 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh):
                 value = _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
                 return value, value
 
+            if mode == "reverse":
+                (value, _), grad = jax.value_and_grad(loss, has_aux=True)(th)
+                return value, grad
             jac, value = jax.jacfwd(loss, has_aux=True)(th)
             return value, jac
 
@@ -85,7 +95,7 @@ def smoothed_gradients(
     ]
     scen, ratios, plant = case_arrays(runs, duration)
     model = Model(law=cfg.sign, friction=cfg.friction, substeps=cfg.substeps, vmax=vmax)
-    fn = _loss_and_grad_fn(space, model, mesh)
+    fn = _loss_and_grad_fn(space, model, mesh, cfg.mode)
     n = theta.shape[0]
     size = round_up(bucket(n), mesh_size(mesh))
     pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
