@@ -26,6 +26,7 @@ from flexarm_jax.tuning.evaluate import (
     Model,
     benchmark_cases,
     evaluate,
+    jittered_cases,
     realism_cases,
     worst_score,
 )
@@ -87,6 +88,29 @@ def test_evaluate_equals_simulate_with_plant_scales_and_boundary_layer_law():
         fj.simulate(ctrl, gains, fj.make_scenario("varying-mass", SHORT), 1.0, config=cfg),
     ]
     np.testing.assert_allclose(m.iae[0], [float(r.metrics.iae) for r in ref], rtol=1e-10)
+
+
+def test_gain_error_copies_run_the_offset_gains_and_keep_the_plant_jitter():
+    """A case's ``gain_offset`` is the same as running theta + offset on the plain case; with
+    ``gain_spread`` the margin copies keep the plant jitter drawn without it."""
+    space = GainSpace.default("pid")
+    theta = space.encode()
+    plain = jittered_cases(CASES, 2, 0.1, seed=3)
+    jittered = jittered_cases(CASES, 2, 0.1, seed=3, gain_spread=0.01, dim=space.dim)
+    assert [c._replace(gain_offset=()) for c in jittered] == list(plain)
+    offsets = np.array([c.gain_offset for c in jittered])
+    assert offsets.shape == (6, 3) and 0.002 < offsets.std() < 0.03
+    assert len({c.gain_offset for c in jittered}) == 6  # every copy its own gain error
+    m = evaluate(space, theta[None], jittered[:2], Model(substeps=2), duration=SHORT)
+    for i in range(2):
+        ref = evaluate(
+            space, (theta + offsets[i])[None], plain[i : i + 1], Model(substeps=2), duration=SHORT
+        )
+        assert m.iae[0, i] == ref.iae[0, 0]
+    assert (
+        m.iae[0, 0]
+        != evaluate(space, theta[None], plain[:1], Model(substeps=2), duration=SHORT).iae[0, 0]
+    )
 
 
 def test_signal_recurrences_equal_exact_evaluation_at_every_substep():

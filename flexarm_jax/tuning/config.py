@@ -71,6 +71,7 @@ class MarginConfig:
 
     copies: int = _f(2, 0, 1000, kind="int", doc="jittered copies of the benchmark")
     spread: float = _f(0.1, 0.0, 0.9, doc="jitter of mass, c, J, Coulomb friction (fraction)")
+    gain_spread: float = _f(0.0, 0.0, 0.5, doc="log-gain error (std) of the copies' free gains")
     copy_weight: float = _f(0.5, 0.0, 1.0, doc="weight of the copies' IAE in the score")
     substeps: int = _f(10, 1, 1000, kind="int", doc="substeps of the benchmark + copies")
     top: int = _f(32, 1, 100000, kind="int", doc="margin stage: best by coarse score judged")

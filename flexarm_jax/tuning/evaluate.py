@@ -37,7 +37,8 @@ class Case(NamedTuple):
     `realism.realistic_plant` (sensors, delay, mismatch of the true plant, noise seed and
     stream); empty = ideal sensors, no delay, the plant the controllers know. ``plant`` names
     a registered plant (`plant.PLANTS`) at its default parameters; a scale of a parameter the
-    plant does not have (a rigid link has no stiffness) is ignored."""
+    plant does not have (a rigid link has no stiffness) is ignored. ``gain_offset``: added to
+    the free log-gains of every gain set run on this case (a gain error; empty = none)."""
 
     scenario: str
     mass_ratio: float = 1.0
@@ -47,6 +48,7 @@ class Case(NamedTuple):
     realism: tuple = ()
     realism_label: str = ""
     plant: str = PlantParams.name
+    gain_offset: tuple = ()
 
     @property
     def label(self) -> str:
@@ -58,6 +60,8 @@ class Case(NamedTuple):
             base += " (c x{:.3g}, J x{:.3g}, Fc x{:.3g})".format(*scales)
         if self.realism:
             base += f" [{self.realism_label or 'realism'}]"
+        if any(self.gain_offset):
+            base += f" (gains x{np.exp(np.max(np.abs(self.gain_offset))):.3g} at most)"
         return base
 
     @property
@@ -76,21 +80,40 @@ def benchmark_cases(
     return tuple(cases)
 
 
-def jittered_cases(cases, copies: int, spread: float, seed: int):
+def jittered_cases(cases, copies: int, spread: float, seed: int, gain_spread=0.0, dim=0):
     """``copies`` jittered copies of each case: mass ratio, c, J and Coulomb friction each
     scaled by an independent factor uniform in [1 - spread, 1 + spread] (fixed by the seed, so
-    every gain set meets the same copies: common random numbers); realism is kept."""
+    every gain set meets the same copies: common random numbers); realism is kept. With
+    ``gain_spread`` > 0 each copy also offsets the ``dim`` free log-gains by N(0, gain_spread^2)
+    each (its own stream: the plant jitter is the same with and without)."""
     rng = np.random.default_rng(seed)
+    gain_rng = np.random.default_rng([seed, 1])
     out = []
     for _ in range(copies):
         for c in cases:
             f = 1.0 + spread * rng.uniform(-1.0, 1.0, 4)
+            offset = ()
+            if gain_spread > 0:
+                offset = tuple(float(x) for x in gain_spread * gain_rng.standard_normal(dim))
             out.append(
                 c._replace(
-                    mass_ratio=c.mass_ratio * f[0], stiffness=f[1], inertia=f[2], friction=f[3]
+                    mass_ratio=c.mass_ratio * f[0],
+                    stiffness=f[1],
+                    inertia=f[2],
+                    friction=f[3],
+                    gain_offset=offset,
                 )
             )
     return tuple(out)
+
+
+def gain_offsets(cases, dim: int) -> np.ndarray:
+    """(R, dim) log-gain offsets of the cases (zeros where a case has none)."""
+    out = np.zeros((len(cases), dim))
+    for i, c in enumerate(cases):
+        if c.gain_offset:
+            out[i] = c.gain_offset
+    return out
 
 
 def realism_cases(cases, effects, seeds: int):
@@ -263,6 +286,7 @@ def evaluate(
         size = round_up(min(chunk, bucket(n)), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)
+        offsets = gain_offsets(cases, thetas.shape[1])
         parts = []
         for start in range(0, n, size):
             idx = np.arange(start, min(start + size, n))
@@ -270,7 +294,7 @@ def evaluate(
             batched = jax.tree.map(
                 lambda x: as_float(x, dtype),
                 (
-                    thetas[set_idx[pad]],
+                    thetas[set_idx[pad]] + offsets[case_idx[pad]],
                     jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], scen),
                     ratios[case_idx[pad]],
                     jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], plant),

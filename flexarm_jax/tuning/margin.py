@@ -23,7 +23,9 @@ class MarginObjective:
 
     def __init__(self, space, cases, cfg, *, judge_substeps, vmax, duration, mesh, seed: int):
         self.space, self.mesh, self.duration = space, mesh, duration
-        self.coarse = tuple(cases) + jittered_cases(cases, cfg.copies, cfg.spread, seed)
+        self.coarse = tuple(cases) + jittered_cases(
+            cases, cfg.copies, cfg.spread, seed, cfg.gain_spread, space.dim
+        )
         self.fine = tuple(cases)
         # weight of each coarse run in the score (and in the polish's minimax direction)
         self.weights = np.array(
