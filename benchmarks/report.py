@@ -370,7 +370,16 @@ def write_page(res, path, figure):
             "threads, compiled beforehand: "
             + ", ".join(f"{x:.2f}" for x in sw["numba_s"])
             + f" s. Median ratio numba / sweep: **{sw['ratio']:.2f}x**; the sweep's own steady "
-            f"rate {fmt(sw['sweep_steady_runs_per_s'])} runs/s.",
+            f"rate {fmt(sw['sweep_steady_runs_per_s'])} runs/s."
+            + (
+                " Start-up alone (interpreter, `import flexarm_jax.cli`, the host flags, JAX's "
+                "backend): "
+                + ", ".join(f"{x:.2f}" for x in sw["startup_s"])
+                + f" s, with ml_dtypes {sw['ml_dtypes']} (`ml_dtypes<0.7` in pyproject.toml: "
+                "0.7.0 alone took 0.7-0.9 s to import on this machine, 2026-12-16)."
+                if sw.get("startup_s")
+                else ""
+            ),
             "",
         ]
     parts += [

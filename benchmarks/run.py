@@ -314,7 +314,8 @@ def tuner_gradients(args):
         ctx = Context(cfg, target, 0, mesh, log=lambda m: None)
         rng = np.random.default_rng(0)
         lo, hi = ctx.space.log_lower, ctx.space.log_upper
-        thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (cfg.polish.starts, ctx.space.dim))
+        k = 2 if args.quick else cfg.polish.starts
+        thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (k, ctx.space.dim))
         calls, budgets = {}, {}
         for mode in ("forward", "reverse"):
             pcfg = dataclasses.replace(cfg.polish, mode=mode)
@@ -385,9 +386,21 @@ def sweep_vs_numba(args):
         timed(numba_loop.simulate_numba, prob, m, repeats=1, warm=False)[0]
         for _ in range(args.sweep_repeats)
     ]
+    # start-up alone: the interpreter importing the CLI and starting JAX's backend
+    start = [sys.executable, "-c"]
+    start += ["from flexarm_jax import cli, host; host.use_all_cores(); import jax; jax.devices()"]
+    startup_s = []
+    for _ in range(args.sweep_repeats):
+        t0 = time.perf_counter()
+        subprocess.run(start, env=env, check=True)
+        startup_s.append(time.perf_counter() - t0)
+    import ml_dtypes
+
     out = {
         "runs": n,
         "command": "flexarm " + " ".join(cmd[3:]) + " --out OUT.npz",
+        "startup_s": startup_s,
+        "ml_dtypes": ml_dtypes.__version__,
         "sweep_process_s": sweep_s,
         "numba_s": numba_s,
         "numba_threads": args.threads,

@@ -54,9 +54,9 @@ class SimConfig:
         (each signal evaluated at every substep time; ~10x slower at 50 substeps).
       checkpoint: reverse-mode gradients store the loop state once per 100 control periods
         and recompute those periods in the backward pass (`jax.checkpoint` on chunks of the
-        scan) instead of storing every period's intermediate values: memory independent of
-        the horizon, and faster on CPU (the recomputed chunk's intermediates stay in cache).
-        No effect on the values.
+        scan) instead of storing every period's intermediate values: stored state grows as
+        n_steps / 100 plus one chunk, and it is faster on CPU (the recomputed chunk's
+        intermediates stay in cache). No effect on the values.
       forward_only: do not freeze the state at its last good value after a divergence (the
         metrics are gated by the divergence flag and come out the same; the state of a
         diverged run may then overflow, so gradients through such a run can be NaN). Faster;

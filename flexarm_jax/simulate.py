@@ -201,22 +201,23 @@ def _scan_periods(step, init, n_steps, checkpoint):
     `CHECKPOINT_PERIODS` periods under `jax.checkpoint`: reverse mode stores the carry once per
     chunk and, in the backward pass, recomputes one chunk at a time, whose intermediates then
     fit in cache (docs/performance.md, O10). Same values."""
-    if not checkpoint:
-        return jax.lax.scan(step, init, None, length=n_steps)
     n_chunks, rest = divmod(n_steps, CHECKPOINT_PERIODS)
+    if not checkpoint or n_chunks == 0:
+        return jax.lax.scan(step, init, None, length=n_steps)
 
     @jax.checkpoint
     def chunk(carry, _):
         return jax.lax.scan(step, carry, None, length=CHECKPOINT_PERIODS)
 
     carry, rec = jax.lax.scan(chunk, init, None, length=n_chunks)
+    if rec is not None:
+        rec = jax.tree.map(lambda a: a.reshape((-1, *a.shape[2:])), rec)
+    if rest == 0:
+        return carry, rec
     carry, rec_rest = jax.lax.scan(step, carry, None, length=rest)
     if rec is None:
         return carry, None
-    rec = jax.tree.map(
-        lambda a, b: jnp.concatenate([a.reshape((-1, *a.shape[2:])), b]), rec, rec_rest
-    )
-    return carry, rec
+    return carry, jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rec, rec_rest)
 
 
 def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig, trace: bool):

@@ -86,6 +86,8 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
             "sweep_devices": 2,
             "sweep_steady_runs_per_s": 4e4,
             "ratio": 60.0 / sweep_s,
+            "startup_s": [1.25, 1.5],
+            "ml_dtypes": "0.6.0",
         },
         "recompile": {"simulate_new_entries": 1, "batch_new_entries": 1},
     }
@@ -121,4 +123,5 @@ def test_page_and_plot_are_written(tmp_path):
     assert fig.stat().st_size > 1000 and "](figures/performance.png)" in text
     assert "do not edit by hand" in text and "| 65536 |" in text
     assert "| pid | 3 | forward | 576 | 10 |" in text
+    assert "1.25, 1.50 s, with ml_dtypes 0.6.0" in text
     assert "speed-up 1.25x" in text and "speed-up 2.00x" in text  # ablation rows, in order

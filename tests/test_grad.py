@@ -108,8 +108,10 @@ def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
         assert abs(ref) > 0 or name in ("lam2", "kappa0"), name  # unused by the eq. 24 law
         assert float(getattr(ckpt, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
         assert float(getattr(fwd, name)) == pytest.approx(ref, rel=1e-9, abs=1e-14), name
-    trace = fj.simulate(controller, gains, scenario, 3.0, config=SMOOTH, trace=True).trace
-    trace_ckpt = fj.simulate(controller, gains, scenario, 3.0, config=ckpt_config, trace=True)
-    assert trace.t.shape == (2050,)
-    for a, b in zip(trace, trace_ckpt.trace, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for duration in (0.05, 2.0, 2.05):  # no whole chunk, no remainder, both
+        sc = fj.make_scenario("tracking", duration=duration)
+        trace = fj.simulate(controller, gains, sc, 3.0, config=SMOOTH, trace=True).trace
+        trace_ckpt = fj.simulate(controller, gains, sc, 3.0, config=ckpt_config, trace=True)
+        assert trace.t.shape == (round(duration * 1000),)
+        for a, b in zip(trace, trace_ckpt.trace, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -111,6 +111,16 @@ def test_gain_error_copies_run_the_offset_gains_and_keep_the_plant_jitter():
         m.iae[0, 0]
         != evaluate(space, theta[None], plain[:1], Model(substeps=2), duration=SHORT).iae[0, 0]
     )
+    # the polish's gradient runs see the same offsets (one copy: the candidate itself)
+    cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2}}).polish
+    kw = {"seed": 0, "step": 0, "vmax": 10.0, "duration": SHORT, "mesh": None}
+    loss, grad = smoothed_gradients(space, theta[None], jittered[:2], cfg, budget=Budget(), **kw)
+    for i in range(2):
+        ref = smoothed_gradients(
+            space, (theta + offsets[i])[None], plain[i : i + 1], cfg, budget=Budget(), **kw
+        )
+        assert loss[0, i] == ref[0][0, 0]
+        np.testing.assert_array_equal(grad[0, i], ref[1][0, 0])
 
 
 def test_signal_recurrences_equal_exact_evaluation_at_every_substep():

@@ -86,6 +86,8 @@ def jittered_cases(cases, copies: int, spread: float, seed: int, gain_spread=0.0
     every gain set meets the same copies: common random numbers); realism is kept. With
     ``gain_spread`` > 0 each copy also offsets the ``dim`` free log-gains by N(0, gain_spread^2)
     each (its own stream: the plant jitter is the same with and without)."""
+    if gain_spread > 0 and dim < 1:
+        raise ValueError(f"gain_spread > 0 needs the number of free gains dim >= 1; got {dim}")
     rng = np.random.default_rng(seed)
     gain_rng = np.random.default_rng([seed, 1])
     out = []

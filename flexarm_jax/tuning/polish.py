@@ -52,6 +52,8 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward
     ``mode`` "forward": `jax.jacfwd` (one tangent per free gain, nothing stored); "reverse":
     `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; forward
     is the faster at the tuner's S = 10 (benchmarks/run.py, "tuner's gradient model")."""
+    if mode not in ("forward", "reverse"):
+        raise ValueError(f"[polish] mode must be one of forward, reverse; got {mode!r}")
     config = model.sim_config()
     if mode == "reverse":
         config = dataclasses.replace(config, checkpoint=True)
