@@ -375,8 +375,8 @@ def write_page(res, path, figure):
                 " Start-up alone (interpreter, `import flexarm_jax.cli`, the host flags, JAX's "
                 "backend): "
                 + ", ".join(f"{x:.2f}" for x in sw["startup_s"])
-                + f" s, with ml_dtypes {sw['ml_dtypes']} (`ml_dtypes<0.7` in pyproject.toml: "
-                "0.7.0 alone took 0.7-0.9 s to import on this machine, 2026-12-16)."
+                + f" s, with ml_dtypes {sw['ml_dtypes']} (capped below 0.7 in pyproject.toml, "
+                "whose comment says why)."
                 if sw.get("startup_s")
                 else ""
             ),
