@@ -205,7 +205,9 @@ def _scan_periods(step, init, n_steps, checkpoint):
     if not checkpoint or n_chunks == 0:
         return jax.lax.scan(step, init, None, length=n_steps)
 
-    @jax.checkpoint
+    # prevent_cse=False: the outer scan already keeps XLA from merging the recomputation with
+    # the forward pass (JAX's advice for a checkpoint inside a scan); measured 5-15 % faster
+    @functools.partial(jax.checkpoint, prevent_cse=False)
     def chunk(carry, _):
         return jax.lax.scan(step, carry, None, length=CHECKPOINT_PERIODS)
 
