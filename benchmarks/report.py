@@ -367,7 +367,7 @@ def write_page(res, path, figure):
             f"{sw['sweep_devices']} device(s): "
             + ", ".join(f"{x:.2f}" for x in sw["sweep_process_s"])
             + f" s; the numba loop on the same {sw['runs']} masses, {sw['numba_threads']} "
-            "threads, compiled beforehand: "
+            "threads, compiled beforehand, each run right after one of the sweeps: "
             + ", ".join(f"{x:.2f}" for x in sw["numba_s"])
             + f" s. Median ratio numba / sweep: **{sw['ratio']:.2f}x**; the sweep's own steady "
             f"rate {fmt(sw['sweep_steady_runs_per_s'])} runs/s."

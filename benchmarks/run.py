@@ -356,7 +356,8 @@ def tuner_gradients(args):
 
 def sweep_vs_numba(args):
     """Whole-process `flexarm sweep` of N runs vs the numba loop on the same masses (median
-    of repeats); both float32, the sweep with its default devices (one per core)."""
+    of repeats, the two alternating so that both see the same background load); both
+    float32, the sweep with its default devices (one per core)."""
     import numba_loop
 
     n = args.sweep_runs
@@ -364,7 +365,12 @@ def sweep_vs_numba(args):
     cmd += ["--scenario", "tracking", "--mass-ratio-range", "0.1", "18", str(n)]
     cmd += ["--duration", str(args.duration), "--no-progress"]
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
-    sweep_s, summary = [], None
+    scenario = make_scenario("tracking", args.duration)
+    prob = numpy_loop.prepare(CONTROLLER, None, scenario, config=PAPER_CONFIG, dtype=np.float32)
+    numba_loop.set_threads(args.threads)
+    m = np.geomspace(0.1, 18.0, n).astype(np.float32)
+    numba_loop.simulate_numba(prob, m[:2])  # compiled beforehand
+    sweep_s, numba_s, summary = [], [], None
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.sweep_repeats):
             t0 = time.perf_counter()
@@ -377,15 +383,7 @@ def sweep_vs_numba(args):
             )
             sweep_s.append(time.perf_counter() - t0)
             summary = json.loads(proc.stdout)
-    scenario = make_scenario("tracking", args.duration)
-    prob = numpy_loop.prepare(CONTROLLER, None, scenario, config=PAPER_CONFIG, dtype=np.float32)
-    numba_loop.set_threads(args.threads)
-    m = np.geomspace(0.1, 18.0, n).astype(np.float32)
-    numba_loop.simulate_numba(prob, m[:2])
-    numba_s = [
-        timed(numba_loop.simulate_numba, prob, m, repeats=1, warm=False)[0]
-        for _ in range(args.sweep_repeats)
-    ]
+            numba_s.append(timed(numba_loop.simulate_numba, prob, m, repeats=1, warm=False)[0])
     # start-up alone: the interpreter importing the CLI and starting JAX's backend
     start = [sys.executable, "-c"]
     start += ["from flexarm_jax import cli, host; host.use_all_cores(); import jax; jax.devices()"]
