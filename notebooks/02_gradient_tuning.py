@@ -188,6 +188,7 @@ plt.show()
 #   exact friction) averaged over perturbed copies, a minimax LP step and a log-sum-exp step
 #   over the runs, and a line search on the exact margin score;
 # * **global search**: a short CMA-ES from the polished best, along the stability edge;
+# * **refine**: a few small polish steps (the same gradient steps) from its best gain sets;
 # * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
 #
 # Here a small version of `make tune` on SM-ADRC (FAST: a short horizon and few candidates).
@@ -200,6 +201,7 @@ if FAST:
         "margin": {"copies": 1, "substeps": 2},
         "search": {"generations": 2, "popsize": 4},
         "polish": {"starts": 2, "queue": 2, "steps": 3, "copies": 2, "substeps": 2},
+        "refine": {"steps": 1, "starts": 2},
         "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8, "grid_substeps": 5},
     }
 else:

@@ -267,6 +267,7 @@ def test_short_tuning_run_of_the_registered_controller(registered, plant):
         "margin": {"copies": 1, "substeps": 2},
         "polish": {"starts": 1, "queue": 1, "steps": 1, "copies": 1, "trials": 2, "substeps": 2},
         "search": {"generations": 1, "popsize": 4},
+        "refine": {"steps": 1, "starts": 1},
         "baseline": {"popsize": 4},
         "judge": {"pool": 2, "substeps": [2, 4], "grid_points": 3, "grid_substeps": 2},
     }

@@ -87,6 +87,14 @@ class SearchConfig:
     )
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.05, 0.0, 10.0, lo_open=True, doc="initial step / box width")
+    patience: int = _f(
+        0,
+        0,
+        100000,
+        kind="int",
+        doc="restart from the next distinct gain set after this many generations without "
+        "a 0.1 % better best (0: never)",
+    )
     order: str = _f(
         "after-polish",
         kind="str",
@@ -133,6 +141,17 @@ class PolishConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Final gradient polish: the `PolishConfig` steps, small, from the global search's best
+    distinct gain sets (the other [polish] settings apply)."""
+
+    steps: int = _f(4, 0, 100000, kind="int", doc="0: none")
+    starts: int = _f(4, 1, 4096, kind="int", doc="best distinct gain sets, radius apart")
+    radius: float = _f(0.02, 0.0, 5.0, lo_open=True, doc="initial step, log units")
+    sigma: float = _f(0.005, 0.0, 2.0, doc="gain jitter of the copies, log units")
+
+
+@dataclasses.dataclass(frozen=True)
 class BaselineConfig:
     """CMA-ES (pycma) on the margin score, at the gradient pipeline's runs."""
 
@@ -170,6 +189,7 @@ class TuneConfig:
     margin: MarginConfig = dataclasses.field(default_factory=MarginConfig)
     search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
     polish: PolishConfig = dataclasses.field(default_factory=PolishConfig)
+    refine: RefineConfig = dataclasses.field(default_factory=RefineConfig)
     baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
     judge: JudgeConfig = dataclasses.field(default_factory=JudgeConfig)
     gains: dict = dataclasses.field(default_factory=dict)
@@ -341,6 +361,7 @@ SECTIONS = {
     "margin": MarginConfig,
     "search": SearchConfig,
     "polish": PolishConfig,
+    "refine": RefineConfig,
     "baseline": BaselineConfig,
     "judge": JudgeConfig,
 }

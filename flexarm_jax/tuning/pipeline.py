@@ -1,7 +1,8 @@
 """The tuning methods as visible sequences of stages, all under one budget and one judge.
 
 * ``gradient`` (the tuner): screen -> margin -> gradient polish -> global search (CMA-ES
-  from the polished best; ``search.order`` can put it before the polish) -> judge.
+  from the polished best; ``search.order`` can put it before the polish) -> final gradient
+  polish (``[refine]``, small steps from the best gain sets so far) -> judge.
 * ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
 * ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
 
@@ -94,28 +95,59 @@ def _screen(ctx: Context, n: int, seed_offset: int):
 def _global_search(ctx: Context, label: str):
     """CMA-ES for ``search.generations`` from the incumbent (best margin score so far), or,
     with ``search.starts`` > 1, from that many best distinct gain sets (at least
-    ``polish.start_spacing`` apart), ``generations // starts`` generations each."""
+    ``polish.start_spacing`` apart), ``generations // starts`` generations each.
+
+    With ``search.patience`` > 0 a search that has not bettered its best by 0.1 % for that
+    many generations stops, and the generations left go to a new search from the best visited
+    gain set that is ``polish.start_spacing`` away from every earlier start and every earlier
+    search's best (a restart from the next distinct basin; none left: the search goes on)."""
     g = ctx.config.search
     if not g.generations:
         return
+    spacing = ctx.config.polish.start_spacing
     thetas = np.array([t for _, t in ctx.visited])
     scores = np.array([v for v, _ in ctx.visited])
-    x0s = thetas[distinct_best(thetas, scores, g.starts, ctx.config.polish.start_spacing)]
+    x0s = thetas[distinct_best(thetas, scores, g.starts, spacing)]
     each = max(1, g.generations // len(x0s))
-    for i, x0 in enumerate(x0s):
-        cma_search(
-            ctx,
-            x0,
-            g.sigma0,
-            g.popsize,
-            ctx.seed + 1000 * i,
-            10**12,
-            label,
-            max_generations=each,
-            gradient=g.gradient,
-        )
-    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{each}"
-    ctx.monitor(f"{label} ({runs} generations)")
+    used, restarts, i = 0, 0, 0
+    avoid: list = []
+    for x0 in x0s:
+        left = each
+        while left > 0:
+            gen, stalled, best = cma_search(
+                ctx,
+                x0,
+                g.sigma0,
+                g.popsize,
+                ctx.seed + 1000 * i,
+                10**12,
+                label,
+                max_generations=left,
+                gradient=g.gradient,
+                patience=g.patience or None,
+            )
+            used, left, i = used + gen, left - gen, i + 1
+            avoid += [np.asarray(x0), np.asarray(best)]
+            if not (stalled and left > 0):
+                break
+            x0 = _next_start(ctx, avoid, spacing)
+            if x0 is None:  # no distinct basin left: go on from this search's best
+                x0 = best
+            restarts += 1
+            ctx.log(f"[{ctx.target}] {label}: restart {restarts} after {gen} generations")
+    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{used}"
+    more = f", {restarts} restarts" if restarts else ""
+    ctx.monitor(f"{label} ({runs} generations{more})")
+
+
+def _next_start(ctx: Context, avoid, spacing):
+    """The best visited gain set at least ``spacing`` (log units, max norm) from each of
+    ``avoid``; None if there is none."""
+    for v, t in sorted(ctx.visited, key=lambda e: e[0]):
+        t = np.asarray(t)
+        if np.isfinite(v) and all(np.max(np.abs(t - a)) >= spacing for a in avoid):
+            return t
+    return None
 
 
 def run_gradient(ctx: Context, state: dict, save):
@@ -165,8 +197,57 @@ def run_gradient(ctx: Context, state: dict, save):
         state["searched"], state["budget"] = True, ctx.budget.to_dict()
         state["visited"], state["curve"] = ctx.visited, ctx.curve
         save()
+    _refine(ctx, state, save)
     if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
         ctx.monitor("done")
+
+
+def _refine_config(cfg):
+    """The [polish] settings of the final polish: small steps, fixed temperature, no halving."""
+    r, p = cfg.refine, cfg.polish
+    return dataclasses.replace(
+        p,
+        starts=r.starts,
+        queue=0,
+        halve_every=0,
+        steps=r.steps,
+        radius=r.radius,
+        sigma=r.sigma,
+        min_radius=min(p.min_radius, r.radius / 8),
+        temperature_start=p.temperature_end,
+    )
+
+
+def _refine(ctx: Context, state: dict, save):
+    """``[refine]``: a final gradient polish of the best distinct gain sets so far (at least
+    ``refine.radius`` apart), after the global search; checkpointed after every step."""
+    cfg = ctx.config
+    if not cfg.refine.steps:
+        return
+    pcfg = _refine_config(cfg)
+    if "refine" not in state:
+        thetas = np.array([t for _, t in ctx.visited])
+        scores = np.array([v for v, _ in ctx.visited])
+        starts = distinct_best(thetas, scores, pcfg.starts, cfg.refine.radius)
+        state["refine"] = init_polish(thetas[starts], scores[starts], pcfg).to_json()
+    refine = PolishState.from_json(state["refine"])
+    while refine.step < pcfg.steps and np.any(refine.radius >= pcfg.min_radius):
+        polish_step(
+            refine,
+            ctx.space,
+            ctx.margin.coarse,
+            pcfg,
+            ctx.score,
+            seed=ctx.seed + 7919,  # other copies than the polish's steps of the same index
+            budget=ctx.budget,
+            weights=ctx.margin.weights,
+            stage="refine",
+            **ctx.kw,
+        )
+        state["refine"], state["budget"] = refine.to_json(), ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        save()
+    ctx.monitor(f"refine ({refine.step} steps)")
 
 
 def run_random(ctx: Context, total_runs: int):
@@ -221,10 +302,13 @@ def cma_search(
     stage,
     max_generations=None,
     gradient=False,
+    patience=None,
 ):
     """CMA-ES (pycma) in the unit box (log-gains scaled) on the margin score, one batch per
-    generation, until ``max_runs`` more runs (exactly: the last generation may be partial) or
-    ``max_generations``. Every scored gain set is recorded in ``ctx.visited``.
+    generation, until ``max_runs`` more runs (exactly: the last generation may be partial),
+    ``max_generations``, or (``patience``) that many generations without bettering this
+    search's best by 0.1 %. Every scored gain set is recorded in ``ctx.visited``. Returns
+    (generations, stopped by patience, this search's best gain set).
 
     With ``gradient``, each generation first takes the smoothed minimax gradient at the
     distribution mean and injects the step along the natural-gradient direction -C g (C the
@@ -250,6 +334,7 @@ def cma_search(
     )
     end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
+    own_best, own_theta, last_better = np.inf, np.asarray(x0, float), 0
     while max_generations is None or gen < max_generations:
         left = end - ctx.budget.total
         if left < per_set:
@@ -265,22 +350,30 @@ def cma_search(
             ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)
             break
         best = min((v for v, _ in ctx.visited), default=np.inf)
-        scores = ctx.score(space.log_lower + np.asarray(xs) * width, stage, threshold=best)
+        thetas = space.log_lower + np.asarray(xs) * width
+        scores = ctx.score(thetas, stage, threshold=best)
         es.tell(xs, scores.tolist())
         gen += 1
+        j = int(np.argmin(scores))
+        if scores[j] < own_best * (1.0 - 1e-3):
+            last_better = gen
+        if scores[j] < own_best:
+            own_best, own_theta = float(scores[j]), thetas[j]
+        if patience and gen - last_better >= patience:
+            return gen, True, own_theta
         if max_generations is None and ctx.budget.total - (end - max_runs) >= (
             next_milestone * max_runs
         ):
             ctx.monitor(f"CMA-ES generation {gen}")
             next_milestone += 0.25
-    return gen
+    return gen, False, own_theta
 
 
 def run_cma(ctx: Context, total_runs: int):
     """CMA-ES from the initial (paper) gains, until the budget (less the final pick)."""
     cfg = ctx.config
     reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
-    gen = cma_search(
+    gen, _, _ = cma_search(
         ctx,
         ctx.space.encode(),
         cfg.baseline.sigma0,
@@ -360,4 +453,5 @@ def run_method(
         "sensitivity_runs": extra.total,
         "curve": ctx.curve,
         "polish_history": (state.get("polish") or {}).get("history", []),
+        "refine_history": (state.get("refine") or {}).get("history", []),
     }

@@ -234,10 +234,12 @@ def polish_step(
     mesh,
     budget: Budget,
     weights=None,
+    stage="polish",
 ):
     """One step for every candidate that has not converged (in place); returns the state.
 
-    ``weights`` (one per case) scale each run's loss and gradient, as in the margin score."""
+    ``weights`` (one per case) scale each run's loss and gradient, as in the margin score; the
+    runs are counted as ``{stage}-gradient`` and ``{stage}-line-search``."""
     active = np.nonzero(state.radius >= cfg.min_radius)[0]
     if active.size == 0:
         state.step += 1
@@ -255,6 +257,7 @@ def polish_step(
         duration=duration,
         mesh=mesh,
         budget=budget,
+        stage=f"{stage}-gradient",
     )
     if weights is not None:
         losses, grads = losses * weights, grads * np.asarray(weights)[:, None]
@@ -272,7 +275,7 @@ def polish_step(
     n_trials = trials.shape[1]
     trials = space.clip(trials.reshape(-1, space.dim))
     current = np.repeat(state.score[active], n_trials)
-    scores = objective(trials, "polish-line-search", threshold=current)
+    scores = objective(trials, f"{stage}-line-search", threshold=current)
     scores = scores.reshape(active.size, n_trials)
     for i, k in enumerate(active):
         j = int(np.argmin(scores[i]))
