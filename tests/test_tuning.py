@@ -221,9 +221,8 @@ def test_successive_halving_keeps_the_better_half_and_never_restarts_it():
 def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
     calls = []
 
-    def fake_cma(ctx, x0, sigma0, popsize, seed, max_runs, stage, max_generations, **kw):
+    def fake_cma(ctx, x0, sigma0, popsize, seed, max_runs, stage, max_generations, gradient):
         calls.append((np.asarray(x0), seed, max_generations))
-        return max_generations, False, np.asarray(x0)
 
     class Ctx:
         def __init__(self):
@@ -245,65 +244,6 @@ def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
     ctx.config = load_config()  # default: one search from the incumbent, all generations
     pipeline._global_search(ctx, "global-search")
     assert [(c[0].tolist(), c[2]) for c in calls] == [([1.0, 1.0], 24)]
-
-
-def test_a_stalled_global_search_restarts_from_the_next_distinct_basin(monkeypatch):
-    """``search.patience``: a search that stops on stagnation hands its generations left to a
-    search from the best visited gain set away from the earlier start and its best."""
-    calls = []
-
-    def fake_cma(ctx, x0, sigma0, popsize, seed, max_runs, stage, max_generations, **kw):
-        calls.append((np.asarray(x0).tolist(), seed, max_generations, kw["patience"]))
-        if len(calls) == 1:  # stalls after 5 generations near [1.1, 1.0]
-            return 5, True, np.array([1.1, 1.0])
-        return max_generations, False, np.asarray(x0)
-
-    class Ctx:
-        def __init__(self):
-            self.config = load_config(overrides={"search": {"patience": 5, "generations": 24}})
-            # [1.0, 1.0] is the start, [1.25, 1.0] is near its best [1.1, 1.0]: [2, 0] is next
-            self.visited = [(0.3, [1.0, 1.0]), (0.31, [1.25, 1.0]), (0.4, [2, 0]), (0.5, [0, 0])]
-            self.labels, self.seed, self.target = [], 0, "pid"
-
-        def monitor(self, label):
-            self.labels.append(label)
-
-        def log(self, line):
-            pass
-
-    monkeypatch.setattr(pipeline, "cma_search", fake_cma)
-    ctx = Ctx()
-    pipeline._global_search(ctx, "global-search")
-    assert [(c[0], c[2], c[3]) for c in calls] == [([1.0, 1.0], 24, 5), ([2.0, 0.0], 19, 5)]
-    assert calls[0][1] != calls[1][1]
-    assert ctx.labels == ["global-search (24 generations, 1 restarts)"]
-
-
-def test_cma_search_stops_after_patience_generations_without_a_better_best():
-    """On a flat score nothing betters the first generation's best: the search stops after
-    exactly ``patience`` more generations; without patience it runs all of them."""
-
-    class Margin:
-        runs_per_set = 1
-
-    class Ctx:
-        def __init__(self):
-            self.space, self.margin, self.budget = GainSpace.default("pid"), Margin(), Budget()
-            self.visited = []
-
-        def score(self, thetas, stage, threshold=None):
-            self.budget.add(stage, len(thetas), 0.0)
-            self.visited += [(1.0, list(t)) for t in thetas]
-            return np.ones(len(thetas))
-
-    ctx = Ctx()
-    x0 = ctx.space.encode()
-    gen, stalled, best = pipeline.cma_search(
-        ctx, x0, 0.1, 4, 0, 10**9, "s", max_generations=50, patience=3
-    )
-    assert (gen, stalled) == (4, True) and best.shape == x0.shape
-    gen, stalled, _ = pipeline.cma_search(ctx, x0, 0.1, 4, 0, 10**9, "s", max_generations=6)
-    assert (gen, stalled) == (6, False)
 
 
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():
@@ -495,7 +435,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
     config, grad, _ = tiny_methods
     calls = {"n": 0}
 
-    def stop_after_two_saves():
+    def stop_after_saves():
         calls["n"] += 1
         return calls["n"] == stop_at
 
@@ -504,7 +444,7 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
             config,
             str(tmp_path),
             log=lambda s: None,
-            should_stop=stop_after_two_saves,
+            should_stop=stop_after_saves,
             write_report=False,
         )
     with open(tmp_path / CHECKPOINT) as f:

@@ -87,14 +87,6 @@ class SearchConfig:
     )
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.05, 0.0, 10.0, lo_open=True, doc="initial step / box width")
-    patience: int = _f(
-        0,
-        0,
-        100000,
-        kind="int",
-        doc="restart from the next distinct gain set after this many generations without "
-        "a 0.1 % better best (0: never)",
-    )
     order: str = _f(
         "after-polish",
         kind="str",

@@ -95,59 +95,28 @@ def _screen(ctx: Context, n: int, seed_offset: int):
 def _global_search(ctx: Context, label: str):
     """CMA-ES for ``search.generations`` from the incumbent (best margin score so far), or,
     with ``search.starts`` > 1, from that many best distinct gain sets (at least
-    ``polish.start_spacing`` apart), ``generations // starts`` generations each.
-
-    With ``search.patience`` > 0 a search that has not bettered its best by 0.1 % for that
-    many generations stops, and the generations left go to a new search from the best visited
-    gain set that is ``polish.start_spacing`` away from every earlier start and every earlier
-    search's best (a restart from the next distinct basin; none left: the search goes on)."""
+    ``polish.start_spacing`` apart), ``generations // starts`` generations each."""
     g = ctx.config.search
     if not g.generations:
         return
-    spacing = ctx.config.polish.start_spacing
     thetas = np.array([t for _, t in ctx.visited])
     scores = np.array([v for v, _ in ctx.visited])
-    x0s = thetas[distinct_best(thetas, scores, g.starts, spacing)]
+    x0s = thetas[distinct_best(thetas, scores, g.starts, ctx.config.polish.start_spacing)]
     each = max(1, g.generations // len(x0s))
-    used, restarts, i = 0, 0, 0
-    avoid: list = []
-    for x0 in x0s:
-        left = each
-        while left > 0:
-            gen, stalled, best = cma_search(
-                ctx,
-                x0,
-                g.sigma0,
-                g.popsize,
-                ctx.seed + 1000 * i,
-                10**12,
-                label,
-                max_generations=left,
-                gradient=g.gradient,
-                patience=g.patience or None,
-            )
-            used, left, i = used + gen, left - gen, i + 1
-            avoid += [np.asarray(x0), np.asarray(best)]
-            if not (stalled and left > 0):
-                break
-            x0 = _next_start(ctx, avoid, spacing)
-            if x0 is None:  # no distinct basin left: go on from this search's best
-                x0 = best
-            restarts += 1
-            ctx.log(f"[{ctx.target}] {label}: restart {restarts} after {gen} generations")
-    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{used}"
-    more = f", {restarts} restarts" if restarts else ""
-    ctx.monitor(f"{label} ({runs} generations{more})")
-
-
-def _next_start(ctx: Context, avoid, spacing):
-    """The best visited gain set at least ``spacing`` (log units, max norm) from each of
-    ``avoid``; None if there is none."""
-    for v, t in sorted(ctx.visited, key=lambda e: e[0]):
-        t = np.asarray(t)
-        if np.isfinite(v) and all(np.max(np.abs(t - a)) >= spacing for a in avoid):
-            return t
-    return None
+    for i, x0 in enumerate(x0s):
+        cma_search(
+            ctx,
+            x0,
+            g.sigma0,
+            g.popsize,
+            ctx.seed + 1000 * i,
+            10**12,
+            label,
+            max_generations=each,
+            gradient=g.gradient,
+        )
+    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{each}"
+    ctx.monitor(f"{label} ({runs} generations)")
 
 
 def run_gradient(ctx: Context, state: dict, save):
@@ -302,13 +271,10 @@ def cma_search(
     stage,
     max_generations=None,
     gradient=False,
-    patience=None,
 ):
     """CMA-ES (pycma) in the unit box (log-gains scaled) on the margin score, one batch per
-    generation, until ``max_runs`` more runs (exactly: the last generation may be partial),
-    ``max_generations``, or (``patience``) that many generations without bettering this
-    search's best by 0.1 %. Every scored gain set is recorded in ``ctx.visited``. Returns
-    (generations, stopped by patience, this search's best gain set).
+    generation, until ``max_runs`` more runs (exactly: the last generation may be partial) or
+    ``max_generations``. Every scored gain set is recorded in ``ctx.visited``.
 
     With ``gradient``, each generation first takes the smoothed minimax gradient at the
     distribution mean and injects the step along the natural-gradient direction -C g (C the
@@ -334,7 +300,6 @@ def cma_search(
     )
     end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
-    own_best, own_theta, last_better = np.inf, np.asarray(x0, float), 0
     while max_generations is None or gen < max_generations:
         left = end - ctx.budget.total
         if left < per_set:
@@ -350,30 +315,22 @@ def cma_search(
             ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)
             break
         best = min((v for v, _ in ctx.visited), default=np.inf)
-        thetas = space.log_lower + np.asarray(xs) * width
-        scores = ctx.score(thetas, stage, threshold=best)
+        scores = ctx.score(space.log_lower + np.asarray(xs) * width, stage, threshold=best)
         es.tell(xs, scores.tolist())
         gen += 1
-        j = int(np.argmin(scores))
-        if scores[j] < own_best * (1.0 - 1e-3):
-            last_better = gen
-        if scores[j] < own_best:
-            own_best, own_theta = float(scores[j]), thetas[j]
-        if patience and gen - last_better >= patience:
-            return gen, True, own_theta
         if max_generations is None and ctx.budget.total - (end - max_runs) >= (
             next_milestone * max_runs
         ):
             ctx.monitor(f"CMA-ES generation {gen}")
             next_milestone += 0.25
-    return gen, False, own_theta
+    return gen
 
 
 def run_cma(ctx: Context, total_runs: int):
     """CMA-ES from the initial (paper) gains, until the budget (less the final pick)."""
     cfg = ctx.config
     reserve = judge_runs(cfg.judge.pool, cfg.judge, len(ctx.cases))
-    gen, _, _ = cma_search(
+    gen = cma_search(
         ctx,
         ctx.space.encode(),
         cfg.baseline.sigma0,
