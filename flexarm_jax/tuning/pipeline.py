@@ -143,24 +143,7 @@ def run_gradient(ctx: Context, state: dict, save):
         state["budget"] = ctx.budget.to_dict()
         state["visited"], state["curve"] = ctx.visited, ctx.curve
         save()
-    polish = PolishState.from_json(state["polish"])
-    while polish.step < cfg.polish.steps and np.any(polish.radius >= cfg.polish.min_radius):
-        polish_step(
-            polish,
-            ctx.space,
-            ctx.margin.coarse,
-            cfg.polish,
-            ctx.score,
-            seed=ctx.seed,
-            budget=ctx.budget,
-            weights=ctx.margin.weights,
-            **ctx.kw,
-        )
-        if polish.step % 5 == 0 or polish.step == cfg.polish.steps:
-            ctx.monitor(f"polish step {polish.step}")
-        state["polish"], state["budget"] = polish.to_json(), ctx.budget.to_dict()
-        state["visited"], state["curve"] = ctx.visited, ctx.curve
-        save()
+    _polish_steps(ctx, state, save, "polish", cfg.polish, ctx.seed, monitor_every=5)
     if not before and "searched" not in state:
         _global_search(ctx, "global-search")
         state["searched"], state["budget"] = True, ctx.budget.to_dict()
@@ -169,6 +152,32 @@ def run_gradient(ctx: Context, state: dict, save):
     _refine(ctx, state, save)
     if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
         ctx.monitor("done")
+
+
+def _polish_steps(ctx: Context, state: dict, save, key, cfg, seed, monitor_every=0) -> int:
+    """Run the `polish_step`s of ``state[key]`` (a `PolishState`) until ``cfg.steps`` or
+    every candidate has converged, checkpointing after each; the runs are counted as
+    ``{key}-gradient`` / ``{key}-line-search``. Returns the steps taken in all."""
+    polish = PolishState.from_json(state[key])
+    while polish.step < cfg.steps and np.any(polish.radius >= cfg.min_radius):
+        polish_step(
+            polish,
+            ctx.space,
+            ctx.margin.coarse,
+            cfg,
+            ctx.score,
+            seed=seed,
+            budget=ctx.budget,
+            weights=ctx.margin.weights,
+            stage=key,
+            **ctx.kw,
+        )
+        if monitor_every and (polish.step % monitor_every == 0 or polish.step == cfg.steps):
+            ctx.monitor(f"{key} step {polish.step}")
+        state[key], state["budget"] = polish.to_json(), ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        save()
+    return polish.step
 
 
 def _refine_config(cfg):
@@ -199,24 +208,9 @@ def _refine(ctx: Context, state: dict, save):
         scores = np.array([v for v, _ in ctx.visited])
         starts = distinct_best(thetas, scores, pcfg.starts, cfg.refine.radius)
         state["refine"] = init_polish(thetas[starts], scores[starts], pcfg).to_json()
-    refine = PolishState.from_json(state["refine"])
-    while refine.step < pcfg.steps and np.any(refine.radius >= pcfg.min_radius):
-        polish_step(
-            refine,
-            ctx.space,
-            ctx.margin.coarse,
-            pcfg,
-            ctx.score,
-            seed=ctx.seed + 7919,  # other copies than the polish's steps of the same index
-            budget=ctx.budget,
-            weights=ctx.margin.weights,
-            stage="refine",
-            **ctx.kw,
-        )
-        state["refine"], state["budget"] = refine.to_json(), ctx.budget.to_dict()
-        state["visited"], state["curve"] = ctx.visited, ctx.curve
-        save()
-    ctx.monitor(f"refine ({refine.step} steps)")
+    # seed: other copies than the polish's steps of the same index
+    steps = _polish_steps(ctx, state, save, "refine", pcfg, ctx.seed + 7919)
+    ctx.monitor(f"refine ({steps} steps)")
 
 
 def run_random(ctx: Context, total_runs: int):
