@@ -216,7 +216,8 @@ def targets(res):
         out.append(
             (
                 f"whole-process flexarm sweep of {sw['runs']} runs >= 6x numba "
-                f"({sw['numba_threads']} threads), median of {len(sw['sweep_process_s'])}",
+                f"({sw['numba_threads']} threads), median of {len(sw['sweep_process_s'])}"
+                + (" (compile cache warm)" if "sweep_cold_s" in sw else ""),
                 f"{sw['ratio']:.2f}x",
                 sw["ratio"] >= 6,
             )
@@ -364,7 +365,16 @@ def write_page(res, path, figure):
     if sw:
         parts += [
             f"`{sw['command']}` (interpreter start, imports, compilation, all chunks, output) on "
-            f"{sw['sweep_devices']} device(s): "
+            f"{sw['sweep_devices']} device(s)"
+            + (
+                f", with an empty compile cache (the first sweep: compiles, writes the cache): "
+                f"{sw['sweep_cold_s']:.2f} s against {sw['numba_after_cold_s']:.2f} s for the "
+                f"numba loop right after it ({sw['ratio_cold']:.2f}x); then with the cache warm "
+                "(every later sweep of the same model, batch and flags)"
+                if "sweep_cold_s" in sw
+                else ""
+            )
+            + ": "
             + ", ".join(f"{x:.2f}" for x in sw["sweep_process_s"])
             + f" s; the numba loop on the same {sw['runs']} masses, {sw['numba_threads']} "
             "threads, compiled beforehand, each run right after one of the sweeps: "

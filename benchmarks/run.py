@@ -357,14 +357,18 @@ def tuner_gradients(args):
 def sweep_vs_numba(args):
     """Whole-process `flexarm sweep` of N runs vs the numba loop on the same masses (median
     of repeats, the two alternating so that both see the same background load); both
-    float32, the sweep with its default devices (one per core)."""
+    float32, the sweep with its default devices (one per core). The sweep's compile cache
+    (`host.use_compile_cache`) starts empty: one cold run (compiles and writes the cache),
+    then the timed warm runs, which read it, as every sweep after a user's first does (the
+    numba loop is compiled beforehand, too)."""
     import numba_loop
 
     n = args.sweep_runs
     cmd = [sys.executable, "-m", "flexarm_jax.cli", "sweep", "--controller", "sm-adrc"]
     cmd += ["--scenario", "tracking", "--mass-ratio-range", "0.1", "18", str(n)]
     cmd += ["--duration", str(args.duration), "--no-progress"]
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    drop = ("XLA_FLAGS", "JAX_ENABLE_X64", "JAX_COMPILATION_CACHE_DIR", "FLEXARM_COMPILE_CACHE")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     scenario = make_scenario("tracking", args.duration)
     prob = numpy_loop.prepare(CONTROLLER, None, scenario, config=PAPER_CONFIG, dtype=np.float32)
     numba_loop.set_threads(args.threads)
@@ -372,7 +376,9 @@ def sweep_vs_numba(args):
     numba_loop.simulate_numba(prob, m[:2])  # compiled beforehand
     sweep_s, numba_s, summary = [], [], None
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(args.sweep_repeats):
+        env["XDG_CACHE_HOME"] = os.path.join(tmp, "cache")  # an empty compile cache
+
+        def sweep_once():
             t0 = time.perf_counter()
             proc = subprocess.run(
                 [*cmd, "--out", os.path.join(tmp, "s.npz")],
@@ -381,8 +387,13 @@ def sweep_vs_numba(args):
                 env=env,
                 check=True,
             )
-            sweep_s.append(time.perf_counter() - t0)
-            summary = json.loads(proc.stdout)
+            return time.perf_counter() - t0, json.loads(proc.stdout)
+
+        cold_s, _ = sweep_once()
+        cold_numba_s = timed(numba_loop.simulate_numba, prob, m, repeats=1, warm=False)[0]
+        for _ in range(args.sweep_repeats):
+            wall, summary = sweep_once()
+            sweep_s.append(wall)
             numba_s.append(timed(numba_loop.simulate_numba, prob, m, repeats=1, warm=False)[0])
     # start-up alone: the interpreter importing the CLI and starting JAX's backend
     start = [sys.executable, "-c"]
@@ -390,7 +401,7 @@ def sweep_vs_numba(args):
     startup_s = []
     for _ in range(args.sweep_repeats):
         t0 = time.perf_counter()
-        subprocess.run(start, env=env, check=True)
+        subprocess.run(start, env={**env, "FLEXARM_COMPILE_CACHE": "0"}, check=True)
         startup_s.append(time.perf_counter() - t0)
     import ml_dtypes
 
@@ -401,6 +412,9 @@ def sweep_vs_numba(args):
         "ml_dtypes": ml_dtypes.__version__,
         "sweep_process_s": sweep_s,
         "numba_s": numba_s,
+        "sweep_cold_s": cold_s,
+        "numba_after_cold_s": cold_numba_s,
+        "ratio_cold": cold_numba_s / cold_s,
         "numba_threads": args.threads,
         "sweep_devices": summary["devices"]["n_devices"],
         "sweep_steady_runs_per_s": summary["steady_runs_per_s"],

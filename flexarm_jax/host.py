@@ -1,4 +1,4 @@
-"""XLA settings for the host, set in ``XLA_FLAGS`` before JAX starts its backend (no JAX import).
+"""XLA settings for the host, set in ``XLA_FLAGS`` before JAX starts its backend.
 
 `use_all_cores` is what every command (`flexarm sweep / tune / stress / reproduce`,
 ``make tune``, the benchmarks) calls first:
@@ -9,16 +9,23 @@
   sibling outputs of one loop body are computed in one kernel instead of each output's
   kernel recomputing what they share. The engine then materialises nothing by hand
   (`simulate._region`). It is faster at few substeps and slower at many (docs/performance.md,
-  O9, measures both).
+  O9, measures both);
+- JAX's persistent compilation cache (`use_compile_cache`): compiled programs are kept on
+  disk (``~/.cache/flexarm-jax/xla``, or ``$XDG_CACHE_HOME/flexarm-jax/xla``), so the second
+  ``flexarm sweep`` (or tune, stress, reproduce) with the same model, batch and flags starts
+  without compiling (docs/performance.md measures a cold and a warm whole-process sweep).
+  JAX keys each entry by the program, the jax/jaxlib version and the XLA flags.
 
 Library users get the same by calling ``flexarm_jax.host.use_all_cores()`` before their first
 JAX computation (or by setting the flags themselves); without them the engine falls back to
 its own regions (O3), with equal metrics to rounding.
 
-``FLEXARM_XLA_FUSION=0`` in the environment keeps the fusion off. XLA:CPU 0.10's multi-output
-fusion aborts the process ("Check failed: GetNumDims() == other.GetNumResults()") on a
-vmapped dynamic index into an array in the loop state; the shipped plants avoid that (the
-delay buffer uses one-hot masks), a plant or controller of your own might not.
+``FLEXARM_XLA_FUSION=0`` in the environment keeps the fusion off, ``FLEXARM_COMPILE_CACHE=0``
+the disk cache (a cache directory of your own, ``JAX_COMPILATION_CACHE_DIR`` or JAX's config,
+is kept as it is). XLA:CPU 0.10's multi-output fusion aborts the process ("Check failed:
+GetNumDims() == other.GetNumResults()") on a vmapped dynamic index into an array in the loop
+state; the shipped plants avoid that (the delay buffer uses one-hot masks), a plant or
+controller of your own might not.
 """
 
 from __future__ import annotations
@@ -51,13 +58,42 @@ def _runs_on_cpu() -> bool:
     return not any(importlib.util.find_spec(name) for name in _ACCELERATOR_PLUGINS)
 
 
-def use_all_cores(n: int | None = None, *, fusion: bool = True):
+CACHE_DIR_ENV = "JAX_COMPILATION_CACHE_DIR"
+# JAX caches only programs that took at least this long to compile (its default, 1 s, would
+# skip the sweep's ~0.5 s chunk program)
+CACHE_MIN_COMPILE_S = 0.1
+
+
+def default_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "flexarm-jax", "xla")
+
+
+def use_compile_cache(path: str | None = None):
+    """Turn on JAX's persistent compilation cache in ``path`` (default `default_cache_dir`),
+    caching programs that took at least `CACHE_MIN_COMPILE_S` to compile; nothing with
+    ``FLEXARM_COMPILE_CACHE=0`` or when a cache directory is already set. Takes effect if
+    called before the process's first compilation."""
+    if os.environ.get("FLEXARM_COMPILE_CACHE", "1") == "0":
+        return
+    import jax
+
+    if os.environ.get(CACHE_DIR_ENV) or jax.config.jax_compilation_cache_dir:
+        return
+    jax.config.update("jax_compilation_cache_dir", path or default_cache_dir())
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+
+
+def use_all_cores(n: int | None = None, *, fusion: bool = True, compile_cache: bool = True):
     """Set one XLA CPU device per core (or ``n``; ``n = 1``: a single device) and, with
     ``fusion`` (and no ``FLEXARM_XLA_FUSION=0``) and when JAX will run on the CPU, XLA:CPU's
-    multi-output fusion. Only before JAX's backend starts (afterwards, e.g. on a second call
-    in one process, nothing changes); flags already in ``XLA_FLAGS`` are kept as they are."""
+    multi-output fusion; with ``compile_cache``, `use_compile_cache`. Only before JAX's
+    backend starts (afterwards, e.g. on a second call in one process, nothing changes); flags
+    already in ``XLA_FLAGS`` are kept as they are."""
     if backend_started():
         return
+    if compile_cache:
+        use_compile_cache()
     flags = os.environ.get("XLA_FLAGS", "").split()
     if not any(f.startswith(DEVICE_COUNT_FLAG) for f in flags):
         n = n or max(1, min(os.cpu_count() or 1, 8))

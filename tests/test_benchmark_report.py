@@ -88,6 +88,9 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
             "ratio": 60.0 / sweep_s,
             "startup_s": [1.25, 1.5],
             "ml_dtypes": "0.6.0",
+            "sweep_cold_s": sweep_s + 1.0,
+            "numba_after_cold_s": 61.0,
+            "ratio_cold": 61.0 / (sweep_s + 1.0),
         },
         "recompile": {"simulate_new_entries": 1, "batch_new_entries": 1},
     }
@@ -124,4 +127,6 @@ def test_page_and_plot_are_written(tmp_path):
     assert "do not edit by hand" in text and "| 65536 |" in text
     assert "| pid | 3 | forward | 576 | 10 |" in text
     assert "1.25, 1.50 s, with ml_dtypes 0.6.0" in text
+    assert "empty compile cache (the first sweep: compiles, writes the cache): 3.00 s" in text
+    assert "(20.33x)" in text and "compile cache warm" in text
     assert "speed-up 1.25x" in text and "speed-up 2.00x" in text  # ablation rows, in order

@@ -59,6 +59,7 @@ def test_engine_with_and_without_multi_output_fusion_gives_equal_metrics():
 
 
 def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
+    monkeypatch.setenv("FLEXARM_COMPILE_CACHE", "0")  # this test process keeps no disk cache
     monkeypatch.setattr(host, "backend_started", lambda: False)
     monkeypatch.setattr(host, "_runs_on_cpu", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "")
@@ -89,8 +90,53 @@ def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
 
 
 def test_no_fusion_option_where_jax_runs_on_an_accelerator(monkeypatch):
+    monkeypatch.setenv("FLEXARM_COMPILE_CACHE", "0")
     monkeypatch.setattr(host, "backend_started", lambda: False)
     monkeypatch.setenv("JAX_PLATFORMS", "cuda")
     monkeypatch.setenv("XLA_FLAGS", "")
     host.use_all_cores(2)
     assert os.environ["XLA_FLAGS"] == f"{host.DEVICE_COUNT_FLAG}=2"
+
+
+def test_commands_keep_compiled_programs_on_disk_with_equal_results(tmp_path):
+    """`host.use_compile_cache` (set by every command): the first `flexarm sweep` writes its
+    compiled chunk program under $XDG_CACHE_HOME/flexarm-jax/xla, the second reads it and
+    gets bitwise the same metrics; FLEXARM_COMPILE_CACHE=0 and a cache directory of the
+    user's own are respected."""
+    cmd = [sys.executable, "-m", "flexarm_jax.cli", "sweep", "--controller", "pid"]
+    cmd += ["--scenario", "tracking", "--mass-ratio-range", "0.5", "4", "8"]
+    cmd += ["--duration", "1.5", "--no-progress", "--devices", "1"]
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "FLEXARM_"))}
+
+    def sweep(name, **env):
+        out = tmp_path / f"{name}.npz"
+        proc = subprocess.run(
+            [*cmd, "--out", str(out)],
+            env={**base, "JAX_PLATFORMS": "cpu", **env},
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+        assert proc.returncode == 0, proc.stderr
+        with np.load(out) as f:
+            return {k: f[k] for k in f.files if k.startswith("metric_")}
+
+    xdg = tmp_path / "xdg"
+    cache = xdg / "flexarm-jax" / "xla"
+    off = sweep("off", XDG_CACHE_HOME=str(xdg), FLEXARM_COMPILE_CACHE="0")
+    assert not cache.exists()
+    cold = sweep("cold", XDG_CACHE_HOME=str(xdg))
+    entries = sorted(p.name for p in cache.iterdir())
+    assert entries and all(name.startswith("jit_") for name in entries)
+    warm = sweep("warm", XDG_CACHE_HOME=str(xdg))
+    assert sorted(p.name for p in cache.iterdir()) == entries  # read, nothing new compiled
+    own = tmp_path / "own"
+    mine = {
+        "JAX_COMPILATION_CACHE_DIR": str(own),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
+    sweep("own", XDG_CACHE_HOME=str(xdg), **mine)
+    assert any(own.iterdir())
+    for key, value in off.items():
+        np.testing.assert_array_equal(cold[key], value, err_msg=key)
+        np.testing.assert_array_equal(warm[key], value, err_msg=key)

@@ -590,3 +590,61 @@ def test_compare_runs_the_seeds_from_the_first_seed(monkeypatch, tmp_path):
     argv = ["--compare", "--seed", "3", "--seeds", "2", "--out", str(tmp_path)]
     assert tune_cli.main([*argv, "--doc", str(tmp_path / "t.md")]) == 0
     assert seen["s"] == (3, 4)
+
+
+def test_judge_optimum_counts_its_runs_and_never_ends_above_its_start():
+    """CMA-ES on the judge (`tuning.optimum`, the reference of docs/tuning_optimum.md): the
+    given gains are evaluated first, so the lowest found is at most their judged score; the
+    runs are exactly generations x popsize judge evaluations plus the finalists'."""
+    from flexarm_jax.tuning.optimum import (
+        OptimumSettings,
+        evaluations_runs,
+        judge_optimum,
+        optimum_markdown,
+    )
+
+    config = config_from_dict({**TINY, "targets": ["pid"]})
+    settings = OptimumSettings(starts=2, generations=2, popsize=4, finalists=2)
+    x0 = config.gains["pid"].encode({"kp": 30.0, "ki": 20.0, "kd": 0.3})
+    res = judge_optimum(config, "pid", settings, x0=x0, log=lambda s: None)
+    n_cases = len(pipeline.Context(config, "pid", 0, None, lambda s: None).cases)
+    assert [r["start"] for r in res["starts"]] == ["given gains", "random 1"]
+    for r in res["starts"]:
+        assert r["evaluations"] == 2 * 4
+        assert r["runs"] == evaluations_runs(config, "pid", settings, n_cases)
+    assert res["given"]["passed"]
+    assert res["best"]["score"] <= res["given"]["score"]
+    assert res["best"]["score"] == min(r["score"] for r in res["starts"])
+    md = optimum_markdown([res])
+    assert "| PID | given gains |" in md and "| PID | random 1 |" in md
+    with pytest.raises(ValueError, match="optimum starts must be an integer >= 1"):
+        OptimumSettings(starts=0)
+
+
+def test_judge_optimum_script_writes_its_page(tmp_path):
+    """optimize/judge_optimum.py (`make tune-optimum`): settings from a TOML file, the given
+    gains from a picks folder, one JSON per target (a rerun reuses it) and the page."""
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        "[benchmark]\nduration = 2.5\nmass_ratios = [0.5, 4.0]\n"
+        "[judge]\nsubsteps = [4, 8]\ngrid_points = 3\ngrid_substeps = 4\n"
+    )
+    picks = tmp_path / "picks"
+    picks.mkdir()
+    gains = {"kp": 30.0, "ki": 20.0, "kd": 0.3}
+    (picks / "tuned_pid.json").write_text(json.dumps({"gains": gains}))
+    out, doc = tmp_path / "out", tmp_path / "optimum.md"
+    cmd = [sys.executable, os.path.join(ROOT, "optimize", "judge_optimum.py")]
+    cmd += ["--config", str(cfg), "--target", "pid", "--starts", "1", "--generations", "1"]
+    cmd += ["--popsize", "2", "--picks", str(picks), "--out", str(out), "--doc", str(doc)]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    res = json.loads((out / "optimum_pid.json").read_text())
+    assert res["starts"][0]["start"] == "given gains" and res["given"]["passed"]
+    assert res["given"]["gains"] == pytest.approx({**gains})
+    page = doc.read_text()
+    assert "| PID | given gains |" in page and "--generations 1" in page
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "done (from" in again.stdout
+    bad = subprocess.run([*cmd[:2], "--starts", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "optimum starts must be an integer >= 1" in bad.stderr

@@ -1,0 +1,166 @@
+"""How low can the judge go? CMA-ES directly on the SPEC 10 judge score, as a reference.
+
+Not a tuning method: every evaluation is the judge's own float64 runs (the benchmark at each
+of its substep counts, exact laws), far dearer than the margin score the tuner ranks by, and
+it has no margin (it ends on the knife edge the margin keeps away from). What it tells is how
+far a tuner's pick is from the best judged score that a long search on the judge itself
+finds, and whether an absolute target is reachable at all under this judge.
+
+Per target, ``starts`` CMA-ES runs (pycma, unit log-box coordinates, like the tuner's):
+start 0 from a given gain set (the tuner's pick, when there is one; else the controller's
+initial gains), the others from uniform random points of the box. Each ends with the best
+distinct gain sets it visited judged in full (the 64-ratio grid included); its result is the
+best that passes. `optimum_markdown` writes the table of ``docs/tuning_optimum.md``
+(``make tune-optimum``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .evaluate import Budget, distinct_best
+from .judge import judge, judge_runs
+from .targets import target_label
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimumSettings:
+    """starts: CMA-ES runs per target; generations each; popsize; sigma0 (fraction of the
+    box); finalists: best distinct visited gain sets judged with the grid at the end."""
+
+    starts: int = 3
+    generations: int = 120
+    popsize: int = 24
+    sigma0: float = 0.3
+    local_sigma0: float = 0.02
+    finalists: int = 4
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("starts", "generations", "popsize", "finalists"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"optimum {name} must be an integer >= 1; got {v!r}")
+        for name in ("sigma0", "local_sigma0"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"optimum {name} must be in (0, 1]; got {v!r}")
+
+
+def cma_on_judge(ctx, x0, sigma0, settings: OptimumSettings, seed, label, log=print) -> dict:
+    """One CMA-ES run on the judge score (no grid) from log-gains ``x0`` (evaluated first);
+    returns the best finalist under the full judge (passing ones first: a failed score
+    carries the penalty), with the run's evaluations, runs and wall time."""
+    import cma
+
+    space, cfg = ctx.space, ctx.config.judge
+    loop_cfg = dataclasses.replace(cfg, grid_points=0)
+    width = space.log_upper - space.log_lower
+    es = cma.CMAEvolutionStrategy(
+        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
+        sigma0,
+        {"bounds": [0.0, 1.0], "popsize": settings.popsize, "seed": seed + 1, "verbose": -9},
+    )
+    es.inject([es.mean])  # x0 itself is in the first generation: never worse than the start
+    budget, t0 = Budget(), time.perf_counter()
+    thetas, scores = [], []
+    for gen in range(settings.generations):
+        xs = np.asarray(es.ask())
+        batch = space.log_lower + xs * width
+        judged = judge(space, batch, ctx.cases, loop_cfg, budget=budget, **ctx.kw)
+        f = [j["score"] for j in judged]
+        es.tell(list(xs), f)
+        thetas += list(batch)
+        scores += f
+        if gen % 10 == 9 or gen == settings.generations - 1:
+            log(
+                f"[{ctx.target}] {label}: generation {gen + 1}, best judged (no grid) "
+                f"{min(scores):.5g}, {time.perf_counter() - t0:.0f} s"
+            )
+    thetas, scores = np.array(thetas), np.array(scores)
+    pool = distinct_best(thetas, scores, settings.finalists)
+    final = judge(space, thetas[pool], ctx.cases, cfg, budget=budget, **ctx.kw)
+    best = min(final, key=lambda j: j["score"])
+    return {
+        "start": label,
+        "score": best["score"],
+        "passed": best["passed"],
+        "gains": best["gains"],
+        "evaluations": len(scores),
+        "runs": budget.total,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def judge_optimum(config, target, settings: OptimumSettings, *, x0=None, mesh=None, log=print):
+    """``settings.starts`` CMA-ES runs on the judge for ``target`` (start 0 from log-gains
+    ``x0``, default the initial gains, with ``local_sigma0``; the others from random points
+    with ``sigma0``). Returns {"target", "starts": [per-start result], "best": the lowest}."""
+    from .pipeline import Context
+
+    ctx = Context(config, target, settings.seed, mesh, log)
+    rng = np.random.default_rng([settings.seed, 4242])
+    space = ctx.space
+    out = []
+    for i in range(settings.starts):
+        if i == 0 and x0 is not None:
+            start, label, sigma = space.clip(x0), "given gains", settings.local_sigma0
+        elif i == 0:
+            start, label, sigma = space.encode(), "initial gains", settings.sigma0
+        else:
+            start, label, sigma = (
+                space.from_unit(rng.random(space.dim)),
+                f"random {i}",
+                settings.sigma0,
+            )
+        out.append(cma_on_judge(ctx, start, sigma, settings, settings.seed + 100 * i, label, log))
+    best = min(out, key=lambda r: r["score"])
+    res = {"target": target, "starts": out, "best": best, "given": None}
+    if x0 is not None:  # the given gain set itself under the same judge
+        j = judge(
+            space, space.clip(x0)[None], ctx.cases, ctx.config.judge, budget=Budget(), **ctx.kw
+        )
+        res["given"] = {"score": j[0]["score"], "passed": j[0]["passed"], "gains": j[0]["gains"]}
+    return res
+
+
+def evaluations_runs(config, target, settings: OptimumSettings, n_cases: int) -> int:
+    """Runs of one start: generations x popsize judge evaluations without the grid, then
+    the finalists with it."""
+    no_grid = dataclasses.replace(config.judge, grid_points=0)
+    return judge_runs(settings.generations * settings.popsize, no_grid, n_cases) + judge_runs(
+        settings.finalists, config.judge, n_cases
+    )
+
+
+def optimum_markdown(results: list[dict]) -> str:
+    """Per target: each start's best passing judged score, the lowest, and the given gain
+    set (the tuner's pick) judged the same way, against it."""
+    rows = [
+        "| target | start | judged worst IAE (rad s) | passed | judge evaluations | runs | "
+        "wall s | gains |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for res in results:
+        for r in res["starts"]:
+            g = ", ".join(f"{k} = {v:.4g}" for k, v in r["gains"].items())
+            rows.append(
+                f"| {target_label(res['target'])} | {r['start']} | {r['score']:.5g} | "
+                f"{'yes' if r['passed'] else '**no**'} | {r['evaluations']} | {r['runs']} | "
+                f"{r['wall_s']:.0f} | {g} |"
+            )
+    summary = [
+        "| target | lowest judged worst IAE found on the judge | tuner's pick | pick / lowest |",
+        "|---|---|---|---|",
+    ]
+    for res in results:
+        t, low = res["target"], res["best"]["score"]
+        pick = (res.get("given") or {}).get("score")
+        cells = ("-", "-") if pick is None else (f"{pick:.5g}", "-")
+        if pick is not None and low > 0:
+            cells = (cells[0], f"{pick / low:.3f}")
+        summary.append(f"| {target_label(t)} | {low:.5g} | {cells[0]} | {cells[1]} |")
+    return "\n".join(summary) + "\n\n" + "\n".join(rows)

@@ -1,0 +1,99 @@
+#!/usr/bin/env python
+"""`make tune-optimum`: CMA-ES directly on the SPEC 10 judge, per target, as a reference for
+how low the judge can go (`flexarm_jax.tuning.optimum`); writes docs/tuning_optimum.md.
+
+Start 0 polishes the tuner's pick (``--picks``, default results/tune from ``make tune``) under
+the judge; the other starts come from random points of the box. Each finished target is saved
+in ``--out`` (a rerun skips it; delete the folder to start over).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from flexarm_jax.host import use_all_cores
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="judge_optimum.py", description=__doc__.split("\n")[0])
+    p.add_argument("--config", default=None, metavar="FILE.toml", help="tuning settings")
+    p.add_argument("--target", action="append", default=None, help="only this target")
+    p.add_argument("--starts", type=int, default=None, help="CMA-ES runs per target (3)")
+    p.add_argument("--generations", type=int, default=None, help="per start (120)")
+    p.add_argument("--popsize", type=int, default=None, help="(24)")
+    p.add_argument("--duration", type=float, default=None, help="scenario length, s")
+    p.add_argument("--picks", default="results/tune", help="folder of tuned_<target>.json")
+    p.add_argument("--out", default="results/tune-optimum")
+    p.add_argument("--doc", default="docs/tuning_optimum.md")
+    args = p.parse_args(argv)
+    use_all_cores()
+
+    from flexarm_jax.io import write_json_atomic, write_text_atomic
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.tuning.config import ConfigError, load_config
+    from flexarm_jax.tuning.optimum import OptimumSettings, judge_optimum, optimum_markdown
+
+    over = {"targets": args.target} if args.target else {}
+    if args.duration is not None:
+        over["benchmark"] = {"duration": args.duration}
+    try:
+        config = load_config(args.config, over)
+        chosen = {"starts": args.starts, "generations": args.generations, "popsize": args.popsize}
+        settings = OptimumSettings(**{k: v for k, v in chosen.items() if v is not None})
+    except (ConfigError, ValueError) as exc:
+        print(f"judge_optimum.py: error: {exc}", file=sys.stderr)
+        return 2
+    mesh = resolve_mesh("auto")
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.perf_counter()
+    results = []
+    for target in config.targets:
+        pick_path = os.path.join(args.picks, f"tuned_{target}.json")
+        x0 = None
+        if os.path.exists(pick_path):
+            with open(pick_path) as f:
+                pick = json.load(f)
+            x0 = config.gains[target].encode(pick["gains"])
+        path = os.path.join(args.out, f"optimum_{target}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                res = json.load(f)
+            print(f"[{target}] done (from {path})", flush=True)
+        else:
+            res = judge_optimum(
+                config, target, settings, x0=x0, mesh=mesh, log=lambda s: print(s, flush=True)
+            )
+            write_json_atomic(path, res)
+        results.append(res)
+    cmd = "python optimize/judge_optimum.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = [
+        "<!-- written by `make tune-optimum` (optimize/judge_optimum.py); do not edit by hand -->",
+        "# How low can the judge go?",
+        "",
+        f"Command: `{cmd.strip()}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+        f" ({time.perf_counter() - t0:.0f} s for the targets run now).",
+        "",
+        f"CMA-ES (popsize {settings.popsize}, {settings.generations} generations per start)"
+        " run directly on the SPEC 10 judge score (float64, exact laws, the worse of S = 50"
+        f" and S = 100 on the benchmark runs); each start's {settings.finalists} best distinct"
+        " gain sets are then judged with the 64-ratio grid, and its result is the best that"
+        " passes. Start *given gains* polishes the tuner's pick"
+        f" (`{args.picks}`) with a small step; the *random* starts begin anywhere in the box."
+        " This is a reference, not a tuning method: it has no margin (its results sit on the"
+        " knife edge the margin score keeps the tuner away from) and its evaluations are the"
+        " judge's own float64 runs, which the tuner's budget cannot afford. Lower is better;"
+        " *pick / lowest* is how far the tuner's judged pick (judged again here) is from the"
+        " lowest score found here.",
+        "",
+        optimum_markdown(results),
+        "",
+    ]
+    write_text_atomic(args.doc, "\n".join(text))
+    print(f"wrote {args.doc} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
