@@ -14,7 +14,8 @@
   disk (``~/.cache/flexarm-jax/xla``, or ``$XDG_CACHE_HOME/flexarm-jax/xla``), so the second
   ``flexarm sweep`` (or tune, stress, reproduce) with the same model, batch and flags starts
   without compiling (docs/performance.md measures a cold and a warm whole-process sweep).
-  JAX keys each entry by the program, the jax/jaxlib version and the XLA flags.
+  JAX keys each entry by the program, the jax/jaxlib version and the XLA flags; it locks
+  writes between processes and keeps at most 1 GiB (least recently used go first).
 
 Library users get the same by calling ``flexarm_jax.host.use_all_cores()`` before their first
 JAX computation (or by setting the flags themselves); without them the engine falls back to
@@ -62,6 +63,7 @@ CACHE_DIR_ENV = "JAX_COMPILATION_CACHE_DIR"
 # JAX caches only programs that took at least this long to compile (its default, 1 s, would
 # skip the sweep's ~0.5 s chunk program)
 CACHE_MIN_COMPILE_S = 0.1
+CACHE_MAX_BYTES = 1 << 30  # least recently used programs go beyond 1 GiB (make tune: ~7 MB)
 
 
 def default_cache_dir() -> str:
@@ -82,6 +84,8 @@ def use_compile_cache(path: str | None = None):
         return
     jax.config.update("jax_compilation_cache_dir", path or default_cache_dir())
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    if importlib.util.find_spec("filelock"):  # JAX then locks writes and evicts (LRU)
+        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 def use_all_cores(n: int | None = None, *, fusion: bool = True, compile_cache: bool = True):

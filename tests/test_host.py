@@ -126,10 +126,14 @@ def test_commands_keep_compiled_programs_on_disk_with_equal_results(tmp_path):
     off = sweep("off", XDG_CACHE_HOME=str(xdg), FLEXARM_COMPILE_CACHE="0")
     assert not cache.exists()
     cold = sweep("cold", XDG_CACHE_HOME=str(xdg))
-    entries = sorted(p.name for p in cache.iterdir())
+
+    def programs(folder):
+        return sorted(p.name for p in folder.iterdir() if p.name.endswith("-cache"))
+
+    entries = programs(cache)
     assert entries and all(name.startswith("jit_") for name in entries)
     warm = sweep("warm", XDG_CACHE_HOME=str(xdg))
-    assert sorted(p.name for p in cache.iterdir()) == entries  # read, nothing new compiled
+    assert programs(cache) == entries  # read, nothing new compiled
     own = tmp_path / "own"
     mine = {
         "JAX_COMPILATION_CACHE_DIR": str(own),
