@@ -611,7 +611,7 @@ def test_judge_optimum_counts_its_runs_and_never_ends_above_its_start():
     assert [r["start"] for r in res["starts"]] == ["given gains", "random 1"]
     for r in res["starts"]:
         assert r["evaluations"] == 2 * 4
-        assert r["runs"] == evaluations_runs(config, "pid", settings, n_cases)
+        assert r["runs"] == evaluations_runs(config, settings, n_cases)
     assert res["given"]["passed"]
     assert res["best"]["score"] <= res["given"]["score"]
     assert res["best"]["score"] == min(r["score"] for r in res["starts"])

@@ -127,7 +127,7 @@ def judge_optimum(config, target, settings: OptimumSettings, *, x0=None, mesh=No
     return res
 
 
-def evaluations_runs(config, target, settings: OptimumSettings, n_cases: int) -> int:
+def evaluations_runs(config, settings: OptimumSettings, n_cases: int) -> int:
     """Runs of one start: generations x popsize judge evaluations without the grid, then
     the finalists with it."""
     no_grid = dataclasses.replace(config.judge, grid_points=0)
