@@ -73,19 +73,24 @@ def default_cache_dir() -> str:
 
 def use_compile_cache(path: str | None = None):
     """Turn on JAX's persistent compilation cache in ``path`` (default `default_cache_dir`),
-    caching programs that took at least `CACHE_MIN_COMPILE_S` to compile; nothing with
-    ``FLEXARM_COMPILE_CACHE=0`` or when a cache directory is already set. Takes effect if
-    called before the process's first compilation."""
+    caching programs that took at least `CACHE_MIN_COMPILE_S` to compile, at most
+    `CACHE_MAX_BYTES` in all; nothing with ``FLEXARM_COMPILE_CACHE=0``, without the
+    ``filelock`` package, or when a cache directory is already set. Takes effect if called
+    before the process's first compilation."""
     if os.environ.get("FLEXARM_COMPILE_CACHE", "1") == "0":
         return
     import jax
 
     if os.environ.get(CACHE_DIR_ENV) or jax.config.jax_compilation_cache_dir:
         return
+    # Only with filelock (a dependency), which JAX needs to lock writes and evict. Every writer
+    # of the folder must evict: JAX's eviction reads each entry's access-time file, which a
+    # writer without a size bound does not write (its later writes then fail with a warning).
+    if not importlib.util.find_spec("filelock"):
+        return
     jax.config.update("jax_compilation_cache_dir", path or default_cache_dir())
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
-    if importlib.util.find_spec("filelock"):  # JAX then locks writes and evicts (LRU)
-        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
 
 
 def use_all_cores(n: int | None = None, *, fusion: bool = True, compile_cache: bool = True):
