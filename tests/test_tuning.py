@@ -221,8 +221,9 @@ def test_successive_halving_keeps_the_better_half_and_never_restarts_it():
 def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
     calls = []
 
-    def fake_cma(ctx, x0, sigma0, popsize, seed, max_runs, stage, max_generations, gradient):
-        calls.append((np.asarray(x0), seed, max_generations))
+    def fake_parallel_cma(ctx, x0s, g, stage):
+        calls.append((np.asarray(x0s), g.generations))
+        return [g.generations // len(x0s)] * len(x0s)
 
     class Ctx:
         def __init__(self):
@@ -234,16 +235,46 @@ def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
         def monitor(self, label):
             self.labels.append(label)
 
-    monkeypatch.setattr(pipeline, "cma_search", fake_cma)
+    monkeypatch.setattr(pipeline, "parallel_cma", fake_parallel_cma)
     ctx = Ctx()
     pipeline._global_search(ctx, "global-search")
-    assert [c[0].tolist() for c in calls] == [[1.0, 1.0], [2.0, 0.0]]
-    assert [c[2] for c in calls] == [12, 12] and calls[0][1] != calls[1][1]
-    assert ctx.labels == ["global-search (2 x 12 generations)"]
+    assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0], [2.0, 0.0]], 24)]
+    assert ctx.labels == ["global-search (12 + 12 generations)"]
     calls.clear()
     ctx.config = load_config()  # default: one search from the incumbent, all generations
     pipeline._global_search(ctx, "global-search")
-    assert [(c[0].tolist(), c[2]) for c in calls] == [([1.0, 1.0], 24)]
+    assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0]], 24)]
+
+
+class _QuadraticCtx:
+    """A `pipeline.Context` stand-in whose margin score is the squared distance to
+    ``optimum`` (theta coordinates); it records each scored batch's size."""
+
+    def __init__(self, search, optimum):
+        self.config = load_config(overrides={"search": search})
+        self.space = GainSpace.default("pid")
+        self.optimum, self.seed, self.visited, self.batches = np.asarray(optimum), 0, [], []
+
+    def score(self, thetas, stage, threshold=None):
+        self.batches.append(len(thetas))
+        s = np.sum((thetas - self.optimum) ** 2, axis=1)
+        self.visited += [(float(v), list(t)) for v, t in zip(s, thetas, strict=True)]
+        return s
+
+
+def test_parallel_cma_runs_side_by_side_and_halves_the_worse_searches():
+    optimum = np.array([1.0, 0.5, -1.0])
+    ctx = _QuadraticCtx({"starts": 4, "halve_every": 2, "generations": 10, "popsize": 6}, optimum)
+    x0s = optimum + np.array([[0.05, 0, 0], [2.0, 2, 2], [0, 0.1, 0], [3.0, -3, 3]])
+    gens = pipeline.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
+    # rounds of 4, 4, then the 2 best (the starts near the optimum) for the 2 generations left
+    assert ctx.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
+    assert sum(ctx.batches) == 10 * 6  # generations count one search's generations in all
+    one = _QuadraticCtx({"starts": 1, "generations": 12, "popsize": 6}, optimum)
+    gens = pipeline.parallel_cma(one, x0s[1:2], one.config.search, "global-search")
+    assert gens == [12] and one.batches == [6] * 12
+    first, last = min(v for v, _ in one.visited[:6]), min(v for v, _ in one.visited[-6:])
+    assert last < 0.5 * first  # CMA-ES moves towards the optimum
 
 
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():

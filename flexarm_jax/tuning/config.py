@@ -83,7 +83,10 @@ class SearchConfig:
 
     generations: int = _f(24, 0, 100000, kind="int", doc="0: none")
     starts: int = _f(
-        1, 1, 64, kind="int", doc="searches from the best distinct gain sets, generations split"
+        1, 1, 64, kind="int", doc="searches from the best distinct gain sets, run side by side"
+    )
+    halve_every: int = _f(
+        0, 0, 100000, kind="int", doc="every N generations the worse half of searches stop"
     )
     popsize: int = _f(16, 2, 4096, kind="int")
     sigma0: float = _f(0.05, 0.0, 10.0, lo_open=True, doc="initial step / box width")

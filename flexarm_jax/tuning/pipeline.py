@@ -95,28 +95,49 @@ def _screen(ctx: Context, n: int, seed_offset: int):
 def _global_search(ctx: Context, label: str):
     """CMA-ES for ``search.generations`` from the incumbent (best margin score so far), or,
     with ``search.starts`` > 1, from that many best distinct gain sets (at least
-    ``polish.start_spacing`` apart), ``generations // starts`` generations each."""
+    ``polish.start_spacing`` apart), run side by side: one batch holds a generation of every
+    search still running. ``search.generations`` counts generations of one search (popsize
+    gain sets each) over all of them; with ``search.halve_every`` = N, every N generations the
+    worse half of the searches (by their best score) stop and the rest share what is left."""
     g = ctx.config.search
     if not g.generations:
         return
     thetas = np.array([t for _, t in ctx.visited])
     scores = np.array([v for v, _ in ctx.visited])
     x0s = thetas[distinct_best(thetas, scores, g.starts, ctx.config.polish.start_spacing)]
-    each = max(1, g.generations // len(x0s))
-    for i, x0 in enumerate(x0s):
-        cma_search(
-            ctx,
-            x0,
-            g.sigma0,
-            g.popsize,
-            ctx.seed + 1000 * i,
-            10**12,
-            label,
-            max_generations=each,
-            gradient=g.gradient,
-        )
-    runs = f"{len(x0s)} x {each}" if len(x0s) > 1 else f"{each}"
+    gens = parallel_cma(ctx, x0s, g, label)
+    runs = " + ".join(map(str, gens)) if len(gens) > 1 else f"{gens[0]}"
     ctx.monitor(f"{label} ({runs} generations)")
+
+
+def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
+    """CMA-ES searches (pycma, unit box) from ``x0s`` side by side, ``g.generations``
+    generations in all, with successive halving every ``g.halve_every`` rounds (0: never);
+    every scored gain set is recorded in ``ctx.visited``. Returns each search's generations."""
+    es = [_new_es(ctx, x0, g.sigma0, g.popsize, ctx.seed + 1000 * i) for i, x0 in enumerate(x0s)]
+    space, width = ctx.space, ctx.space.log_upper - ctx.space.log_lower
+    gens, best = [0] * len(es), [np.inf] * len(es)
+    active, left, rounds = list(range(len(es))), g.generations, 0
+    while left > 0 and active:
+        if len(active) > left:  # the last round: the best searches so far
+            active = sorted(active, key=lambda i: best[i])[:left]
+        if g.gradient:
+            for i in active:
+                _inject_gradient(ctx, es[i], gens[i])
+        xs = {i: es[i].ask() for i in active}
+        batch = np.concatenate([np.asarray(xs[i]) for i in active])
+        incumbent = min((v for v, _ in ctx.visited), default=np.inf)
+        s = ctx.score(space.log_lower + batch * width, stage, threshold=incumbent)
+        for k, i in enumerate(active):
+            part = s[k * g.popsize : (k + 1) * g.popsize]
+            es[i].tell(xs[i], part.tolist())
+            gens[i] += 1
+            best[i] = min(best[i], float(part.min()))
+        left -= len(active)
+        rounds += 1
+        if g.halve_every and rounds % g.halve_every == 0 and len(active) > 1:
+            active = sorted(active, key=lambda i: best[i])[: (len(active) + 1) // 2]
+    return gens
 
 
 def run_gradient(ctx: Context, state: dict, save):
@@ -255,6 +276,38 @@ def gradient_direction(ctx: Context, theta, step: int) -> np.ndarray:
     return direction[0]
 
 
+def _new_es(ctx: Context, x0, sigma0, popsize, seed):
+    """A pycma CMA-ES in the unit box (log-gains scaled to [0, 1]) from ``x0`` (theta)."""
+    import cma
+
+    space = ctx.space
+    width = space.log_upper - space.log_lower
+    return cma.CMAEvolutionStrategy(
+        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
+        sigma0,
+        {
+            "bounds": [0.0, 1.0],
+            "popsize": popsize,
+            "seed": seed + 1,
+            "verbose": -9,
+            "tolx": 0.0,
+            "tolfun": 0.0,
+            "tolstagnation": 10**9,
+        },
+    )
+
+
+def _inject_gradient(ctx: Context, es, gen: int):
+    """Inject the mean moved along -C g (the smoothed minimax gradient at the mean)."""
+    space = ctx.space
+    width = space.log_upper - space.log_lower
+    mean = np.clip(es.mean, 0.0, 1.0)
+    d = gradient_direction(ctx, space.log_lower + mean * width, gen)  # theta coords
+    nat = es.C @ (d * width)  # -C g in unit coords, since g_x = width * g_theta
+    if np.any(nat):
+        es.inject([mean + nat * (10.0 / np.linalg.norm(nat))])
+
+
 def cma_search(
     ctx: Context,
     x0,
@@ -275,23 +328,9 @@ def cma_search(
     covariance, g in unit-box coordinates) as one of the population (`es.inject`, which
     rescales it to the length of a typical sample: Hansen 2011, "Injecting external solutions
     into CMA-ES"); if it is good, CMA-ES moves its mean and covariance towards it."""
-    import cma
-
     space, per_set = ctx.space, ctx.margin.runs_per_set
     width = space.log_upper - space.log_lower
-    es = cma.CMAEvolutionStrategy(
-        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
-        sigma0,
-        {
-            "bounds": [0.0, 1.0],
-            "popsize": popsize,
-            "seed": seed + 1,
-            "verbose": -9,
-            "tolx": 0.0,
-            "tolfun": 0.0,
-            "tolstagnation": 10**9,
-        },
-    )
+    es = _new_es(ctx, x0, sigma0, popsize, seed)
     end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
     while max_generations is None or gen < max_generations:
@@ -299,11 +338,7 @@ def cma_search(
         if left < per_set:
             break
         if gradient and left >= (popsize + 2 * len(ctx.margin.coarse)) * per_set:
-            mean = np.clip(es.mean, 0.0, 1.0)
-            d = gradient_direction(ctx, space.log_lower + mean * width, gen)  # theta coords
-            nat = es.C @ (d * width)  # -C g in unit coords, since g_x = width * g_theta
-            if np.any(nat):
-                es.inject([mean + nat * (10.0 / np.linalg.norm(nat))])
+            _inject_gradient(ctx, es, gen)
         xs = es.ask()
         if left < len(xs) * per_set:  # last, partial generation: spend what is left, exactly
             ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)
