@@ -31,6 +31,7 @@ from flexarm_jax.tuning.evaluate import (
     worst_score,
 )
 from flexarm_jax.tuning.judge import judge
+from flexarm_jax.tuning.margin import MarginObjective
 from flexarm_jax.tuning.polish import (
     PolishState,
     _halve,
@@ -89,6 +90,25 @@ def test_evaluate_equals_simulate_with_plant_scales_and_boundary_layer_law():
         fj.simulate(ctrl, gains, fj.make_scenario("varying-mass", SHORT), 1.0, config=cfg),
     ]
     np.testing.assert_allclose(m.iae[0], [float(r.metrics.iae) for r in ref], rtol=1e-10)
+
+
+def test_margin_seed_fixes_the_copies_across_run_seeds():
+    """``margin.seed`` = -1 draws the jittered copies from the run's seed; a fixed one gives
+    every run seed the same copies (the objective), drawn as `jittered_cases` draws them."""
+    space = GainSpace.default("pid")
+    kw = {"judge_substeps": (50,), "vmax": 10.0, "duration": SHORT, "mesh": None}
+
+    def coarse(margin_seed, run_seed):
+        cfg = load_config(overrides={"margin": {"seed": margin_seed}}).margin
+        return MarginObjective(space, CASES, cfg, seed=run_seed, **kw).coarse
+
+    assert coarse(-1, 1) != coarse(-1, 2)
+    assert coarse(-1, 1)[len(CASES) :] == jittered_cases(CASES, 2, 0.1, seed=1)
+    assert coarse(7, 1) == coarse(7, 2) == coarse(-1, 7)
+    with pytest.raises(
+        ConfigError, match=r"\[margin\] seed must be an integer in \[-1, 2147483647\]"
+    ):
+        load_config(overrides={"margin": {"seed": -2}})
 
 
 def test_gain_error_copies_run_the_offset_gains_and_keep_the_plant_jitter():

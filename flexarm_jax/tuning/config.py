@@ -75,6 +75,9 @@ class MarginConfig:
     copy_weight: float = _f(0.5, 0.0, 1.0, doc="weight of the copies' IAE in the score")
     substeps: int = _f(10, 1, 1000, kind="int", doc="substeps of the benchmark + copies")
     top: int = _f(32, 1, 100000, kind="int", doc="margin stage: best by coarse score judged")
+    seed: int = _f(
+        -1, -1, 2**31 - 1, kind="int", doc="seed of the copies' jitter (-1: the run's seed)"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,7 +241,8 @@ def _check_value(where, key, value, meta):
     def rng():
         if lo is None:
             return ""
-        return f" in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        show = (lambda x: f"{x:d}") if kind == "int" else (lambda x: f"{x:g}")
+        return f" in {'(' if lo_open else '['}{show(lo)}, {show(hi)}]"
 
     def number(v, integer):
         ok_type = isinstance(v, int) if integer else isinstance(v, int | float)

@@ -24,7 +24,12 @@ class MarginObjective:
     def __init__(self, space, cases, cfg, *, judge_substeps, vmax, duration, mesh, seed: int):
         self.space, self.mesh, self.duration = space, mesh, duration
         self.coarse = tuple(cases) + jittered_cases(
-            cases, cfg.copies, cfg.spread, seed, cfg.gain_spread, space.dim
+            cases,
+            cfg.copies,
+            cfg.spread,
+            seed if cfg.seed < 0 else cfg.seed,
+            cfg.gain_spread,
+            space.dim,
         )
         self.fine = tuple(cases)
         # weight of each coarse run in the score (and in the polish's minimax direction)
