@@ -111,6 +111,34 @@ def test_margin_seed_fixes_the_copies_across_run_seeds():
         load_config(overrides={"margin": {"seed": -2}})
 
 
+def test_raced_copies_run_only_below_the_threshold_and_give_the_same_scores():
+    """With ``race_copies`` and a threshold, a gain set whose benchmark score is already above
+    it skips its copies (and the float64 runs): its score is that benchmark score, a lower
+    bound, flagged incomplete; the others score exactly as without racing."""
+    space = GainSpace.default("pid")
+    kw = {"judge_substeps": (4,), "vmax": 10.0, "duration": SHORT, "mesh": None, "seed": 0}
+    thetas = np.stack(
+        [space.encode(), space.encode({"kp": 5.0, "ki": 1.0, "kd": 0.3}), space.encode()]
+    )
+    cfg = load_config(overrides={"margin": {"substeps": 2}}).margin
+    plain = MarginObjective(space, CASES, cfg, **kw)
+    full = plain(thetas, Budget(), "x")
+    raced = MarginObjective(space, CASES, dataclasses.replace(cfg, race_copies=True), **kw)
+    threshold = np.array([np.inf, full[1] / 2, 0.0])  # the first runs all; the others don't
+    budget = Budget()
+    s, complete = raced.scores(thetas, budget, "x", threshold=threshold)
+    assert complete.tolist() == [True, False, False]
+    assert s[0] == full[0]
+    bench = evaluate(space, thetas[1:], CASES, Model(substeps=2, vmax=10.0), duration=SHORT)
+    np.testing.assert_array_equal(s[1:], worst_score(bench))
+    assert np.all(s[1:] <= full[1:]) and np.all(s[1:] >= threshold[1:])
+    n = len(CASES)
+    assert budget.total == 3 * n + 1 * 2 * n + 1 * n  # benchmark all; copies, float64: one
+    unraced = Budget()
+    np.testing.assert_array_equal(plain(thetas, unraced, "x", threshold=threshold)[0], s[0])
+    assert unraced.total == 3 * 3 * n + n
+
+
 def test_gain_error_copies_run_the_offset_gains_and_keep_the_plant_jitter():
     """A case's ``gain_offset`` is the same as running theta + offset on the plain case; with
     ``gain_spread`` the margin copies keep the plant jitter drawn without it."""

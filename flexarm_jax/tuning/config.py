@@ -78,6 +78,9 @@ class MarginConfig:
     seed: int = _f(
         -1, -1, 2**31 - 1, kind="int", doc="seed of the copies' jitter (-1: the run's seed)"
     )
+    race_copies: bool = _f(
+        False, kind="bool", doc="with a threshold, copies only for sets whose benchmark is below"
+    )
 
 
 @dataclasses.dataclass(frozen=True)

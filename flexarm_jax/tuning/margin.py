@@ -15,7 +15,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .evaluate import SCORE_METRICS, Budget, Model, evaluate, jittered_cases, worst_score
+from .evaluate import (
+    DIVERGED_PENALTY,
+    SCORE_METRICS,
+    Budget,
+    Model,
+    evaluate,
+    jittered_cases,
+    worst_score,
+)
 
 
 class MarginObjective:
@@ -32,6 +40,7 @@ class MarginObjective:
             space.dim,
         )
         self.fine = tuple(cases)
+        self.race_copies = cfg.race_copies
         # weight of each coarse run in the score (and in the polish's minimax direction)
         self.weights = np.array(
             [1.0] * len(cases) + [cfg.copy_weight] * (len(self.coarse) - len(cases))
@@ -51,16 +60,37 @@ class MarginObjective:
         return n_sets * len(self.coarse) + min(top, n_sets) * fine
 
     def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None) -> np.ndarray:
-        """Margin scores (P,). With ``threshold`` (scalar or (P,)), the float64 judge runs are
-        simulated only for gain sets whose coarse score is below it (racing): the others get
-        their coarse score, a lower bound of their margin score that is already >= threshold,
-        so they rank correctly against it. With ``top``, only the ``top`` best by coarse score
-        get the float64 runs (the others keep their lower bound)."""
+        """Margin scores (P,); see `scores`."""
+        return self.scores(thetas, budget, stage, threshold, top)[0]
+
+    def scores(self, thetas, budget: Budget, stage: str, threshold=None, top=None):
+        """Margin scores (P,) and whether each gain set's copies were simulated (P,).
+
+        With ``threshold`` (scalar or (P,)), the float64 judge runs are simulated only for gain
+        sets whose coarse score is below it (racing): the others get their coarse score, a
+        lower bound of their margin score that is already >= threshold, so they rank correctly
+        against it; with ``race_copies``, so are the copies (the others get their benchmark
+        score at S = 10, and False). With ``top``, only the ``top`` best by coarse score get
+        the float64 runs (the others keep their lower bound)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
         kw |= {"metrics": SCORE_METRICS}
         (cases, model, w), *fine = self.models
-        score = worst_score(evaluate(self.space, thetas, cases, model, **kw), w)
+        # the coarse runs: the benchmark, then the copies; raced, the copies run only for the
+        # gain sets whose benchmark score (a lower bound) is below the threshold
+        n = len(self.fine) if threshold is not None and self.race_copies else len(cases)
+        worst, div = _worst(evaluate(self.space, thetas, cases[:n], model, **kw), w[:n])
+        complete = np.ones(len(worst), bool)
+        if n < len(cases):
+            lower = worst + DIVERGED_PENALTY * div
+            todo = np.nonzero(lower < np.broadcast_to(threshold, lower.shape))[0]
+            complete[:] = False
+            complete[todo] = True
+            if todo.size:
+                m = evaluate(self.space, thetas[todo], cases[n:], model, **kw)
+                w_c, d_c = _worst(m, w[n:])
+                worst[todo], div[todo] = np.maximum(worst[todo], w_c), div[todo] | d_c
+        score = worst + DIVERGED_PENALTY * div
         todo = np.arange(len(score))
         if threshold is not None:
             todo = np.nonzero(score < np.broadcast_to(threshold, score.shape))[0]
@@ -70,4 +100,11 @@ class MarginObjective:
             if todo.size:
                 m = evaluate(self.space, thetas[todo], cases, model, **kw)
                 score[todo] = np.maximum(score[todo], worst_score(m, w))
-        return score
+        return score, complete
+
+
+def _worst(metrics, weights):
+    """(P,) worst weighted IAE over the runs and (P,) whether any run diverged: `worst_score`
+    is worst + DIVERGED_PENALTY * diverged."""
+    iae = np.where(np.isfinite(metrics.iae), metrics.iae, DIVERGED_PENALTY) * np.asarray(weights)
+    return np.max(iae, axis=-1), np.any(metrics.diverged, axis=-1)

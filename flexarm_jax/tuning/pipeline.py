@@ -53,8 +53,14 @@ class Context:
         self.t0 = time.perf_counter()
 
     def score(self, thetas, stage, threshold=None, top=None):
-        s = self.margin(thetas, self.budget, stage, threshold, top)
-        self.visited += [(float(v), list(map(float, t))) for v, t in zip(s, thetas, strict=True)]
+        s, complete = self.margin.scores(thetas, self.budget, stage, threshold, top)
+        # a gain set whose copies were raced out (a lower bound, above the best so far) is
+        # no candidate for later stages or the final pick
+        self.visited += [
+            (float(v), list(map(float, t)))
+            for v, t, c in zip(s, thetas, complete, strict=True)
+            if c
+        ]
         return s
 
     def incumbent(self):
