@@ -128,7 +128,7 @@ def test_raced_copies_run_only_below_the_threshold_and_give_the_same_scores():
     budget = Budget()
     s, complete = raced.scores(thetas, budget, "x", threshold=threshold)
     assert complete.tolist() == [True, False, False]
-    assert s[0] == full[0]
+    np.testing.assert_allclose(s[0], full[0], rtol=1e-6)  # float32 rounding at most
     bench = evaluate(space, thetas[1:], CASES, Model(substeps=2, vmax=10.0), duration=SHORT)
     np.testing.assert_array_equal(s[1:], worst_score(bench))
     assert np.all(s[1:] <= full[1:]) and np.all(s[1:] >= threshold[1:])
@@ -303,8 +303,14 @@ class _QuadraticCtx:
         self.space = GainSpace.default("pid")
         self.optimum, self.seed, self.visited, self.batches = np.asarray(optimum), 0, [], []
 
+        self.budget = Budget()
+        self.margin = dataclasses.make_dataclass("M", [("runs_per_set", int), ("coarse", tuple)])(
+            1, ()
+        )
+
     def score(self, thetas, stage, threshold=None):
         self.batches.append(len(thetas))
+        self.budget.add(stage, len(thetas))
         s = np.sum((thetas - self.optimum) ** 2, axis=1)
         self.visited += [(float(v), list(t)) for v, t in zip(s, thetas, strict=True)]
         return s
@@ -323,6 +329,15 @@ def test_parallel_cma_runs_side_by_side_and_halves_the_worse_searches():
     assert gens == [12] and one.batches == [6] * 12
     first, last = min(v for v, _ in one.visited[:6]), min(v for v, _ in one.visited[-6:])
     assert last < 0.5 * first  # CMA-ES moves towards the optimum
+    # one start: the same samples as the CMA-ES baseline's `cma_search` from the same seed
+    ref = _QuadraticCtx({"starts": 1, "generations": 12, "popsize": 6}, optimum)
+    g = ref.config.search
+    pipeline.cma_search(ref, x0s[1], g.sigma0, g.popsize, ref.seed, 10**12, "x", 12)
+    assert ref.visited == one.visited
+    # fewer generations left than searches: the last round runs the best ones so far
+    trim = _QuadraticCtx({"starts": 4, "generations": 10, "popsize": 6}, optimum)
+    gens = pipeline.parallel_cma(trim, x0s, trim.config.search, "global-search")
+    assert trim.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
 
 
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():

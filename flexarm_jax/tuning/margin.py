@@ -70,8 +70,10 @@ class MarginObjective:
         sets whose coarse score is below it (racing): the others get their coarse score, a
         lower bound of their margin score that is already >= threshold, so they rank correctly
         against it; with ``race_copies``, so are the copies (the others get their benchmark
-        score at S = 10, and False). With ``top``, only the ``top`` best by coarse score get
-        the float64 runs (the others keep their lower bound)."""
+        score at S = 10, and False; run alone, the benchmark may compile the nominal plant as
+        a constant, so the scores equal the unraced ones to float32 rounding). With ``top``,
+        only the ``top`` best by coarse score get the float64 runs (the others keep their
+        lower bound)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
         kw |= {"metrics": SCORE_METRICS}

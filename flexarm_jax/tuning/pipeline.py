@@ -54,8 +54,8 @@ class Context:
 
     def score(self, thetas, stage, threshold=None, top=None):
         s, complete = self.margin.scores(thetas, self.budget, stage, threshold, top)
-        # a gain set whose copies were raced out (a lower bound, above the best so far) is
-        # no candidate for later stages or the final pick
+        # a gain set whose copies were raced out (its score a lower bound, above the score it
+        # had to beat) is no candidate for later stages or the final pick
         self.visited += [
             (float(v), list(map(float, t)))
             for v, t, c in zip(s, thetas, complete, strict=True)
@@ -112,13 +112,15 @@ def _global_search(ctx: Context, label: str):
     scores = np.array([v for v, _ in ctx.visited])
     x0s = thetas[distinct_best(thetas, scores, g.starts, ctx.config.polish.start_spacing)]
     gens = parallel_cma(ctx, x0s, g, label)
-    runs = " + ".join(map(str, gens)) if len(gens) > 1 else f"{gens[0]}"
+    ran = [n for n in gens if n]
+    runs = " + ".join(map(str, ran)) if len(ran) > 1 else f"{ran[0]}"
     ctx.monitor(f"{label} ({runs} generations)")
 
 
 def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
     """CMA-ES searches (pycma, unit box) from ``x0s`` side by side, ``g.generations``
-    generations in all, with successive halving every ``g.halve_every`` rounds (0: never);
+    generations in all (a last round with fewer generations left than searches runs the
+    best ones so far), with successive halving every ``g.halve_every`` rounds (0: never);
     every scored gain set is recorded in ``ctx.visited``. Returns each search's generations."""
     es = [_new_es(ctx, x0, g.sigma0, g.popsize, ctx.seed + 1000 * i) for i, x0 in enumerate(x0s)]
     space, width = ctx.space, ctx.space.log_upper - ctx.space.log_lower
@@ -134,8 +136,9 @@ def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
         batch = np.concatenate([np.asarray(xs[i]) for i in active])
         incumbent = min((v for v, _ in ctx.visited), default=np.inf)
         s = ctx.score(space.log_lower + batch * width, stage, threshold=incumbent)
+        offsets = np.cumsum([0] + [len(xs[i]) for i in active])
         for k, i in enumerate(active):
-            part = s[k * g.popsize : (k + 1) * g.popsize]
+            part = s[offsets[k] : offsets[k + 1]]
             es[i].tell(xs[i], part.tolist())
             gens[i] += 1
             best[i] = min(best[i], float(part.min()))
