@@ -39,7 +39,7 @@ tune: $(STAMP)
 	$(PY) optimize/tune_gains.py
 
 tune-compare: $(STAMP)
-	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --out results/tune-compare --doc docs/tuning_results.md
+	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --seeds 6 --out results/tune-compare --doc docs/tuning_results.md
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/judge_optimum.py

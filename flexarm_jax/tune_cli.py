@@ -50,7 +50,7 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument(
         "--compare",
         action="store_true",
-        help="gradient vs random search vs CMA-ES at equal runs, 3 seeds",
+        help="gradient vs random search vs CMA-ES at equal runs, on --seeds seeds",
     )
     p.add_argument(
         "--seeds",
