@@ -125,6 +125,8 @@ def run(args, prog="flexarm tune") -> int:
         seeds = tuple(range(config.seed, config.seed + args.seeds))  # `seed`: the first
         results = run_compare(config, out, seeds, mesh=mesh, log=log)
         cmd = f"{prog} --compare" + (f" --config {args.config}" if args.config else "")
+        cmd += f" --seed {args.seed}" if args.seed is not None else ""
+        cmd += f" --seeds {args.seeds}"
         files = write_compare_docs(
             results, args.doc, os.path.join(os.path.dirname(args.doc) or ".", "figures"), cmd
         )

@@ -680,10 +680,21 @@ def test_compare_runs_the_seeds_from_the_first_seed(monkeypatch, tmp_path):
     monkeypatch.setattr(
         compare, "run_compare", lambda config, out, seeds, **kw: seen.setdefault("s", seeds)
     )
-    monkeypatch.setattr(compare, "write_compare_docs", lambda *a, **kw: [])
+    monkeypatch.setattr(
+        compare, "write_compare_docs", lambda r, md, fig, cmd: seen.update(cmd=cmd) or []
+    )
     argv = ["--compare", "--seed", "3", "--seeds", "2", "--out", str(tmp_path)]
     assert tune_cli.main([*argv, "--doc", str(tmp_path / "t.md")]) == 0
-    assert seen["s"] == (3, 4)
+    assert seen["s"] == (3, 4) and seen["cmd"].endswith("--compare --seed 3 --seeds 2")
+    # the page shows the seeds asked for, not every result file in the folder
+    for seed in (3, 4, 9):
+        with open(tmp_path / f"gradient_pid_seed{seed}.json", "w") as f:
+            json.dump({"target": "pid", "method": "gradient", "seed": seed}, f)
+    assert [r["seed"] for r in compare.load_results(str(tmp_path), (3, 4))["pid"]["gradient"]] == [
+        3,
+        4,
+    ]
+    assert len(compare.load_results(str(tmp_path))["pid"]["gradient"]) == 3
 
 
 def test_judge_optimum_counts_its_runs_and_never_ends_above_its_start():

@@ -45,17 +45,19 @@ def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) 
                     write_json_atomic(path, r)
                 if method == "gradient":
                     grad = r
-    return load_results(out_dir)
+    return load_results(out_dir, seeds)
 
 
-def load_results(out_dir: str) -> dict:
-    """{target: {method: [result per seed]}} of every finished result file."""
+def load_results(out_dir: str, seeds=None) -> dict:
+    """{target: {method: [result per seed]}} of every finished result file (of ``seeds``
+    only, if given)."""
     out: dict = {}
     for name in sorted(os.listdir(out_dir)):
         if name.endswith(".json") and "_seed" in name:
             with open(os.path.join(out_dir, name)) as f:
                 r = json.load(f)
-            out.setdefault(r["target"], {}).setdefault(r["method"], []).append(r)
+            if seeds is None or r["seed"] in seeds:
+                out.setdefault(r["target"], {}).setdefault(r["method"], []).append(r)
     return out
 
 
