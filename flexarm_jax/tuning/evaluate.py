@@ -327,11 +327,17 @@ def bucket(n: int) -> int:
 
 def worst_score(metrics: Metrics, weights=None) -> np.ndarray:
     """(P,) worst (weighted) IAE over the runs, + DIVERGED_PENALTY if any run diverged."""
+    worst, diverged = worst_parts(metrics, weights)
+    return worst + DIVERGED_PENALTY * diverged
+
+
+def worst_parts(metrics: Metrics, weights=None):
+    """(P,) worst (weighted) IAE over the runs and (P,) whether any run diverged: the two
+    parts of `worst_score`, which combine over disjoint sets of runs by max and or."""
     iae = np.where(np.isfinite(metrics.iae), metrics.iae, DIVERGED_PENALTY)
     if weights is not None:
         iae = iae * np.asarray(weights)
-    worst = np.max(iae, axis=-1)
-    return worst + DIVERGED_PENALTY * np.any(metrics.diverged, axis=-1)
+    return np.max(iae, axis=-1), np.any(metrics.diverged, axis=-1)
 
 
 def distinct_best(thetas, scores, k: int, spacing: float = 0.01):

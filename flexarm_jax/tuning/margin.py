@@ -22,6 +22,7 @@ from .evaluate import (
     Model,
     evaluate,
     jittered_cases,
+    worst_parts,
     worst_score,
 )
 
@@ -81,7 +82,7 @@ class MarginObjective:
         # the coarse runs: the benchmark, then the copies; raced, the copies run only for the
         # gain sets whose benchmark score (a lower bound) is below the threshold
         n = len(self.fine) if threshold is not None and self.race_copies else len(cases)
-        worst, div = _worst(evaluate(self.space, thetas, cases[:n], model, **kw), w[:n])
+        worst, div = worst_parts(evaluate(self.space, thetas, cases[:n], model, **kw), w[:n])
         complete = np.ones(len(worst), bool)
         if n < len(cases):
             lower = worst + DIVERGED_PENALTY * div
@@ -90,7 +91,7 @@ class MarginObjective:
             complete[todo] = True
             if todo.size:
                 m = evaluate(self.space, thetas[todo], cases[n:], model, **kw)
-                w_c, d_c = _worst(m, w[n:])
+                w_c, d_c = worst_parts(m, w[n:])
                 worst[todo], div[todo] = np.maximum(worst[todo], w_c), div[todo] | d_c
         score = worst + DIVERGED_PENALTY * div
         todo = np.arange(len(score))
@@ -103,10 +104,3 @@ class MarginObjective:
                 m = evaluate(self.space, thetas[todo], cases, model, **kw)
                 score[todo] = np.maximum(score[todo], worst_score(m, w))
         return score, complete
-
-
-def _worst(metrics, weights):
-    """(P,) worst weighted IAE over the runs and (P,) whether any run diverged: `worst_score`
-    is worst + DIVERGED_PENALTY * diverged."""
-    iae = np.where(np.isfinite(metrics.iae), metrics.iae, DIVERGED_PENALTY) * np.asarray(weights)
-    return np.max(iae, axis=-1), np.any(metrics.diverged, axis=-1)

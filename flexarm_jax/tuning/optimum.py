@@ -58,9 +58,8 @@ def cma_on_judge(ctx, x0, sigma0, settings: OptimumSettings, seed, label, log=pr
 
     space, cfg = ctx.space, ctx.config.judge
     loop_cfg = dataclasses.replace(cfg, grid_points=0)
-    width = space.log_upper - space.log_lower
     es = cma.CMAEvolutionStrategy(
-        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
+        space.to_unit(x0),
         sigma0,
         {"bounds": [0.0, 1.0], "popsize": settings.popsize, "seed": seed + 1, "verbose": -9},
     )
@@ -69,7 +68,7 @@ def cma_on_judge(ctx, x0, sigma0, settings: OptimumSettings, seed, label, log=pr
     thetas, scores = [], []
     for gen in range(settings.generations):
         xs = np.asarray(es.ask())
-        batch = space.log_lower + xs * width
+        batch = space.from_unit(xs)
         judged = judge(space, batch, ctx.cases, loop_cfg, budget=budget, **ctx.kw)
         f = [j["score"] for j in judged]
         es.tell(list(xs), f)

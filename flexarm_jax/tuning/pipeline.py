@@ -123,7 +123,7 @@ def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
     best ones so far), with successive halving every ``g.halve_every`` rounds (0: never);
     every scored gain set is recorded in ``ctx.visited``. Returns each search's generations."""
     es = [_new_es(ctx, x0, g.sigma0, g.popsize, ctx.seed + 1000 * i) for i, x0 in enumerate(x0s)]
-    space, width = ctx.space, ctx.space.log_upper - ctx.space.log_lower
+    space = ctx.space
     gens, best = [0] * len(es), [np.inf] * len(es)
     active, left, rounds = list(range(len(es))), g.generations, 0
     while left > 0 and active:
@@ -135,7 +135,7 @@ def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
         xs = {i: es[i].ask() for i in active}
         batch = np.concatenate([np.asarray(xs[i]) for i in active])
         incumbent = min((v for v, _ in ctx.visited), default=np.inf)
-        s = ctx.score(space.log_lower + batch * width, stage, threshold=incumbent)
+        s = ctx.score(space.from_unit(batch), stage, threshold=incumbent)
         offsets = np.cumsum([0] + [len(xs[i]) for i in active])
         for k, i in enumerate(active):
             part = s[offsets[k] : offsets[k + 1]]
@@ -289,10 +289,8 @@ def _new_es(ctx: Context, x0, sigma0, popsize, seed):
     """A pycma CMA-ES in the unit box (log-gains scaled to [0, 1]) from ``x0`` (theta)."""
     import cma
 
-    space = ctx.space
-    width = space.log_upper - space.log_lower
     return cma.CMAEvolutionStrategy(
-        np.clip((np.asarray(x0) - space.log_lower) / width, 0.0, 1.0),
+        ctx.space.to_unit(x0),
         sigma0,
         {
             "bounds": [0.0, 1.0],
@@ -308,10 +306,9 @@ def _new_es(ctx: Context, x0, sigma0, popsize, seed):
 
 def _inject_gradient(ctx: Context, es, gen: int):
     """Inject the mean moved along -C g (the smoothed minimax gradient at the mean)."""
-    space = ctx.space
-    width = space.log_upper - space.log_lower
+    width = ctx.space.log_width
     mean = np.clip(es.mean, 0.0, 1.0)
-    d = gradient_direction(ctx, space.log_lower + mean * width, gen)  # theta coords
+    d = gradient_direction(ctx, ctx.space.from_unit(mean), gen)  # theta coords
     nat = es.C @ (d * width)  # -C g in unit coords, since g_x = width * g_theta
     if np.any(nat):
         es.inject([mean + nat * (10.0 / np.linalg.norm(nat))])
@@ -338,7 +335,6 @@ def cma_search(
     rescales it to the length of a typical sample: Hansen 2011, "Injecting external solutions
     into CMA-ES"); if it is good, CMA-ES moves its mean and covariance towards it."""
     space, per_set = ctx.space, ctx.margin.runs_per_set
-    width = space.log_upper - space.log_lower
     es = _new_es(ctx, x0, sigma0, popsize, seed)
     end = ctx.budget.total + max_runs
     gen, next_milestone = 0, 0.25
@@ -350,10 +346,10 @@ def cma_search(
             _inject_gradient(ctx, es, gen)
         xs = es.ask()
         if left < len(xs) * per_set:  # last, partial generation: spend what is left, exactly
-            ctx.score(space.log_lower + np.asarray(xs[: left // per_set]) * width, stage)
+            ctx.score(space.from_unit(xs[: left // per_set]), stage)
             break
         best = min((v for v, _ in ctx.visited), default=np.inf)
-        scores = ctx.score(space.log_lower + np.asarray(xs) * width, stage, threshold=best)
+        scores = ctx.score(space.from_unit(xs), stage, threshold=best)
         es.tell(xs, scores.tolist())
         gen += 1
         if max_generations is None and ctx.budget.total - (end - max_runs) >= (

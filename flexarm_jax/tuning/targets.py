@@ -135,9 +135,18 @@ class GainSpace:
     def log_upper(self) -> np.ndarray:
         return np.log(np.asarray(self.upper))
 
+    @property
+    def log_width(self) -> np.ndarray:
+        """The box's width in log-gains (theta = log_lower + u * log_width, u in [0, 1])."""
+        return self.log_upper - self.log_lower
+
     def from_unit(self, u) -> np.ndarray:
         """theta for points u in [0, 1]^dim (log-uniform in the box)."""
-        return self.log_lower + np.asarray(u) * (self.log_upper - self.log_lower)
+        return self.log_lower + np.asarray(u) * self.log_width
+
+    def to_unit(self, theta) -> np.ndarray:
+        """u in [0, 1]^dim of log-gains ``theta`` (clipped to the box): `from_unit`'s inverse."""
+        return np.clip((np.asarray(theta) - self.log_lower) / self.log_width, 0.0, 1.0)
 
     def encode(self, gains: dict | None = None) -> np.ndarray:
         """theta (float64) of a gains mapping (default: the initial gains), clipped to the box."""
