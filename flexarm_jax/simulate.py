@@ -99,7 +99,6 @@ class _Acc(NamedTuple):
     u_prev: jax.Array
     kappa: jax.Array
     diverged: jax.Array
-    t_div: jax.Array
     iae_bounded: jax.Array
     t_sat: jax.Array
 
@@ -230,13 +229,9 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
     k_lo, k_hi = _window_bounds(ts, 6.0, 7.0)
     bound = config.error_bound
     zero = jnp.zeros((), dtype)
+    no_sat = () if config.vmax is None else zero  # nothing to accumulate without a limit
     acc0 = _Acc(
-        *(zero,) * 8,
-        zero,
-        jnp.zeros((), bool),
-        jnp.asarray(-1.0, dtype),
-        zero,
-        zero,
+        *(zero,) * 5, jnp.zeros((), jnp.int32), *(zero,) * 3, jnp.zeros((), bool), zero, no_sat
     )
 
     def body(carry, k):
@@ -259,7 +254,6 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             finite = finite & jnp.isfinite(tv_u + jnp.abs(out["u"] - u_prev))
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
             good = ~diverged & ~bad
-            newly = ~diverged & bad
             e_safe = jnp.where(good, e, 0.0)
             u = jnp.where(good, out["u"], u_prev)
             v = jnp.where(good, out["voltage"], 0.0)
@@ -268,10 +262,10 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
                 if config.vmax is None
                 else jnp.abs(out["voltage_raw"]) >= config.vmax
             )
-            return t1, r1, bad, good, newly, e_safe, u, v, saturated
+            return t1, r1, bad, good, e_safe, u, v, saturated
 
         flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev, acc.tv_u)
-        t1, r1, bad, good, newly, e_safe, u, v, saturated = flags
+        t1, r1, bad, good, e_safe, u, v, saturated = flags
         ae = jnp.abs(e_safe)
         in_window = (k1 >= k_lo) & (k1 <= k_hi)
         acc = _Acc(
@@ -280,14 +274,13 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             max_e=jnp.maximum(acc.max_e, ae),
             max_v=jnp.maximum(acc.max_v, jnp.abs(v)),
             sum_v2=acc.sum_v2 + v**2,
-            n_good=acc.n_good + good,
+            n_good=acc.n_good + good.astype(jnp.int32),
             tv_u=acc.tv_u + jnp.where(good & (k > 0), jnp.abs(u - acc.u_prev), 0.0),
             u_prev=u,
             kappa=jnp.where(good, out["kappa"], acc.kappa),
             diverged=acc.diverged | bad,
-            t_div=jnp.where(newly, t1, acc.t_div),
             iae_bounded=acc.iae_bounded + ts * jnp.where(good, bound * jnp.tanh(ae / bound), bound),
-            t_sat=acc.t_sat + jnp.where(good & saturated, ts, 0.0),
+            t_sat=() if config.vmax is None else acc.t_sat + jnp.where(good & saturated, ts, 0.0),
         )
         if config.forward_only and not trace:
             # every metric above is gated by `good`: the state after a divergence is unused
@@ -322,18 +315,20 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
 
     init = ((loop0, acc0), jnp.zeros((), jnp.int32))
     ((_, acc), _), rec = _scan_periods(step, init, n_steps, config.checkpoint)
+    # the good samples are t_1 .. t_{n_good}, so the first bad one is t_{n_good + 1}
+    t_div = jnp.where(acc.diverged, sample_time(acc.n_good + 1, ts), -1.0)
     metrics = Metrics(
         iae=acc.iae,
         iae_6_7=acc.iae_6_7,
         max_abs_error=acc.max_e,
         max_abs_voltage=acc.max_v,
-        rms_voltage=jnp.sqrt(acc.sum_v2 / jnp.maximum(acc.n_good, 1.0)),
+        rms_voltage=jnp.sqrt(acc.sum_v2 / jnp.maximum(acc.n_good, 1).astype(dtype)),
         tv_u=acc.tv_u,
         kappa_final=acc.kappa,
         diverged=acc.diverged,
-        t_diverged=acc.t_div,
+        t_diverged=t_div.astype(dtype),
         iae_bounded=acc.iae_bounded,
-        time_saturated=acc.t_sat,
+        time_saturated=zero if config.vmax is None else acc.t_sat,
     )
     return SimResult(metrics, rec)
 
