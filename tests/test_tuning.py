@@ -40,7 +40,7 @@ from flexarm_jax.tuning.polish import (
     smoothed_gradients,
 )
 from flexarm_jax.tuning.run import CHECKPOINT, TuningInterrupted, run_tuning
-from flexarm_jax.tuning.screen import sobol_candidates
+from flexarm_jax.tuning.screen import hard_cases, screen, screen_runs, sobol_candidates
 from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -198,6 +198,33 @@ def test_sobol_candidates_fill_the_box_and_start_with_the_initial_gains():
     counts = np.stack([np.histogram(u[:, i], bins=10, range=(0, 1))[0] for i in range(3)])
     assert counts.min() >= 90 and counts.max() <= 110
     assert not np.allclose(sobol_candidates(space, 100, seed=4)[1:], th[1:100])
+
+
+@pytest.mark.parametrize("first_round", ["hard", "varying-mass"])
+def test_screen_counts_its_runs_and_scores_the_kept_on_every_run(first_round):
+    """Round 1 on the hard runs (or the varying-mass run alone), round 2 on the rest: the
+    budget equals `screen_runs` (the random search sizes itself by it) and every kept
+    candidate's score is its worst IAE over all runs, as `evaluate` gives it directly."""
+    space = GainSpace.default("adrc")
+    cases = (Case("tracking", 0.5), Case("tracking", 1.0), Case("tracking", 4.0), *CASES[2:])
+    first = hard_cases(cases, first_round)
+    assert len(first) == (1 if first_round == "varying-mass" else 3)
+    assert first_round == "hard" or first[0].scenario == "varying-mass"
+    cfg = config_from_dict({"screen": {"first_round": first_round}}).screen
+    cfg = dataclasses.replace(cfg, second_round=0.5, keep=3, substeps=1)
+    thetas = sobol_candidates(space, 12, seed=5)
+    budget = Budget()
+    kept, scores = screen(
+        space, thetas, cases, cfg, vmax=10.0, duration=SHORT, mesh=None, budget=budget
+    )
+    assert (
+        budget.total
+        == screen_runs(12, cfg, len(cases), len(first))
+        == 12 * len(first) + 6 * (len(cases) - len(first))
+    )
+    model = Model(substeps=1, vmax=10.0)
+    direct = worst_score(evaluate(space, kept, cases, model, duration=SHORT))
+    np.testing.assert_allclose(scores, direct, rtol=1e-5)
 
 
 @pytest.mark.parametrize("target", ["pid", "pid-df"])

@@ -61,6 +61,12 @@ class ScreenConfig:
 
     candidates: int = _f(10000, 1, 10**7, kind="int", doc="candidates screened (incl. initial)")
     substeps: int = _f(2, 1, 1000, kind="int", doc="plant substeps while screening")
+    first_round: str = _f(
+        "hard",
+        kind="str",
+        choices=("hard", "varying-mass"),
+        doc="round 1's runs: tracking at the extreme ratios + varying-mass, or varying-mass alone",
+    )
     second_round: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="fraction re-scored on all runs")
     keep: int = _f(128, 1, 100000, kind="int", doc="best distinct candidates passed on")
 

@@ -246,7 +246,7 @@ def _refine(ctx: Context, state: dict, save):
 def run_random(ctx: Context, total_runs: int):
     """Random search at ``total_runs``: as many screened candidates as the budget allows."""
     cfg = ctx.config
-    n_cases, n_hard = len(ctx.cases), len(hard_cases(ctx.cases))
+    n_cases, n_hard = len(ctx.cases), len(hard_cases(ctx.cases, cfg.screen.first_round))
     fixed = ctx.margin.stage_runs(cfg.screen.keep, cfg.margin.top) + judge_runs(
         cfg.judge.pool, cfg.judge, n_cases
     )

@@ -1,9 +1,10 @@
 """Global stage: scrambled Sobol candidates in the log-gain box, scored on the exact law.
 
-Round 1 scores every candidate on the hardest benchmark runs (the extreme mass ratios and the
-varying mass); round 2 scores the best ``second_round`` fraction on every benchmark run. The
-worst IAE over a subset of runs is a lower bound of the worst over all of them, so round 1
-only discards candidates that are already worse than the survivors.
+Round 1 scores every candidate on the hardest benchmark runs (``first_round = "hard"``: the
+extreme mass ratios and the varying mass; ``"varying-mass"``: that run alone, which sweeps the
+mass range in one run); round 2 scores the best ``second_round`` fraction on every benchmark
+run. The worst IAE over a subset of runs is a lower bound of the worst over all of them, so
+round 1 only discards candidates that are already worse than the survivors.
 """
 
 from __future__ import annotations
@@ -24,8 +25,14 @@ def sobol_candidates(space: GainSpace, n: int, seed: int) -> np.ndarray:
     return np.concatenate([space.encode()[None], space.from_unit(points)])
 
 
-def hard_cases(cases):
-    """The runs that fail first: tracking at the smallest and largest ratio, varying mass."""
+def hard_cases(cases, first_round: str = "hard"):
+    """The runs that fail first: tracking at the smallest and largest ratio, varying mass;
+    with ``first_round = "varying-mass"`` the varying-mass run alone (where the benchmark has
+    one)."""
+    if first_round == "varying-mass":
+        varying = [c for c in cases if c.scenario == "varying-mass"]
+        if varying:
+            return tuple(varying[:1])
     tracking = [c for c in cases if c.scenario == "tracking"]
     chosen = []
     if tracking:
@@ -50,7 +57,7 @@ def screen(
 ):
     """(kept thetas (k, dim), their worst-case scores on all ``cases``) of the screened set."""
     model = Model(substeps=cfg.substeps, vmax=vmax)
-    first = hard_cases(cases)
+    first = hard_cases(cases, cfg.first_round)
     rest = tuple(c for c in cases if c not in first)
     n = thetas.shape[0]
 
