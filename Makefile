@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint format tune tune-compare tune-optimum tune-rig reproduce bench clean
+.PHONY: venv test lint format tune tune-compare tune-optimum tune-grid tune-rig reproduce bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,9 @@ tune-compare: $(STAMP)
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/judge_optimum.py
+
+tune-grid: $(STAMP)
+	$(PY) optimize/judge_grid.py --points 21 --half-width 1.0
 
 tune-rig: $(STAMP)
 	$(PY) optimize/tune_gains.py --config optimize/rig.toml --out results/tune-rig

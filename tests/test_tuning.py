@@ -7,6 +7,7 @@ float64 (conftest).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import subprocess
@@ -780,3 +781,43 @@ def test_judge_optimum_script_writes_its_page(tmp_path):
     assert again.returncode == 0 and "done (from" in again.stdout
     bad = subprocess.run([*cmd[:2], "--starts", "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "optimum starts must be an integer >= 1" in bad.stderr
+
+
+def test_grid_check_bounds_the_judged_scores_of_its_points(tmp_path):
+    """optimize/judge_grid.py (`make tune-grid`): every grid point runs at the judge's first
+    substep count; the lowest of those is at most the judged score of the finalists (the
+    judge takes the worse over its counts), the next level is one step wide around the best
+    judged, and bad settings are a clear error."""
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(
+        "[benchmark]\nduration = 2.5\nmass_ratios = [0.5, 4.0]\n"
+        "[judge]\nsubsteps = [4, 8]\ngrid_points = 3\ngrid_substeps = 4\n"
+    )
+    picks = tmp_path / "picks"
+    picks.mkdir()
+    (picks / "tuned_pid.json").write_text(json.dumps({"gains": {"kp": 30.0, "ki": 20.0}}))
+    doc = tmp_path / "grid.md"
+    cmd = [sys.executable, os.path.join(ROOT, "optimize", "judge_grid.py"), "--config", str(cfg)]
+    cmd += ["--points", "3", "--half-width", "0.2", "--picks", str(picks)]
+    cmd += ["--optimum", str(tmp_path / "none"), "--doc", str(doc)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    page = doc.read_text()
+    assert "the tuner's pick" in page and "| 1 | 27 | 0.2 | 0.2 |" in page and "| 2 | 27 |" in page
+
+    from flexarm_jax.tuning.optimum import grid_check
+
+    config = load_config(str(cfg), {"targets": ["pid"]})
+    ctx = pipeline.Context(config, "pid", 0, None, lambda s: None)
+    centre = ctx.space.encode({"kp": 30.0, "ki": 20.0})
+    (level,) = grid_check(ctx, centre, points=2, half_width=0.1, levels=1, finalists=2)
+    assert level["points"] == 8 and level["step"] == pytest.approx(0.2)
+    assert level["lower_bound"] <= level["score"] + 1e-12
+    # the bound is the grid's lowest worst IAE at S = 4, float64: the corners evaluated here
+    corners = centre + 0.1 * np.array(list(itertools.product([-1, 1], repeat=3)))
+    m = evaluate(
+        ctx.space, corners, ctx.cases, Model(substeps=4, x64=True, vmax=10.0), duration=2.5
+    )
+    assert level["lower_bound"] == pytest.approx(worst_score(m).min(), rel=1e-12)
+    bad = subprocess.run([*cmd[:4], "--points", "1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "grid needs points >= 2" in bad.stderr

@@ -12,6 +12,12 @@ initial gains), the others from uniform random points of the box. Each ends with
 distinct gain sets it visited judged in full (the 64-ratio grid included); its result is the
 best that passes. `optimum_markdown` writes the table of ``docs/tuning_optimum.md``
 (``make tune-optimum``).
+
+`grid_check` is the exhaustive counterpart around one gain set (``make tune-grid``): a full
+grid in the free log-gains, every point run at the judge's first substep count (float64,
+exact laws). The judged score is the worse over the judge's substep counts, so the grid's
+lowest score at that count bounds from below every grid point's judged score: nothing on
+the grid can be judged lower.
 """
 
 from __future__ import annotations
@@ -21,7 +27,15 @@ import time
 
 import numpy as np
 
-from .evaluate import Budget, distinct_best
+from .evaluate import (
+    DIVERGED_PENALTY,
+    SCORE_METRICS,
+    Budget,
+    Model,
+    distinct_best,
+    evaluate,
+    worst_score,
+)
 from .judge import judge, judge_runs
 from .targets import target_label
 
@@ -163,3 +177,82 @@ def optimum_markdown(results: list[dict]) -> str:
             cells = (cells[0], f"{pick / low:.3f}")
         summary.append(f"| {target_label(t)} | {low:.5g} | {cells[0]} | {cells[1]} |")
     return "\n".join(summary) + "\n\n" + "\n".join(rows)
+
+
+def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, finalists=5):
+    """Grids of ``points`` per free log-gain, ``half_width`` (log units) either side of
+    ``center`` (clipped to the box), each next level one step of the previous wide around its
+    best judged point. Per level: the grid's lowest worst IAE at the judge's first substep
+    count (float64: a lower bound of every grid point's judged score), how many points pass
+    the benchmark there, and the ``finalists`` best judged in full (grid included)."""
+    if points < 2 or levels < 1 or half_width <= 0:
+        raise ValueError(
+            f"grid needs points >= 2, levels >= 1 and half_width > 0; "
+            f"got {points}, {levels}, {half_width}"
+        )
+    space, cfg = ctx.space, ctx.config.judge
+    if points**space.dim > 10**6:
+        raise ValueError(
+            f"a grid of {points}^{space.dim} = {points**space.dim} points is over 10^6; "
+            "use fewer points"
+        )
+    model = Model(substeps=cfg.substeps[0], x64=True, vmax=ctx.kw["vmax"])
+    c, hw, out = space.clip(np.asarray(center, float)), float(half_width), []
+    for level in range(levels):
+        ax = np.linspace(-hw, hw, points)
+        axes = np.meshgrid(*[ax] * space.dim, indexing="ij")
+        grid = np.unique(space.clip(c + np.stack(axes, -1).reshape(-1, space.dim)), axis=0)
+        budget, t0 = Budget(), time.perf_counter()
+        m = evaluate(
+            space,
+            grid,
+            ctx.cases,
+            model,
+            duration=ctx.kw["duration"],
+            mesh=ctx.kw["mesh"],
+            budget=budget,
+            stage="grid",
+            metrics=SCORE_METRICS,
+        )
+        s = worst_score(m)
+        best = np.argsort(s, kind="stable")[:finalists]
+        judged = judge(space, grid[best], ctx.cases, cfg, budget=budget, **ctx.kw)
+        pick = min(judged, key=lambda j: j["score"])
+        out.append(
+            {
+                "level": level + 1,
+                "points": len(grid),
+                "half_width": hw,
+                "step": 2 * hw / (points - 1),
+                "substeps": cfg.substeps[0],
+                "passing": int(np.sum(s < DIVERGED_PENALTY)),
+                "lower_bound": float(s.min()),
+                "score": pick["score"],
+                "passed": pick["passed"],
+                "gains": pick["gains"],
+                "runs": budget.total,
+                "wall_s": time.perf_counter() - t0,
+            }
+        )
+        c, hw = space.encode(pick["gains"]), 2 * hw / (points - 1)
+    return out
+
+
+def grid_markdown(target: str, center: dict, levels: list[dict]) -> str:
+    """The table of one target's `grid_check`."""
+    g0 = ", ".join(f"{k} = {v:.4g}" for k, v in center.items())
+    rows = [
+        f"**{target_label(target)}**, centre {g0}:",
+        "",
+        "| level | grid points | half width (log) | step (log) | passing at S | lowest worst IAE "
+        "at S (bound) | best judged (grid included) | passed | runs | wall s | its gains |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in levels:
+        g = ", ".join(f"{k} = {v:.4g}" for k, v in r["gains"].items())
+        rows.append(
+            f"| {r['level']} | {r['points']} | {r['half_width']:.3g} | {r['step']:.3g} | "
+            f"{r['passing']} (S = {r['substeps']}) | {r['lower_bound']:.6g} | {r['score']:.6g} | "
+            f"{'yes' if r['passed'] else '**no**'} | {r['runs']} | {r['wall_s']:.0f} | {g} |"
+        )
+    return "\n".join(rows)

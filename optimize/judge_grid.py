@@ -1,0 +1,103 @@
+#!/usr/bin/env python
+"""`make tune-grid`: a full log-gain grid around the lowest judged gain set, per target, as a
+check of how low the judge can go there (`flexarm_jax.tuning.optimum.grid_check`); writes
+docs/tuning_grid.md.
+
+The centre is, per target, the lowest gain set `make tune-optimum` found (``--optimum``,
+default results/tune-optimum), else the tuner's pick (``--picks``), else the initial gains.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from flexarm_jax.host import use_all_cores
+
+
+def _centre(target, args):
+    """(gains dict, where it came from) of the grid's centre."""
+    path = os.path.join(args.optimum, f"optimum_{target}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)["best"]["gains"], f"the lowest in {path}"
+    path = os.path.join(args.picks, f"tuned_{target}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)["gains"], f"the tuner's pick {path}"
+    return None, "the initial gains"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="judge_grid.py", description=__doc__.split("\n")[0])
+    p.add_argument("--config", default=None, metavar="FILE.toml", help="tuning settings")
+    p.add_argument("--target", action="append", default=None, help="only this target (pid)")
+    p.add_argument("--points", type=int, default=21, help="grid points per free gain (21)")
+    p.add_argument("--half-width", type=float, default=1.0, help="log units either side (1)")
+    p.add_argument("--levels", type=int, default=2, help="each one step of the last (2)")
+    p.add_argument("--optimum", default="results/tune-optimum", help="optimum_<target>.json")
+    p.add_argument("--picks", default="results/tune", help="folder of tuned_<target>.json")
+    p.add_argument("--doc", default="docs/tuning_grid.md")
+    args = p.parse_args(argv)
+    use_all_cores()
+
+    from flexarm_jax.io import write_text_atomic
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.tuning.config import ConfigError, load_config
+    from flexarm_jax.tuning.optimum import grid_check, grid_markdown
+    from flexarm_jax.tuning.pipeline import Context
+
+    try:
+        config = load_config(args.config, {"targets": args.target or ["pid"]})
+    except ConfigError as exc:
+        print(f"judge_grid.py: error: {exc}", file=sys.stderr)
+        return 2
+    mesh = resolve_mesh("auto")
+    t0 = time.perf_counter()
+    parts = []
+    for target in config.targets:
+        ctx = Context(config, target, 0, mesh, lambda s: None)
+        gains, source = _centre(target, args)
+        centre = ctx.space.encode(gains)
+        try:
+            levels = grid_check(
+                ctx, centre, points=args.points, half_width=args.half_width, levels=args.levels
+            )
+        except ValueError as exc:
+            print(f"judge_grid.py: error: {exc}", file=sys.stderr)
+            return 2
+        for r in levels:
+            print(
+                f"[{target}] level {r['level']}: {r['points']} points, lowest at S = "
+                f"{r['substeps']} {r['lower_bound']:.6g}, best judged {r['score']:.6g} "
+                f"({r['wall_s']:.0f} s)",
+                flush=True,
+            )
+        named = {k: v for k, v in ctx.space.gains_dict(centre).items() if k in ctx.space.free}
+        parts += [f"Centre: {source}.", "", grid_markdown(target, named, levels), ""]
+    cmd = "python optimize/judge_grid.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = [
+        "<!-- written by `make tune-grid` (optimize/judge_grid.py); do not edit by hand -->",
+        "# A full grid around the lowest judged gains",
+        "",
+        f"Command: `{cmd.strip()}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+        f" ({time.perf_counter() - t0:.0f} s).",
+        "",
+        f"Every point of a grid of {args.points} values per free log-gain, {args.half_width:g}"
+        " either side of the centre (clipped to the box), runs the benchmark at the judge's"
+        " first substep count in float64 with the exact laws. The judged score is the worse"
+        " over the judge's substep counts (and fails on any divergence, the 64-ratio grid's"
+        " included), so the grid's lowest worst IAE there bounds every grid point's judged"
+        " score from below. The best few are then judged in full. Each next level is a grid"
+        " one step of the previous wide around its best judged point.",
+        "",
+        *parts,
+    ]
+    write_text_atomic(args.doc, "\n".join(text))
+    print(f"wrote {args.doc} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
