@@ -42,10 +42,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     use_all_cores()
 
-    from flexarm_jax.io import write_text_atomic
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.optimum import grid_check, grid_markdown
+    from flexarm_jax.tuning.optimum import grid_check, grid_markdown, write_page
     from flexarm_jax.tuning.pipeline import Context
 
     try:
@@ -76,14 +75,7 @@ def main(argv=None) -> int:
             )
         named = {k: v for k, v in ctx.space.gains_dict(centre).items() if k in ctx.space.free}
         parts += [f"Centre: {source}.", "", grid_markdown(target, named, levels), ""]
-    cmd = "python optimize/judge_grid.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = [
-        "<!-- written by `make tune-grid` (optimize/judge_grid.py); do not edit by hand -->",
-        "# A full grid around the lowest judged gains",
-        "",
-        f"Command: `{cmd.strip()}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
-        f" ({time.perf_counter() - t0:.0f} s).",
-        "",
+    body = [
         f"Every point of a grid of {args.points} values per free log-gain, {args.half_width:g}"
         " either side of the centre (clipped to the box), runs the benchmark at the judge's"
         " first substep count in float64 with the exact laws. The judged score is the worse"
@@ -94,8 +86,9 @@ def main(argv=None) -> int:
         "",
         *parts,
     ]
-    write_text_atomic(args.doc, "\n".join(text))
-    print(f"wrote {args.doc} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    title = "A full grid around the lowest judged gains"
+    argv = argv if argv is not None else sys.argv[1:]
+    write_page(args.doc, "tune-grid", "optimize/judge_grid.py", argv, t0, title, body)
     return 0
 
 

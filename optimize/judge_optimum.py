@@ -30,10 +30,15 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     use_all_cores()
 
-    from flexarm_jax.io import write_json_atomic, write_text_atomic
+    from flexarm_jax.io import write_json_atomic
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.optimum import OptimumSettings, judge_optimum, optimum_markdown
+    from flexarm_jax.tuning.optimum import (
+        OptimumSettings,
+        judge_optimum,
+        optimum_markdown,
+        write_page,
+    )
 
     over = {"targets": args.target} if args.target else {}
     if args.duration is not None:
@@ -67,14 +72,7 @@ def main(argv=None) -> int:
             )
             write_json_atomic(path, res)
         results.append(res)
-    cmd = "python optimize/judge_optimum.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = [
-        "<!-- written by `make tune-optimum` (optimize/judge_optimum.py); do not edit by hand -->",
-        "# How low can the judge go?",
-        "",
-        f"Command: `{cmd.strip()}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
-        f" ({time.perf_counter() - t0:.0f} s for the targets run now).",
-        "",
+    body = [
         f"CMA-ES (popsize {settings.popsize}, {settings.generations} generations per start)"
         " run directly on the SPEC 10 judge score (float64, exact laws, the worse of S = 50"
         f" and S = 100 on the benchmark runs); each start's {settings.finalists} best distinct"
@@ -90,8 +88,9 @@ def main(argv=None) -> int:
         optimum_markdown(results),
         "",
     ]
-    write_text_atomic(args.doc, "\n".join(text))
-    print(f"wrote {args.doc} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    title = "How low can the judge go?"
+    argv = argv if argv is not None else sys.argv[1:]
+    write_page(args.doc, "tune-optimum", "optimize/judge_optimum.py", argv, t0, title, body)
     return 0
 
 

@@ -754,9 +754,9 @@ def test_judge_optimum_counts_its_runs_and_never_ends_above_its_start():
         OptimumSettings(starts=0)
 
 
-def test_judge_optimum_script_writes_its_page(tmp_path):
-    """optimize/judge_optimum.py (`make tune-optimum`): settings from a TOML file, the given
-    gains from a picks folder, one JSON per target (a rerun reuses it) and the page."""
+def _tiny_judge_files(tmp_path, gains):
+    """(a TOML file of a short benchmark and a small judge, a picks folder holding
+    tuned_pid.json with ``gains``) for the judge scripts."""
     cfg = tmp_path / "tiny.toml"
     cfg.write_text(
         "[benchmark]\nduration = 2.5\nmass_ratios = [0.5, 4.0]\n"
@@ -764,8 +764,15 @@ def test_judge_optimum_script_writes_its_page(tmp_path):
     )
     picks = tmp_path / "picks"
     picks.mkdir()
-    gains = {"kp": 30.0, "ki": 20.0, "kd": 0.3}
     (picks / "tuned_pid.json").write_text(json.dumps({"gains": gains}))
+    return cfg, picks
+
+
+def test_judge_optimum_script_writes_its_page(tmp_path):
+    """optimize/judge_optimum.py (`make tune-optimum`): settings from a TOML file, the given
+    gains from a picks folder, one JSON per target (a rerun reuses it) and the page."""
+    gains = {"kp": 30.0, "ki": 20.0, "kd": 0.3}
+    cfg, picks = _tiny_judge_files(tmp_path, gains)
     out, doc = tmp_path / "out", tmp_path / "optimum.md"
     cmd = [sys.executable, os.path.join(ROOT, "optimize", "judge_optimum.py")]
     cmd += ["--config", str(cfg), "--target", "pid", "--starts", "1", "--generations", "1"]
@@ -788,14 +795,7 @@ def test_grid_check_bounds_the_judged_scores_of_its_points(tmp_path):
     substep count; the lowest of those is at most the judged score of the finalists (the
     judge takes the worse over its counts), the next level is one step wide around the best
     judged, and bad settings are a clear error."""
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(
-        "[benchmark]\nduration = 2.5\nmass_ratios = [0.5, 4.0]\n"
-        "[judge]\nsubsteps = [4, 8]\ngrid_points = 3\ngrid_substeps = 4\n"
-    )
-    picks = tmp_path / "picks"
-    picks.mkdir()
-    (picks / "tuned_pid.json").write_text(json.dumps({"gains": {"kp": 30.0, "ki": 20.0}}))
+    cfg, picks = _tiny_judge_files(tmp_path, {"kp": 30.0, "ki": 20.0})
     doc = tmp_path / "grid.md"
     cmd = [sys.executable, os.path.join(ROOT, "optimize", "judge_grid.py"), "--config", str(cfg)]
     cmd += ["--points", "3", "--half-width", "0.2", "--picks", str(picks)]

@@ -256,3 +256,22 @@ def grid_markdown(target: str, center: dict, levels: list[dict]) -> str:
             f"{'yes' if r['passed'] else '**no**'} | {r['runs']} | {r['wall_s']:.0f} | {g} |"
         )
     return "\n".join(rows)
+
+
+def write_page(path, make_target: str, script: str, argv, t0: float, title: str, body: list):
+    """Write the Markdown page of ``script`` (run as ``make_target`` with ``argv``, started at
+    ``perf_counter`` time ``t0``): its provenance header, ``title`` and the ``body`` lines."""
+    from ..io import write_text_atomic
+
+    cmd = f"python {script} " + " ".join(argv)
+    text = [
+        f"<!-- written by `make {make_target}` ({script}); do not edit by hand -->",
+        f"# {title}",
+        "",
+        f"Command: `{cmd.strip()}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}"
+        f" ({time.perf_counter() - t0:.0f} s for the targets run now).",
+        "",
+        *body,
+    ]
+    write_text_atomic(path, "\n".join(text))
+    print(f"wrote {path} ({time.perf_counter() - t0:.0f} s)", flush=True)
