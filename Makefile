@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test lint format tune tune-compare tune-optimum tune-grid tune-rig reproduce bench clean
+.PHONY: venv test lint format tune tune-compare tune-compare-full tune-optimum tune-grid tune-rig reproduce bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,9 @@ tune: $(STAMP)
 
 tune-compare: $(STAMP)
 	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --seeds 6 --out results/tune-compare --doc docs/tuning_results.md
+
+tune-compare-full: $(STAMP)
+	$(PY) optimize/tune_gains.py --compare --seed 3 --seeds 3 --out results/tune-compare-full --doc docs/tuning_results_full.md
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/judge_optimum.py

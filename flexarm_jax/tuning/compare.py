@@ -157,7 +157,9 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
     axes[0][0].legend(fontsize=7)
     fig.suptitle("Best judged IAE vs runs (SPEC 10 judge; failed points omitted)", fontsize=10)
     fig.tight_layout()
-    fig_path = os.path.join(fig_dir, "tuning_judged_vs_runs.png")
+    stem = os.path.splitext(os.path.basename(md_path))[0]  # one figure per page
+    name = "tuning" if stem == "tuning_results" else stem
+    fig_path = os.path.join(fig_dir, f"{name}_judged_vs_runs.png")
     savefig_atomic(fig, fig_path, dpi=100)
     plt.close(fig)
     rel = os.path.relpath(fig_path, os.path.dirname(md_path))
@@ -170,7 +172,7 @@ def write_compare_docs(results: dict, md_path: str, fig_dir: str, command: str) 
         else "Complete for the targets listed."
     )
     text = [
-        "<!-- written by `make tune-compare`; do not edit by hand -->",
+        "<!-- written by `tune_gains.py --compare` (the command below); do not edit by hand -->",
         "# Gradient pipeline vs random search vs CMA-ES (equal runs, SPEC 10 judge)",
         "",
         f"Command: `{command}`; written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
