@@ -690,12 +690,12 @@ def test_compare_verdicts_follow_the_medians_and_the_spread():
     assert pid.split("|")[2:5] == [
         " yes (1.05 vs 2) ",
         " **no** (1.05 vs 0.5) ",
-        " yes (8%) ",
+        " yes (8.0%) ",
     ]
     assert adrc.split("|")[2:5] == [
         " **no** (1.5 vs 1.4) ",
         " yes (1.5 vs 1.6) ",
-        " **no** (100%) ",
+        " **no** (100.0%) ",
     ]
 
 

@@ -120,7 +120,7 @@ def verdict_table(results: dict) -> str:
         spread = max(grad) / min(grad) - 1 if min(grad) > 0 else np.inf
         rows.append(
             f"| {target_label(target)} | {cells[0]} | {cells[1]} | "
-            f"{yes(spread <= 0.10)} ({spread:.0%}) |"
+            f"{yes(spread <= 0.10)} ({spread:.1%}) |"
         )
     return "\n".join(rows)
 
