@@ -187,7 +187,8 @@ plt.show()
 # * **polish**: from the best distinct margin candidates, forward-mode gradients (tanh sign,
 #   exact friction) averaged over perturbed copies, a minimax LP step and a log-sum-exp step
 #   over the runs, and a line search on the exact margin score;
-# * **global search**: a short CMA-ES from the polished best, along the stability edge;
+# * **global search**: CMA-ES from the best distinct gain sets so far, side by side, the worse
+#   half stopping every few rounds, until its run budget is spent;
 # * **refine**: a few small polish steps (the same gradient steps) from its best gain sets;
 # * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
 #

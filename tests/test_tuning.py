@@ -317,9 +317,13 @@ def test_global_search_starts_from_the_best_distinct_gain_sets(monkeypatch):
     assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0], [2.0, 0.0]], 24)]
     assert ctx.labels == ["global-search (12 + 12 generations)"]
     calls.clear()
-    ctx.config = load_config()  # default: one search from the incumbent, all generations
+    ctx.config = load_config()  # default: 4 searches from the best distinct (3 here)
     pipeline._global_search(ctx, "global-search")
-    assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0]], 24)]
+    assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0], [2.0, 0.0], [0, 0]], 200)]
+    ctx.config = load_config(overrides={"search": {"starts": 1}})  # one, from the incumbent
+    calls.clear()
+    pipeline._global_search(ctx, "global-search")
+    assert [(c[0].tolist(), c[1]) for c in calls] == [([[1.0, 1.0]], 200)]
 
 
 class _QuadraticCtx:
@@ -366,6 +370,22 @@ def test_parallel_cma_runs_side_by_side_and_halves_the_worse_searches():
     trim = _QuadraticCtx({"starts": 4, "generations": 10, "popsize": 6}, optimum)
     gens = pipeline.parallel_cma(trim, x0s, trim.config.search, "global-search")
     assert trim.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
+
+
+def test_parallel_cma_stops_after_the_round_that_reaches_its_run_budget():
+    optimum = np.array([1.0, 0.5, -1.0])
+    x0s = optimum + np.array([[0.05, 0, 0], [2.0, 2, 2], [0, 0.1, 0], [3.0, -3, 3]])
+    search = {"starts": 4, "halve_every": 2, "generations": 100, "popsize": 6, "runs": 50}
+    ctx = _QuadraticCtx(search, optimum)
+    ctx.budget.add("screen", 1000)  # runs of earlier stages do not count against the search
+    gens = pipeline.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
+    # rounds of 24 runs: 24 < 50, 48 < 50, 72 >= 50 (then 2 searches: halved after round 2)
+    assert ctx.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
+    assert ctx.budget.runs["global-search"] == 60
+    # without a run budget the generations alone bound it
+    free = _QuadraticCtx({**search, "runs": 0, "generations": 8}, optimum)
+    pipeline.parallel_cma(free, x0s, free.config.search, "global-search")
+    assert sum(free.batches) == 8 * 6
 
 
 def test_gradient_step_lowers_the_smoothed_objective_from_a_fixed_start():
@@ -481,7 +501,8 @@ def test_equal_run_accounting_across_methods(tiny_methods):
     for r in others.values():
         assert grad["runs"] - per_set < r["runs"] <= grad["runs"]
     stages = grad["budget"]["runs"]
-    assert stages["screen"] == 40 * 3  # all three runs are "hard" here: no second round
+    # round 1: the varying-mass run of all 40; round 2: the other two runs of the best half
+    assert stages["screen"] == 40 * 1 + 20 * 2
     # steps x starts x copies x (benchmark + jittered copy) runs
     assert stages["polish-gradient"] == 2 * 2 * 2 * 6
     # steps x starts x (directions x trials) x margin runs; the float64 runs only for the

@@ -62,7 +62,7 @@ class ScreenConfig:
     candidates: int = _f(10000, 1, 10**7, kind="int", doc="candidates screened (incl. initial)")
     substeps: int = _f(2, 1, 1000, kind="int", doc="plant substeps while screening")
     first_round: str = _f(
-        "hard",
+        "varying-mass",
         kind="str",
         choices=("hard", "varying-mass"),
         doc="round 1's runs: tracking at the extreme ratios + varying-mass, or varying-mass alone",
@@ -91,17 +91,24 @@ class MarginConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-    """Global search: CMA-ES from the best gain set so far (after the polish by default)."""
+    """Global search: CMA-ES from the best gain sets so far (after the polish by default)."""
 
-    generations: int = _f(24, 0, 100000, kind="int", doc="0: none")
+    generations: int = _f(200, 0, 100000, kind="int", doc="at most (0: none)")
+    runs: int = _f(
+        24000,
+        0,
+        10**9,
+        kind="int",
+        doc="run budget: stop after the round that reaches it (0: generations alone)",
+    )
     starts: int = _f(
-        1, 1, 64, kind="int", doc="searches from the best distinct gain sets, run side by side"
+        4, 1, 64, kind="int", doc="searches from the best distinct gain sets, run side by side"
     )
     halve_every: int = _f(
-        0, 0, 100000, kind="int", doc="every N generations the worse half of searches stop"
+        8, 0, 100000, kind="int", doc="every N rounds the worse half of the searches stop"
     )
     popsize: int = _f(16, 2, 4096, kind="int")
-    sigma0: float = _f(0.05, 0.0, 10.0, lo_open=True, doc="initial step / box width")
+    sigma0: float = _f(0.1, 0.0, 10.0, lo_open=True, doc="initial step / box width")
     order: str = _f(
         "after-polish",
         kind="str",

@@ -1,7 +1,8 @@
 """The tuning methods as visible sequences of stages, all under one budget and one judge.
 
 * ``gradient`` (the tuner): screen -> margin -> gradient polish -> global search (CMA-ES
-  from the polished best; ``search.order`` can put it before the polish) -> final gradient
+  from the best distinct gain sets, the polished best first, until its run budget;
+  ``search.order`` can put it before the polish) -> final gradient
   polish (``[refine]``, small steps from the best gain sets so far) -> judge.
 * ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
 * ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
@@ -121,12 +122,16 @@ def parallel_cma(ctx: Context, x0s, g, stage) -> list[int]:
     """CMA-ES searches (pycma, unit box) from ``x0s`` side by side, ``g.generations``
     generations in all (a last round with fewer generations left than searches runs the
     best ones so far), with successive halving every ``g.halve_every`` rounds (0: never);
-    every scored gain set is recorded in ``ctx.visited``. Returns each search's generations."""
+    with ``g.runs`` > 0 it also stops after the round whose runs reach ``g.runs`` (how many
+    runs a generation costs depends on how many of its gain sets pass the coarse runs and
+    are raced to the float64 ones). Every scored gain set is recorded in ``ctx.visited``.
+    Returns each search's generations."""
     es = [_new_es(ctx, x0, g.sigma0, g.popsize, ctx.seed + 1000 * i) for i, x0 in enumerate(x0s)]
     space = ctx.space
     gens, best = [0] * len(es), [np.inf] * len(es)
     active, left, rounds = list(range(len(es))), g.generations, 0
-    while left > 0 and active:
+    start = ctx.budget.total
+    while left > 0 and active and not (g.runs and ctx.budget.total - start >= g.runs):
         if len(active) > left:  # the last round: the best searches so far
             active = sorted(active, key=lambda i: best[i])[:left]
         if g.gradient:
