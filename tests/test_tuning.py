@@ -662,8 +662,32 @@ def test_no_recompilation_between_steps_of_different_batch_sizes():
     for n_sets in (3, 4, 3):  # 6 and 8 runs: one bucket of 8
         thetas = space.encode()[None] + 0.1 * rng.standard_normal((n_sets, space.dim))
         evaluate(space, thetas, cases, model, duration=0.0731)
-        sizes.append(_flat_fn(space, model, None, True)._cache_size())
-    assert sizes[0] == sizes[1] == sizes[2]
+        # the key `evaluate` uses (metrics None: every field)
+        sizes.append(_flat_fn(space, model, None, True, None)._cache_size())
+    assert sizes[0] == sizes[1] == sizes[2] == 1
+
+
+def test_batch_buckets_pad_little_and_take_few_sizes():
+    """`bucket`: at least n, at most 25 % padding above 256 runs (powers of two below), four
+    lengths per octave; equal chunks: chunked runs match one batch, in same-size chunks."""
+    from flexarm_jax.tuning.evaluate import _flat_fn, bucket
+
+    sizes = [bucket(n) for n in range(1, 20000)]
+    assert all(s >= n for n, s in zip(range(1, 20000), sizes, strict=True))
+    assert all(s == 8 or s == 1 << (s - 1).bit_length() for s in sizes[:256])
+    assert max(s / n for n, s in zip(range(257, 20000), sizes[256:], strict=True)) <= 1.25
+    assert sorted(set(s for s in sizes if 1024 < s <= 2048)) == [1280, 1536, 1792, 2048]
+    assert sizes == sorted(sizes) and bucket(1152) == 1280 and bucket(288) == 320
+
+    space = GainSpace.default("pid-dob")  # a jitted function of this test's own
+    model = Model(substeps=1)
+    cases = (Case("tracking", 0.7), Case("tracking", 2.0), Case("varying-mass"))
+    thetas = space.encode()[None] + 0.1 * np.random.default_rng(1).standard_normal((7, 4))
+    whole = evaluate(space, thetas, cases, model, duration=0.0731)
+    before = _flat_fn(space, model, None, True, None)._cache_size()
+    parts = evaluate(space, thetas, cases, model, duration=0.0731, chunk=8)  # 21 = 3 x 7 runs
+    assert _flat_fn(space, model, None, True, None)._cache_size() == before + 1  # one chunk size
+    np.testing.assert_allclose(parts.iae, whole.iae, rtol=1e-12)
 
 
 def test_polish_steps_share_one_compiled_gradient(tiny_methods):

@@ -273,7 +273,8 @@ def evaluate(
     """Metrics (NumPy, shape (P, R)) of P gain sets (theta rows) on every case; with
     ``metrics`` (e.g. `SCORE_METRICS`) only those fields, the others None.
 
-    The P x R runs are simulated in chunks of ``chunk`` runs (rounded to the device count);
+    The P x R runs are simulated in equal chunks of at most ``chunk`` runs, each padded to its
+    `bucket` (rounded to the device count);
     ``progress(done, total)`` is called after each chunk; ``budget`` counts the runs.
     """
     thetas = np.atleast_2d(np.asarray(thetas, float))
@@ -285,7 +286,8 @@ def evaluate(
         dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
         nominal = all(c.nominal for c in cases)
         fn = _flat_fn(space, model, mesh, nominal, None if metrics is None else tuple(metrics))
-        size = round_up(min(chunk, bucket(n)), mesh_size(mesh))
+        # equal chunks of at most ``chunk`` runs (10 000 runs: 3 x 3584, not 3 x 4096)
+        size = round_up(min(chunk, bucket(-(-n // -(-n // chunk)))), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)
         offsets = gain_offsets(cases, thetas.shape[1])
@@ -320,9 +322,17 @@ def as_float(x, dtype):
 
 
 def bucket(n: int) -> int:
-    """Batch length for n runs: the next power of two (>= 8), so that the few sizes that occur
-    compile once each however the stage sizes vary."""
-    return max(8, 1 << (int(n) - 1).bit_length())
+    """Batch length for n runs, so that the few sizes that occur compile once each however the
+    stage sizes vary: the next power of two up to 256 (at least 8), then the next multiple of
+    an eighth of the next power of two (four lengths per octave: 320, 384, 448, 512, 640, ...),
+    so a padded batch wastes at most 25 % of its runs (a power-of-two ladder: up to 50 %; a
+    generation of 4 searches, 1152 runs, ran in 2048)."""
+    n = max(int(n), 8)
+    top = 1 << (n - 1).bit_length()
+    if top <= 256:
+        return top
+    step = top // 8
+    return -(-n // step) * step
 
 
 def worst_score(metrics: Metrics, weights=None) -> np.ndarray:
