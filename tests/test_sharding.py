@@ -109,6 +109,61 @@ def test_sharded_equals_unsharded_on_two_cpu_devices():
     assert out["values_ok"]
 
 
+SIDE_BY_SIDE = textwrap.dedent(
+    """
+    import json
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from flexarm_jax import sharding
+    from flexarm_jax.tuning.evaluate import (
+        SCORE_METRICS, Budget, Model, benchmark_cases, device_groups, evaluate, evaluate_models
+    )
+    from flexarm_jax.tuning.targets import GainSpace
+
+    mesh = sharding.resolve_mesh("auto")
+    space = GainSpace.default("sm-adrc")
+    cases = benchmark_cases()
+    thetas = space.encode()[None] + 0.2 * np.random.default_rng(3).standard_normal((3, 5))
+    models = [Model(substeps=s, x64=True) for s in (3, 6)]
+    kw = {"duration": 1.5, "mesh": mesh, "metrics": SCORE_METRICS}
+    budget = Budget()
+    side = evaluate_models(space, thetas, cases, models, budget=budget, stage="x", **kw)
+    alone = [evaluate(space, thetas, cases, m, **kw) for m in models]
+    groups = device_groups(mesh, 2)
+    many = evaluate_models(space, np.repeat(thetas, 20, axis=0), cases, models, **kw)
+    out = {
+        "groups": [[d.id for d in g.devices.flat] for g in groups],
+        "none": [device_groups(mesh, 3) is None, device_groups(None, 2) is None],
+        "equal": all(
+            np.array_equal(a.iae, b.iae) and np.array_equal(a.diverged, b.diverged)
+            for a, b in zip(side, alone)
+        ),
+        "differ": bool(not np.array_equal(side[0].iae, side[1].iae)),
+        "runs": budget.runs["x"],
+        "many_equal": bool(np.array_equal(many[1].iae[::20], side[1].iae)),
+    }
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def test_tuner_runs_the_judge_substeps_side_by_side_with_equal_values():
+    """`evaluate_models` on 2 devices: S = 3 on one, S = 6 on the other at once, the values of
+    one after the other on both; above `SIDE_BY_SIDE_RUNS` runs, both on both devices."""
+    proc = subprocess.run(
+        [sys.executable, "-c", SIDE_BY_SIDE],
+        env=_env(2),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    out = _result(proc)
+    assert out["groups"] == [[0], [1]] and out["none"] == [True, True]
+    assert out["equal"] and out["differ"] and out["many_equal"]
+    assert out["runs"] == 2 * 3 * 6
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

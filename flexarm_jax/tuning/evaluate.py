@@ -18,11 +18,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from ..params import PAPER_PLANT, PlantParams, SimConfig
 from ..plant import make_plant
 from ..scenarios import stack_scenarios
-from ..sharding import mesh_size, round_up
+from ..sharding import BATCH_AXIS, mesh_size, round_up
 from ..simulate import Metrics, batched_runs
 from .targets import GainSpace, build_controller
 
@@ -277,11 +278,74 @@ def evaluate(
     `bucket` (rounded to the device count);
     ``progress(done, total)`` is called after each chunk; ``budget`` counts the runs.
     """
+    t0 = time.perf_counter()
+    finish = _start(
+        space, thetas, cases, model, duration, mesh, chunk, smooth_eps, metrics, progress
+    )
+    out = finish()
+    if budget is not None:
+        budget.add(stage, np.atleast_2d(thetas).shape[0] * len(cases), time.perf_counter() - t0)
+    return out
+
+
+# `evaluate_models`: at most this many runs per model run side by side (measured on 2 cores,
+# float64, S = 50 with S = 100: 6 runs 0.67 -> 0.50 s, 48 runs 1.27 -> 0.68 s, 192 runs
+# 2.80 -> 2.31 s; a small batch is bound by the period loop's latency, not by arithmetic)
+SIDE_BY_SIDE_RUNS = 256
+
+
+@functools.lru_cache(maxsize=8)
+def device_groups(mesh, n_groups: int) -> tuple | None:
+    """``n_groups`` meshes over disjoint shares of ``mesh``'s devices (device i in group
+    i mod n_groups), or None with fewer devices than groups."""
+    if mesh is None or n_groups < 2 or mesh_size(mesh) < n_groups:
+        return None
+    devices = np.asarray(mesh.devices).reshape(-1)
+    return tuple(Mesh(devices[j::n_groups], (BATCH_AXIS,)) for j in range(n_groups))
+
+
+def evaluate_models(
+    space: GainSpace,
+    thetas,
+    cases,
+    models,
+    *,
+    duration: float = 15.0,
+    mesh=None,
+    budget: Budget | None = None,
+    stage: str = "eval",
+    metrics: tuple[str, ...] | None = None,
+) -> list[Metrics]:
+    """`evaluate` of the same gain sets and runs under each of ``models`` (the judge's S = 50
+    and S = 100). When the batch is small (at most `SIDE_BY_SIDE_RUNS` runs) and the mesh has
+    a device per model, each model runs on its own share of the devices (`device_groups`),
+    all dispatched before any result is read: side by side instead of one after the other,
+    with the same values (each run's arithmetic does not depend on the devices)."""
+    n = np.atleast_2d(thetas).shape[0] * len(cases)
+    groups = device_groups(mesh, len(models)) if n <= SIDE_BY_SIDE_RUNS else None
+    if groups is None:
+        kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": stage}
+        return [evaluate(space, thetas, cases, m, metrics=metrics, **kw) for m in models]
+    t0 = time.perf_counter()
+    pending = [
+        _start(space, thetas, cases, m, duration, g, 4096, 0.01, metrics, None)
+        for m, g in zip(models, groups, strict=True)
+    ]
+    out = [finish() for finish in pending]
+    if budget is not None:
+        wall = (time.perf_counter() - t0) / len(models)
+        for _ in models:
+            budget.add(stage, n, wall)
+    return out
+
+
+def _start(space, thetas, cases, model, duration, mesh, chunk, smooth_eps, metrics, progress):
+    """Dispatch `evaluate`'s chunks (JAX runs them asynchronously; with ``progress``, each
+    chunk is waited for and reported) and return ``finish() -> Metrics`` (NumPy, (P, R))."""
     thetas = np.atleast_2d(np.asarray(thetas, float))
     n_sets, n_cases = thetas.shape[0], len(cases)
     scen, ratios, plant = case_arrays(cases, duration)
     n = n_sets * n_cases
-    t0 = time.perf_counter()
     with precision(model.x64):
         dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
         nominal = all(c.nominal for c in cases)
@@ -304,14 +368,16 @@ def evaluate(
                     jax.tree.map(lambda leaf, p=pad: leaf[case_idx[p]], plant),
                 ),
             )
-            out = fn((jnp.asarray(smooth_eps, dtype),), batched)
-            parts.append(jax.tree.map(lambda x, k=idx.size: np.asarray(x)[:k], out))
+            parts.append((fn((jnp.asarray(smooth_eps, dtype),), batched), idx.size))
             if progress is not None:
+                parts[-1] = (jax.tree.map(np.asarray, parts[-1][0]), idx.size)
                 progress(min(start + size, n), n)
-    metrics = jax.tree.map(lambda *xs: np.concatenate(xs).reshape(n_sets, n_cases), *parts)
-    if budget is not None:
-        budget.add(stage, n, time.perf_counter() - t0)
-    return metrics
+
+    def finish() -> Metrics:
+        host = [jax.tree.map(lambda x, k=k: np.asarray(x)[:k], out) for out, k in parts]
+        return jax.tree.map(lambda *xs: np.concatenate(xs).reshape(n_sets, n_cases), *host)
+
+    return finish
 
 
 def as_float(x, dtype):

@@ -15,7 +15,15 @@ import dataclasses
 
 import numpy as np
 
-from .evaluate import DIVERGED_PENALTY, SCORE_METRICS, Budget, Model, evaluate, grid_cases
+from .evaluate import (
+    DIVERGED_PENALTY,
+    SCORE_METRICS,
+    Budget,
+    Model,
+    evaluate,
+    evaluate_models,
+    grid_cases,
+)
 
 
 def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, stage="judge"):
@@ -24,9 +32,10 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
     thetas = np.atleast_2d(thetas)
     kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": stage}
     kw |= {"metrics": SCORE_METRICS}
-    per_s = {}
-    for s in cfg.substeps:
-        per_s[s] = evaluate(space, thetas, cases, Model(substeps=s, x64=True, vmax=vmax), **kw)
+    models = [Model(substeps=s, x64=True, vmax=vmax) for s in cfg.substeps]
+    per_s = dict(
+        zip(cfg.substeps, evaluate_models(space, thetas, cases, models, **kw), strict=True)
+    )
     grid = ()
     if cfg.grid_points:  # on the benchmark's plant
         grid = grid_cases(cfg.grid_min, cfg.grid_max, cfg.grid_points, cases[0].plant)

@@ -21,6 +21,7 @@ from .evaluate import (
     Budget,
     Model,
     evaluate,
+    evaluate_models,
     jittered_cases,
     worst_parts,
     worst_score,
@@ -99,8 +100,8 @@ class MarginObjective:
             todo = np.nonzero(score < np.broadcast_to(threshold, score.shape))[0]
         if top is not None:
             todo = todo[np.argsort(score[todo], kind="stable")[:top]]
-        for cases, model, w in fine:
-            if todo.size:
-                m = evaluate(self.space, thetas[todo], cases, model, **kw)
-                score[todo] = np.maximum(score[todo], worst_score(m, w))
+        if todo.size and fine:  # the judge's substep counts side by side (`evaluate_models`)
+            models = [model for _, model, _ in fine]
+            for m in evaluate_models(self.space, thetas[todo], self.fine, models, **kw):
+                score[todo] = np.maximum(score[todo], worst_score(m))
         return score, complete
