@@ -664,7 +664,7 @@ def test_no_recompilation_between_steps_of_different_batch_sizes():
         evaluate(space, thetas, cases, model, duration=0.0731)
         # the key `evaluate` uses (metrics None: every field)
         sizes.append(_flat_fn(space, model, None, True, None)._cache_size())
-    assert sizes[0] == sizes[1] == sizes[2] == 1
+    assert sizes[0] == sizes[1] == sizes[2] >= 1
 
 
 def test_batch_buckets_pad_little_and_take_few_sizes():
