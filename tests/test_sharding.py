@@ -88,15 +88,16 @@ def _result(proc):
     return json.loads(line[len("RESULT ") :])
 
 
-def test_sharded_equals_unsharded_on_two_cpu_devices():
+def _on_two_devices(code: str) -> dict:
+    """The RESULT dict that ``code`` prints, run in a process with 2 XLA CPU devices."""
     proc = subprocess.run(
-        [sys.executable, "-c", TWO_DEVICES],
-        env=_env(2),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
+        [sys.executable, "-c", code], env=_env(2), capture_output=True, text=True, timeout=TIMEOUT
     )
-    out = _result(proc)
+    return _result(proc)
+
+
+def test_sharded_equals_unsharded_on_two_cpu_devices():
+    out = _on_two_devices(TWO_DEVICES)
     assert out["devices"] == 2
     for name in ("adrc", "sm-adrc"):
         r = out[name]
@@ -151,14 +152,7 @@ SIDE_BY_SIDE = textwrap.dedent(
 def test_tuner_runs_the_judge_substeps_side_by_side_with_equal_values():
     """`evaluate_models` on 2 devices: S = 3 on one, S = 6 on the other at once, the values of
     one after the other on both; above `SIDE_BY_SIDE_RUNS` runs, both on both devices."""
-    proc = subprocess.run(
-        [sys.executable, "-c", SIDE_BY_SIDE],
-        env=_env(2),
-        capture_output=True,
-        text=True,
-        timeout=TIMEOUT,
-    )
-    out = _result(proc)
+    out = _on_two_devices(SIDE_BY_SIDE)
     assert out["groups"] == [[0], [1]] and out["none"] == [True, True]
     assert out["equal"] and out["differ"] and out["many_equal"]
     assert out["runs"] == 2 * 3 * 6
