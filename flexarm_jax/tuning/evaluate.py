@@ -235,6 +235,8 @@ def precision(x64: bool):
 # What the search stages and the judge read of a run (`worst_score`, `judge`): XLA drops the
 # other metrics' bookkeeping from the loop (`simulate.batched_runs`).
 SCORE_METRICS = ("iae", "diverged")
+CHUNK = 4096  # runs per jitted call at most (`evaluate`)
+SMOOTH_EPS = 0.01  # tanh width of a "smooth" law model when none is given, rad/s
 
 
 @functools.lru_cache(maxsize=64)
@@ -266,8 +268,8 @@ def evaluate(
     mesh=None,
     budget: Budget | None = None,
     stage: str = "eval",
-    chunk: int = 4096,
-    smooth_eps: float = 0.01,
+    chunk: int = CHUNK,
+    smooth_eps: float = SMOOTH_EPS,
     progress=None,
     metrics: tuple[str, ...] | None = None,
 ) -> Metrics:
@@ -328,7 +330,7 @@ def evaluate_models(
         return [evaluate(space, thetas, cases, m, metrics=metrics, **kw) for m in models]
     t0 = time.perf_counter()
     pending = [
-        _start(space, thetas, cases, m, duration, g, 4096, 0.01, metrics, None)
+        _start(space, thetas, cases, m, duration, g, CHUNK, SMOOTH_EPS, metrics, None)
         for m, g in zip(models, groups, strict=True)
     ]
     out = [finish() for finish in pending]
