@@ -8,6 +8,7 @@ import json
 import os
 
 SCORED = "sweep engine, score metrics"
+NO_O11 = "reverse, checkpointed, gains shared (without O11)"  # = shipped.NO_O11
 IMPLS = ("simulate_batch", "constant model", "sweep engine", SCORED, "numba", "numpy")
 LABELS = {
     "constant model, forward only": "constant model + SimConfig(forward_only=True)",
@@ -167,6 +168,18 @@ def effects(res):
             )
         )
     grads = {g["variant"]: g for g in res.get("gradients", [])}
+    if NO_O11 in grads and "reverse, checkpointed" in grads:
+        g, base = grads.pop("reverse, checkpointed"), grads.pop(NO_O11)
+        out.append(
+            (
+                "O11 reverse mode, checkpointed: a copy of the shared gains per run (their "
+                "cotangents summed over the batch after the loop, not every period)",
+                f"B = {g['batch']}",
+                f"speed-up {base['grad_s'] / g['grad_s']:.2f}x (gradient / forward "
+                f"{base['ratio']:.2f}x -> {g['ratio']:.2f}x)",
+            )
+        )
+        grads["reverse, checkpointed"] = g
     if "reverse" in grads:
         base = grads["reverse"]
         for name, g in grads.items():
@@ -222,7 +235,7 @@ def targets(res):
                 sw["ratio"] >= 6,
             )
         )
-    grads = res.get("gradients", [])
+    grads = [g for g in res.get("gradients", []) if g["variant"] != NO_O11]
     if grads:
         best = min(grads, key=lambda g: g["ratio"])
         out.append(
@@ -400,7 +413,10 @@ def write_page(res, path, figure):
         "*reverse*: `jax.value_and_grad` through the scan (stores every period's intermediates);",
         "*reverse, checkpointed*: `SimConfig(checkpoint=True)`, `jax.checkpoint` on chunks of 100",
         "periods (stores the carry once per chunk; the backward pass recomputes one chunk at a",
-        "time, whose intermediates then stay in cache, O10); *forward mode*:",
+        "time, whose intermediates then stay in cache, O10), and `simulate_batch` gives each run",
+        "its own copy of the shared gains, so that the backward pass sums their cotangents over",
+        "the batch once after the loop instead of every period (O11; the row *without O11*",
+        "calls the batch program for shared gains directly: the ablation); *forward mode*:",
         "`jax.jacfwd` over the gains, one tangent per gain carried alongside the forward pass",
         "(no stored trajectory: memory independent of the horizon). XLA buffers = argument +",
         "output + temporary buffers of the compiled executable. With the exact sign the gradient",

@@ -18,8 +18,10 @@ Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
 
 Gradient variants (`GRADIENT_VARIANTS`) of the mean IAE over the batch w.r.t. every gain:
 plain reverse mode, reverse mode with ``SimConfig(checkpoint=True)`` (`jax.checkpoint` on
-chunks of 100 periods), and forward mode (`jax.jacfwd`: one tangent per gain, pushed with
-the forward pass).
+chunks of 100 periods, and per-run copies of the shared gains: O11), forward mode
+(`jax.jacfwd`: one tangent per gain, pushed with the forward pass), and, as O11's ablation
+only, the checkpointed reverse mode without the per-run copies (`simulate_batch`'s jitted
+batch program called directly, as it is for shared gains without ``checkpoint``).
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ ABLATION_VARIANTS = (
     "constant model, forward only",
     "sweep engine",
 )
-GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)")
+NO_O11 = "reverse, checkpointed, gains shared (without O11)"
+GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)", NO_O11)
 
 
 def forward_call(variant, controller, scenario, config, masses, chunk_size=None):
@@ -98,11 +101,16 @@ def compiled_forward(controller, scenario, config, masses, constant_model=False)
 
 def gradient_function(variant, controller, scenario, config, masses):
     """jit-compiled ``gains -> (mean IAE, gradient)`` for ``variant`` (see module docstring)."""
-    if variant == "reverse, checkpointed":
+    if variant in ("reverse, checkpointed", NO_O11):
         config = dataclasses.replace(config, checkpoint=True)
 
     def loss(gains):
-        res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
+        if variant == NO_O11:  # simulate_batch's own path for shared gains, minus O11's copies
+            from flexarm_jax.simulate import _batch_mass
+
+            res = _batch_mass(controller, gains, scenario, masses, fj.PAPER_PLANT, config, False)
+        else:
+            res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
         return jnp.mean(res.metrics.iae)
 
     if variant == "forward mode (jacfwd)":

@@ -56,7 +56,9 @@ class SimConfig:
         and recompute those periods in the backward pass (`jax.checkpoint` on chunks of the
         scan) instead of storing every period's intermediate values: stored state grows as
         n_steps / 100 plus one chunk, and it is faster on CPU (the recomputed chunk's
-        intermediates stay in cache). No effect on the values.
+        intermediates stay in cache). `simulate_batch` then also gives each run its own copy
+        of shared gains (their cotangents are summed over the batch once, after the loop;
+        docs/performance.md, O11). No effect on the values (to rounding).
       forward_only: do not freeze the state at its last good value after a divergence (the
         metrics are gated by the divergence flag and come out the same; the state of a
         diverged run may then overflow, so gradients through such a run can be NaN). Faster;

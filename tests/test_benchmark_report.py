@@ -51,6 +51,9 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
     gradients = [
         dict(grad, variant="reverse", grad_s=6.0, ratio=6.0, xla_buffers_mib=850.0),
         dict(grad, variant="forward mode (jacfwd)", grad_s=3.5, ratio=3.5, xla_buffers_mib=2.0),
+        dict(grad, variant="reverse, checkpointed", grad_s=4.0, ratio=4.0, xla_buffers_mib=9.0),
+        # the ablation of O11 (not shipped): fastest here, but never the target's row
+        dict(grad, variant=report.NO_O11, grad_s=3.0, ratio=3.0, xla_buffers_mib=9.0),
     ]
     return {
         "command": "python benchmarks/run.py",
@@ -130,3 +133,6 @@ def test_page_and_plot_are_written(tmp_path):
     assert "empty compile cache (the first sweep: compiles, writes the cache): 3.00 s" in text
     assert "(20.33x)" in text and "compile cache warm" in text
     assert "speed-up 1.25x" in text and "speed-up 2.00x" in text  # ablation rows, in order
+    o11 = next(r for r in report.effects(res) if r[0].startswith("O11"))
+    assert o11[2] == "speed-up 0.75x (gradient / forward 3.00x -> 4.00x)"
+    assert not any(r[0].startswith("gradient: " + report.NO_O11) for r in report.effects(res))

@@ -82,6 +82,46 @@ def test_exact_modes_differentiate_without_nan(name):
     assert all(np.isfinite(float(x)) for x in grad)
 
 
+def _batch_sums_in_loops(jaxpr, batch, in_loop=False):
+    """reduce_sum equations over a leading axis of length ``batch`` inside scan/while bodies."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        if (
+            in_loop
+            and eqn.primitive.name == "reduce_sum"
+            and 0 in eqn.params["axes"]
+            and eqn.invars[0].aval.shape[:1] == (batch,)
+        ):
+            n += 1
+        loop = in_loop or eqn.primitive.name in ("scan", "while")
+        for param in eqn.params.values():
+            for sub in param if isinstance(param, list | tuple) else [param]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    n += _batch_sums_in_loops(inner, batch, loop)
+    return n
+
+
+def test_checkpointed_gradient_sums_the_shared_gains_cotangents_after_the_loop():
+    """With SimConfig(checkpoint=True) (reverse mode) simulate_batch gives each run its own copy
+    of the shared gains: the backward pass then sums the gains' cotangents over the batch once,
+    after the loop, not every period (O11). Without it there are per-period batch sums."""
+    controller = fj.SMADRC(sign="smooth", eps=0.05)
+    scenario = fj.make_scenario("tracking", duration=0.25)
+    masses = np.array([0.5, 1.0, 3.0])
+
+    def grad_jaxpr(config):
+        def f(gains):
+            res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
+            return res.metrics.iae.mean()
+
+        return jax.make_jaxpr(jax.grad(f))(controller.default_gains()).jaxpr
+
+    assert _batch_sums_in_loops(grad_jaxpr(SMOOTH), 3) > 0
+    ckpt = fj.SimConfig(friction="smooth", checkpoint=True)
+    assert _batch_sums_in_loops(grad_jaxpr(ckpt), 3) == 0
+
+
 def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
     """SimConfig(checkpoint=True) (jax.checkpoint on chunks of 100 periods; 2.05 s = 20
     chunks + 50 periods) and forward mode (jacfwd over the gains) give the plain reverse-mode
