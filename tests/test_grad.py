@@ -82,6 +82,16 @@ def test_exact_modes_differentiate_without_nan(name):
     assert all(np.isfinite(float(x)) for x in grad)
 
 
+def _mean_iae(controller, scenario, config, masses=(0.5, 1.0, 3.0)):
+    """gains -> mean IAE of a `simulate_batch` over ``masses``."""
+
+    def f(gains):
+        res = fj.simulate_batch(controller, gains, scenario, np.array(masses), config=config)
+        return res.metrics.iae.mean()
+
+    return f
+
+
 def _batch_sums_in_loops(jaxpr, batch, in_loop=False):
     """reduce_sum equations over a leading axis of length ``batch`` inside scan/while bodies."""
     n = 0
@@ -108,13 +118,9 @@ def test_checkpointed_gradient_sums_the_shared_gains_cotangents_after_the_loop()
     after the loop, not every period (O11). Without it there are per-period batch sums."""
     controller = fj.SMADRC(sign="smooth", eps=0.05)
     scenario = fj.make_scenario("tracking", duration=0.25)
-    masses = np.array([0.5, 1.0, 3.0])
 
     def grad_jaxpr(config):
-        def f(gains):
-            res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
-            return res.metrics.iae.mean()
-
+        f = _mean_iae(controller, scenario, config)
         return jax.make_jaxpr(jax.grad(f))(controller.default_gains()).jaxpr
 
     assert _batch_sums_in_loops(grad_jaxpr(SMOOTH), 3) > 0
@@ -128,14 +134,9 @@ def test_checkpointed_scan_and_forward_mode_give_the_reverse_gradient():
     gradient of the mean IAE of a batch; the checkpointed scan's trace is the plain one."""
     controller = fj.SMADRC(sign="smooth", eps=0.05)
     scenario = fj.make_scenario("tracking", duration=2.05)
-    masses = np.array([0.5, 1.0, 3.0])
 
     def loss(config):
-        def f(gains):
-            res = fj.simulate_batch(controller, gains, scenario, masses, config=config)
-            return res.metrics.iae.mean()
-
-        return f
+        return _mean_iae(controller, scenario, config)
 
     gains = controller.default_gains()
     plain = jax.grad(loss(SMOOTH))(gains)
