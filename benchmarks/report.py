@@ -8,7 +8,7 @@ import json
 import os
 
 SCORED = "sweep engine, score metrics"
-NO_O11 = "reverse, checkpointed, gains shared (without O11)"  # = shipped.NO_O11
+NO_O11 = "reverse, checkpointed, gains shared (without O11)"  # shipped.py's ablation variant
 IMPLS = ("simulate_batch", "constant model", "sweep engine", SCORED, "numba", "numpy")
 LABELS = {
     "constant model, forward only": "constant model + SimConfig(forward_only=True)",

@@ -32,12 +32,12 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from report import NO_O11, SCORED  # the page's variant labels (report.py: no JAX)
 
 import flexarm_jax as fj
 from flexarm_jax import sweep
 from flexarm_jax.tuning.evaluate import SCORE_METRICS
 
-SCORED = "sweep engine, score metrics"
 FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine", SCORED)
 # One engine option added at a time (the optimisations' effects), at one batch size.
 ABLATION_VARIANTS = (
@@ -46,7 +46,6 @@ ABLATION_VARIANTS = (
     "constant model, forward only",
     "sweep engine",
 )
-NO_O11 = "reverse, checkpointed, gains shared (without O11)"
 GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)", NO_O11)
 
 

@@ -507,13 +507,11 @@ def simulate_batch(
         raise ValidationError(f"mass_ratios must be 1-D; got shape {mass_ratios.shape}")
     if not (gains_batched or plants_batched):
         _check_gain_shapes(gains)
-    if config.checkpoint and not (gains_batched or plants_batched):
-        # Reverse mode (what `checkpoint` is for): one copy of the shared gains per run, so
-        # that the backward pass accumulates each gain's cotangent per run inside the loop and
-        # sums over the batch once after it, instead of reducing over the batch every period
-        # (docs/performance.md, O11: ~5-9 % off the gradient; the forward pass is ~7 % slower).
-        gains = _check_gain_shapes(gains, mass_ratios.shape[0])
-        gains_batched = True
+        # Reverse mode (what `checkpoint` is for): the batched path below gives each run a copy
+        # of the shared gains, so the backward pass accumulates their cotangents per run inside
+        # the loop and sums over the batch once after it, not every period (O11, measured in
+        # docs/performance.md; a checkpointed forward pass is slightly slower).
+        gains_batched = config.checkpoint
     if gains_batched or plants_batched:
         sizes = {np.shape(g)[0] for g in gains if np.ndim(g) == 1}
         if plants_batched:
