@@ -3,33 +3,42 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 
 .PHONY: venv test lint format tune tune-compare tune-compare-full tune-optimum tune-grid tune-rig reproduce bench clean
 
+# The package and its runtime dependencies (what `make tune` needs); the test and dev tools on
+# top for `make test`, the notebooks and the benchmarks. --no-compile: pip would byte-compile
+# every module of every package it installs (measured on the 2-core VM: 37 s with, 14 s without
+# for the runtime set); Python compiles the modules a command imports when it first imports them.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet --no-compile -e .
 	touch $(STAMP)
 
-venv: $(STAMP)
+$(DEV_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --no-compile -e ".[dev]"
+	touch $(DEV_STAMP)
 
-test: $(STAMP)
+venv: $(DEV_STAMP)
+
+test: $(DEV_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q -n 2 --dist loadfile
 
-lint: $(STAMP)
+lint: $(DEV_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-format: $(STAMP)
+format: $(DEV_STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
 # notebooks/NN_name.ipynb from their jupytext sources notebooks/NN_name.py (outputs stripped)
 .PHONY: notebooks
-notebooks: $(STAMP)
+notebooks: $(DEV_STAMP)
 	$(PY) notebooks/sync.py
 
 clean:
@@ -57,5 +66,5 @@ tune-rig: $(STAMP)
 reproduce: $(STAMP)
 	$(VENV)/bin/flexarm reproduce --out docs --preset both
 
-bench: $(STAMP)
+bench: $(DEV_STAMP)
 	$(PY) benchmarks/run.py

@@ -14,11 +14,16 @@ def write_atomic(path: str, writer, mode: str = "wb", **open_kwargs):
     """Call ``writer(f)`` on a temporary file opened with ``mode`` next to ``path``, then
     rename it to ``path``."""
     tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, mode, **open_kwargs) as f:
-        writer(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, mode, **open_kwargs) as f:
+            writer(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def write_bytes_atomic(path: str, data: bytes):

@@ -45,8 +45,19 @@ def add_arguments(p: argparse.ArgumentParser):
     )
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
     p.add_argument("--duration", type=float, default=None, help="scenario length, s")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep finished targets, continue the others from OUT/checkpoint_<target>.json",
+    )
     add_devices_option(p, "XLA CPU devices")
+    p.add_argument(
+        "--jobs",
+        type=int_at_least("--jobs", 1),
+        default=None,
+        help="targets tuned side by side, each in its own process on every device "
+        "(default: all of them; 1: one after the other in this process); same results",
+    )
     p.add_argument(
         "--compare",
         action="store_true",
@@ -134,7 +145,7 @@ def run(args, prog="flexarm tune") -> int:
         return 0
 
     from .tuning.report import tune_table
-    from .tuning.run import TuningInterrupted, run_tuning
+    from .tuning.run import TuningFailed, TuningInterrupted, run_tuning
 
     out = args.out or "results/tune"
     stop = StopFlag()
@@ -145,7 +156,10 @@ def run(args, prog="flexarm tune") -> int:
         f"results in {out}"
     )
     try:
-        results = run_tuning(config, out, resume=args.resume, log=log, mesh=mesh, should_stop=stop)
+        jobs = args.jobs or len(config.targets)
+        results = run_tuning(
+            config, out, resume=args.resume, log=log, mesh=mesh, should_stop=stop, jobs=jobs
+        )
     except TuningInterrupted as exc:
         print(
             f"interrupted: {exc}; continue with: {prog} --resume --out {out} "
@@ -156,6 +170,9 @@ def run(args, prog="flexarm tune") -> int:
     except ConfigError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except TuningFailed as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
     print("\njudged (SPEC 10: float64, exact laws, worse of S = 50 and 100, 64-ratio grid):")
     print(tune_table(results))
     print(f"\nwrote {out}/report.md, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")

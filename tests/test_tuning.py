@@ -40,7 +40,12 @@ from flexarm_jax.tuning.polish import (
     minimax_direction,
     smoothed_gradients,
 )
-from flexarm_jax.tuning.run import CHECKPOINT, TuningInterrupted, run_tuning
+from flexarm_jax.tuning.run import (
+    TuningFailed,
+    TuningInterrupted,
+    checkpoint_name,
+    run_tuning,
+)
 from flexarm_jax.tuning.screen import hard_cases, screen, screen_runs, sobol_candidates
 from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names
 
@@ -590,14 +595,57 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
             should_stop=stop_after_saves,
             write_report=False,
         )
-    with open(tmp_path / CHECKPOINT) as f:
+    checkpoint = tmp_path / checkpoint_name("sm-adrc-bl")
+    with open(checkpoint) as f:
         json.load(f)  # the checkpoint is plain JSON
     res = run_tuning(config, str(tmp_path), resume=True, log=lambda s: None)["sm-adrc-bl"]
     assert res["gains"] == grad["gains"] and res["runs"] == grad["runs"]
     with open(tmp_path / "tuned_sm-adrc-bl.json") as f:
         saved = json.load(f)
     assert saved["gains"]["eps"] == grad["gains"]["eps"]
-    assert (tmp_path / "report.md").exists() and not (tmp_path / CHECKPOINT).exists()
+    assert (tmp_path / "report.md").exists() and not checkpoint.exists()
+    # resumed again, the finished target is kept (a result with other settings would not be)
+    lines = []
+    again = run_tuning(config, str(tmp_path), resume=True, log=lines.append, write_report=False)
+    assert again["sm-adrc-bl"] == saved and any("done (from" in s for s in lines)
+
+
+def test_targets_side_by_side_give_the_results_of_one_after_the_other(tiny_methods, tmp_path):
+    """``jobs`` = 2: each target in its own spawned process (JAX set up as here) computes what
+    the in-process run computes, to the bit; the finished targets are kept on resume."""
+    _, grad, _ = tiny_methods
+    both = config_from_dict({**TINY, "targets": ["sm-adrc-bl", "pid"]})
+    lines = []
+    res = run_tuning(both, str(tmp_path), log=lines.append, write_report=False, jobs=2)
+    assert list(res) == ["sm-adrc-bl", "pid"]
+    bl = res["sm-adrc-bl"]
+    assert bl["gains"] == grad["gains"] and bl["runs"] == grad["runs"]
+    assert bl["judge"]["worst_iae"] == grad["judge"]["worst_iae"]
+    assert res["pid"]["judge"]["passed"] in (True, False) and set(res["pid"]["gains"]) == {
+        "kp",
+        "ki",
+        "kd",
+    }
+    assert not list(tmp_path.glob("checkpoint_*"))
+    again = run_tuning(
+        both, str(tmp_path), resume=True, log=lines.append, write_report=False, jobs=2
+    )
+    assert again == res
+
+
+def test_a_failed_worker_is_reported_by_target(tmp_path):
+    """A target's worker that fails (here: --resume from a checkpoint of other settings) ends
+    the run with `TuningFailed` naming each failed target, and no traceback of its own."""
+    config = config_from_dict({**TINY, "targets": ["pid", "adrc"]})
+    for target in config.targets:
+        (tmp_path / checkpoint_name(target)).write_text(
+            json.dumps({"config": {"other": 1}, "target": target, "state": {}})
+        )
+    with pytest.raises(TuningFailed) as failed:
+        run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=2)
+    assert "pid (exit code 2)" in str(failed.value) and "adrc (exit code 2)" in str(failed.value)
+    with pytest.raises(ConfigError, match="different settings"):  # in process: the error itself
+        run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=1)
 
 
 @pytest.mark.parametrize(
@@ -645,7 +693,15 @@ def test_cli_tune_has_the_script_options():
         timeout=120,
     )
     assert out.returncode == 0
-    for opt in ("--target", "--steps", "--candidates", "--resume", "--compare", "--devices"):
+    for opt in (
+        "--target",
+        "--steps",
+        "--candidates",
+        "--resume",
+        "--compare",
+        "--devices",
+        "--jobs",
+    ):
         assert opt in out.stdout
 
 

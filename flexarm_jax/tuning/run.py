@@ -2,33 +2,111 @@
 outputs; `make tune-compare` uses the same runner for each (method, seed).
 
 Outputs in ``out_dir``: ``tuned_<target>.json`` (``"gains"`` is the judged pick; for a
-boundary-layer target ``"gains"`` includes ``"eps"``), ``report.md`` and figures. The
-checkpoint ``checkpoint.json`` (plain JSON: a results folder cannot run code) holds the
-finished targets and the stage state of the current one; ``resume=True`` continues from it
-to the same result.
+boundary-layer target ``"gains"`` includes ``"eps"``), ``report.md`` and figures. While a
+target runs, ``checkpoint_<target>.json`` (plain JSON: a results folder cannot run code) holds
+its stage state; ``resume=True`` continues from it to the same result and keeps the finished
+targets (a ``tuned_<target>.json`` made with the same settings).
+
+With ``jobs`` > 1 the targets run side by side, each in its own process (spawned; at most
+``jobs`` at a time) on all the devices the parent has, so every target computes exactly what a
+run of one target after the other computes: the XLA programs, their shapes and the random
+numbers are the same. The cores are busier: one target alone leaves them idle while it
+compiles, runs Python and runs the small float64 judge batches (latency, not arithmetic).
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
+import signal
+import sys
+import time
 from collections.abc import Callable
 
 from ..io import write_json_atomic
 from .config import ConfigError, TuneConfig
 from .pipeline import run_method
 
-CHECKPOINT = "checkpoint.json"
+EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
 
 
 class TuningInterrupted(Exception):
-    """The run stopped on request; the checkpoint holds everything to resume."""
+    """The run stopped on request; the checkpoints hold everything to resume."""
+
+
+class TuningFailed(RuntimeError):
+    """A target's worker process failed (its error is printed above); the others stopped."""
 
 
 def result_name(target: str, method: str = "gradient", seed: int | None = None) -> str:
     if method == "gradient" and seed is None:
         return f"tuned_{target}.json"
     return f"{method}_{target}_seed{seed}.json"
+
+
+def checkpoint_name(target: str) -> str:
+    return f"checkpoint_{target}.json"
+
+
+def finished_result(config: TuneConfig, out_dir: str, target: str) -> dict | None:
+    """The result in ``out_dir`` of ``target`` made with exactly these settings, or None."""
+    path = os.path.join(out_dir, result_name(target))
+    if os.path.exists(path) and not os.path.exists(os.path.join(out_dir, checkpoint_name(target))):
+        with open(path) as f:
+            result = json.load(f)
+        if result.get("settings") == config.to_dict():
+            return result
+    return None
+
+
+def tune_target(
+    config: TuneConfig,
+    target: str,
+    out_dir: str,
+    *,
+    resume=False,
+    log: Callable = print,
+    mesh=None,
+    should_stop: Callable | None = None,
+) -> dict:
+    """The gradient pipeline on one target, checkpointed after every stage and step; writes
+    and returns its result."""
+    path = os.path.join(out_dir, checkpoint_name(target))
+    ckpt = {"config": config.to_dict(), "target": target, "state": {}}
+    if resume and os.path.exists(path):
+        with open(path) as f:
+            saved = json.load(f)
+        if saved.get("config") != ckpt["config"] or saved.get("target") != target:
+            raise ConfigError(
+                f"--resume: the checkpoint in {path} was made with different settings; "
+                "rerun without --resume, or with the same settings"
+            )
+        ckpt = saved
+        log(f"[{target}] resuming from {path}")
+    stop = should_stop or (lambda: False)
+
+    def save():
+        write_json_atomic(path, ckpt)
+        if stop():
+            raise TuningInterrupted(f"stopped; checkpoint {path}")
+
+    log(f"[{target}] gradient pipeline: {', '.join(config.gains[target].free)} free")
+    result = run_method(
+        config,
+        target,
+        "gradient",
+        seed=config.seed,
+        mesh=mesh,
+        log=log,
+        state=ckpt["state"],
+        save=save,
+    )
+    result["settings"] = config.to_dict()
+    write_json_atomic(os.path.join(out_dir, result_name(target)), result)
+    if os.path.exists(path):
+        os.remove(path)
+    return result
 
 
 def run_tuning(
@@ -40,58 +118,144 @@ def run_tuning(
     mesh=None,
     should_stop: Callable | None = None,
     write_report=True,
+    jobs: int = 1,
 ) -> dict:
-    """Tune every target of ``config`` with the gradient pipeline; {target: result}."""
+    """Tune every target of ``config`` with the gradient pipeline (``jobs`` at a time, each in
+    its own process, when ``jobs`` > 1); {target: result}."""
+    if not (isinstance(jobs, int) and jobs >= 1):
+        raise ConfigError(f"jobs must be an integer >= 1; got {jobs!r}")
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, CHECKPOINT)
-    ckpt = {"config": config.to_dict(), "done": {}, "current": None}
-    if resume and os.path.exists(path):
-        with open(path) as f:
-            saved = json.load(f)
-        if saved.get("config") != ckpt["config"]:
-            raise ConfigError(
-                f"--resume: the checkpoint in {path} was made with different settings; "
-                "rerun without --resume, or with the same settings"
-            )
-        ckpt = saved
-        log(f"resuming from {path}")
-    stop = should_stop or (lambda: False)
-
-    def save():
-        write_json_atomic(path, ckpt)
-        if stop():
-            raise TuningInterrupted(f"stopped; checkpoint {path}")
-
-    results = {}
+    results, todo = {}, []
     for target in config.targets:
-        if target in ckpt["done"]:
-            log(f"[{target}] done (from checkpoint)")
-            results[target] = ckpt["done"][target]
-            continue
-        cur = ckpt["current"]
-        if cur is None or cur["target"] != target:
-            cur = ckpt["current"] = {"target": target, "state": {}}
-        log(f"[{target}] gradient pipeline: {', '.join(config.gains[target].free)} free")
-        result = run_method(
-            config,
-            target,
-            "gradient",
-            seed=config.seed,
-            mesh=mesh,
-            log=log,
-            state=cur["state"],
-            save=save,
-        )
-        result["settings"] = config.to_dict()
-        write_json_atomic(os.path.join(out_dir, result_name(target)), result)
-        results[target] = ckpt["done"][target] = result
-        ckpt["current"] = None
-        write_json_atomic(path, ckpt)
+        done = finished_result(config, out_dir, target) if resume else None
+        if done is not None:
+            log(f"[{target}] done (from {os.path.join(out_dir, result_name(target))})")
+            results[target] = done
+        else:
+            todo.append(target)
+    if jobs > 1 and len(todo) > 1:
+        _run_processes(config, out_dir, todo, resume, log, should_stop, jobs)
+        for target in todo:
+            with open(os.path.join(out_dir, result_name(target))) as f:
+                results[target] = json.load(f)
+    else:
+        for target in todo:
+            results[target] = tune_target(
+                config, target, out_dir, resume=resume, log=log, mesh=mesh, should_stop=should_stop
+            )
+    results = {t: results[t] for t in config.targets}
     if write_report:
         from .report import write_tune_report
 
         files = write_tune_report(out_dir, results)
         log("wrote " + ", ".join(os.path.join(out_dir, f) for f in files))
-    if os.path.exists(path):
-        os.remove(path)
     return results
+
+
+# ------------------------------------------------------------------ targets side by side
+_MIRRORED_JAX_OPTIONS = (
+    "jax_enable_x64",
+    "jax_compilation_cache_dir",
+    "jax_persistent_cache_min_compile_time_secs",
+    "jax_compilation_cache_max_size",
+)
+
+
+def _jax_options() -> dict:
+    import jax
+
+    return {k: getattr(jax.config, k) for k in _MIRRORED_JAX_OPTIONS}
+
+
+def _worker(config, target, out_dir, resume, jax_options, devices):
+    """One target in a spawned process: JAX set up as in the parent (its XLA_FLAGS come with
+    the environment), the same device count, its own Ctrl-C / SIGTERM handling."""
+    import jax
+
+    from ..sharding import resolve_mesh
+
+    for key, value in jax_options.items():
+        jax.config.update(key, value)
+    if jax.device_count() != devices:
+        print(
+            f"[{target}] error: {jax.device_count()} XLA devices in the worker, {devices} in the "
+            "parent (XLA_FLAGS changed after JAX started?)",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.exit(2)
+    stop = {"requested": False}
+
+    def handler(signum, frame):
+        if stop["requested"] and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop["requested"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+    def log(s):
+        print(s if s.startswith("[") else f"[{target}]{s}", flush=True)
+
+    try:
+        tune_target(
+            config,
+            target,
+            out_dir,
+            resume=resume,
+            log=log,
+            mesh=resolve_mesh("auto"),
+            should_stop=lambda: stop["requested"],
+        )
+    except TuningInterrupted:
+        sys.exit(EXIT_INTERRUPTED)
+    except ConfigError as exc:
+        print(f"[{target}] error: {exc}", file=sys.stderr, flush=True)
+        sys.exit(2)
+
+
+def _run_processes(config, out_dir, targets, resume, log, should_stop, jobs):
+    """Run ``tune_target`` for each target in spawned processes, ``jobs`` at a time. A stop
+    request lets the running ones finish their step and checkpoint (Ctrl-C reaches them with
+    the terminal's process group; a SIGTERM to this process alone is passed on) and starts no
+    more; a failed target stops the others the same way and raises."""
+    import jax
+
+    ctx = multiprocessing.get_context("spawn")
+    stop = should_stop or (lambda: False)
+    opts, devices = _jax_options(), jax.device_count()
+    pending, running, failed, stopped = list(targets), {}, [], []
+    passed_on = False
+    log(f"{len(targets)} targets, {min(jobs, len(targets))} at a time, {devices} device(s) each")
+    try:
+        while pending or running:
+            while pending and len(running) < jobs and not (stop() or failed):
+                target = pending.pop(0)
+                p = ctx.Process(
+                    target=_worker,
+                    args=(config, target, out_dir, resume, opts, devices),
+                    name=f"tune-{target}",
+                )
+                p.start()
+                running[target] = p
+            if (stop() or failed) and not passed_on:
+                passed_on = True
+                for p in running.values():
+                    os.kill(p.pid, signal.SIGTERM)
+            for target, p in list(running.items()):
+                if p.exitcode is None:
+                    continue
+                del running[target]
+                if p.exitcode == EXIT_INTERRUPTED:
+                    stopped.append(target)
+                elif p.exitcode != 0:
+                    failed.append(f"{target} (exit code {p.exitcode})")
+            time.sleep(0.1)
+    finally:
+        for p in running.values():  # only after an exception here (e.g. a second Ctrl-C)
+            p.terminate()
+    if failed:
+        raise TuningFailed(f"tuning failed: {', '.join(failed)}; see the messages above")
+    if stopped or pending:
+        names = ", ".join(checkpoint_name(t) for t in stopped)
+        raise TuningInterrupted(f"stopped; checkpoints in {out_dir}: {names or 'none yet'}")
