@@ -746,6 +746,24 @@ def test_batch_buckets_pad_little_and_take_few_sizes():
     np.testing.assert_allclose(parts.iae, whole.iae, rtol=1e-12)
 
 
+def test_small_float64_batches_share_one_program_and_padding_changes_no_value():
+    """Float64 batches of up to `X64_MIN_RUNS` runs (the race's and the judge's) compile once;
+    a run's values do not depend on how many runs pad its batch (to the bit)."""
+    from flexarm_jax.tuning.evaluate import X64_MIN_RUNS, _flat_fn
+
+    space = GainSpace.default("adrc")
+    model = Model(substeps=2, x64=True)
+    cases = (Case("tracking", 0.7), Case("tracking", 2.0), Case("varying-mass"))
+    thetas = space.encode()[None] + 0.1 * np.random.default_rng(2).standard_normal((20, 3))
+    sizes, first = [], []
+    for n_sets in (1, 4, 20):  # 3, 12 and 60 runs: one batch of X64_MIN_RUNS
+        m = evaluate(space, thetas[:n_sets], cases, model, duration=0.0731)
+        sizes.append(_flat_fn(space, model, None, True, None)._cache_size())
+        first.append(m.iae[0])
+    assert 3 * 20 <= X64_MIN_RUNS and sizes[0] == sizes[1] == sizes[2] >= 1
+    assert first[0].tobytes() == first[1].tobytes() == first[2].tobytes()
+
+
 def test_polish_steps_share_one_compiled_gradient(tiny_methods):
     from flexarm_jax.tuning.polish import _loss_and_grad_fn
 

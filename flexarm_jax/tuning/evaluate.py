@@ -236,6 +236,11 @@ def precision(x64: bool):
 # other metrics' bookkeeping from the loop (`simulate.batched_runs`).
 SCORE_METRICS = ("iae", "diverged")
 CHUNK = 4096  # runs per jitted call at most (`evaluate`)
+# A float64 batch (the race's and the judge's S = 50 and S = 100) is padded to at least this
+# many runs: such small batches are bound by the period loop's latency (S = 100, one device,
+# SM-ADRC: 8 runs 0.59 s, 16 runs 0.65 s, 32 runs 0.84 s, 64 runs 0.85 s), so 8, 16 and 32
+# would only add three programs per substep count to compile (docs/tuning.md, Wall time).
+X64_MIN_RUNS = 64
 SMOOTH_EPS = 0.01  # tanh width of a "smooth" law model when none is given, rad/s
 
 
@@ -277,8 +282,9 @@ def evaluate(
     ``metrics`` (e.g. `SCORE_METRICS`) only those fields, the others None.
 
     The P x R runs are simulated in equal chunks of at most ``chunk`` runs, each padded to its
-    `bucket` (rounded to the device count);
-    ``progress(done, total)`` is called after each chunk; ``budget`` counts the runs.
+    `bucket` (in float64 at least `X64_MIN_RUNS`; rounded to the device count; a run's values
+    do not depend on the padding); ``progress(done, total)`` is called after each chunk;
+    ``budget`` counts the runs.
     """
     t0 = time.perf_counter()
     finish = _start(
@@ -353,7 +359,10 @@ def _start(space, thetas, cases, model, duration, mesh, chunk, smooth_eps, metri
         nominal = all(c.nominal for c in cases)
         fn = _flat_fn(space, model, mesh, nominal, None if metrics is None else tuple(metrics))
         # equal chunks of at most ``chunk`` runs (10 000 runs: 3 x 3584, not 3 x 4096)
-        size = round_up(min(chunk, bucket(-(-n // -(-n // chunk)))), mesh_size(mesh))
+        runs = bucket(-(-n // -(-n // chunk)))
+        if model.x64:
+            runs = max(runs, X64_MIN_RUNS)
+        size = round_up(min(chunk, runs), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)
         offsets = gain_offsets(cases, thetas.shape[1])
