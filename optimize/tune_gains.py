@@ -9,9 +9,7 @@ equal runs on 3 seeds (`make tune-compare`). Options as `flexarm tune`.
 
 import sys
 
-from flexarm_jax.host import use_all_cores
 from flexarm_jax.tune_cli import main
 
 if __name__ == "__main__":
-    use_all_cores()
-    sys.exit(main())
+    sys.exit(main())  # sets the host devices (--devices) before JAX starts

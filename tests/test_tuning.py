@@ -610,42 +610,47 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
     assert again["sm-adrc-bl"] == saved and any("done (from" in s for s in lines)
 
 
+@pytest.mark.slow  # 30-35 s (two spawned workers compile their programs): `pytest -m slow`
 def test_targets_side_by_side_give_the_results_of_one_after_the_other(tiny_methods, tmp_path):
-    """``jobs`` = 2: each target in its own spawned process (JAX set up as here) computes what
-    the in-process run computes, to the bit; the finished targets are kept on resume."""
-    _, grad, _ = tiny_methods
-    both = config_from_dict({**TINY, "targets": ["sm-adrc-bl", "pid"]})
+    """``jobs`` = 2: each target in its own spawned process (JAX set up as here, the caller's
+    mesh size) computes what the in-process run computes, to the bit; on resume the finished
+    targets are kept, also with another list of targets."""
+    config, grad, _ = tiny_methods
+    both = config_from_dict({**TINY, "targets": ["pid", "sm-adrc-bl"]})
     lines = []
     res = run_tuning(both, str(tmp_path), log=lines.append, write_report=False, jobs=2)
-    assert list(res) == ["sm-adrc-bl", "pid"]
+    assert list(res) == ["pid", "sm-adrc-bl"]
     bl = res["sm-adrc-bl"]
     assert bl["gains"] == grad["gains"] and bl["runs"] == grad["runs"]
     assert bl["judge"]["worst_iae"] == grad["judge"]["worst_iae"]
-    assert res["pid"]["judge"]["passed"] in (True, False) and set(res["pid"]["gains"]) == {
-        "kp",
-        "ki",
-        "kd",
-    }
-    assert not list(tmp_path.glob("checkpoint_*"))
-    again = run_tuning(
-        both, str(tmp_path), resume=True, log=lines.append, write_report=False, jobs=2
+    assert bl["polish_history"] == grad["polish_history"]
+    pid = res["pid"]
+    assert set(pid["gains"]) == {"kp", "ki", "kd"} and pid["runs"] == sum(
+        pid["budget"]["runs"].values()
     )
-    assert again == res
+    assert not list(tmp_path.glob("checkpoint_*"))
+    again = run_tuning(config, str(tmp_path), resume=True, log=lines.append, write_report=False)
+    assert again["sm-adrc-bl"] == bl  # made in a run of two targets, kept for one
 
 
-def test_a_failed_worker_is_reported_by_target(tmp_path):
-    """A target's worker that fails (here: --resume from a checkpoint of other settings) ends
-    the run with `TuningFailed` naming each failed target, and no traceback of its own."""
-    config = config_from_dict({**TINY, "targets": ["pid", "adrc"]})
-    for target in config.targets:
-        (tmp_path / checkpoint_name(target)).write_text(
-            json.dumps({"config": {"other": 1}, "target": target, "state": {}})
-        )
+def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_work(tmp_path):
+    """Workers that fail (here: a corrupt checkpoint state) end the run with `TuningFailed`
+    naming each failed target, and the target still waiting never starts (3 targets, 2 at a
+    time); a checkpoint of other settings is refused before any worker starts."""
+    config = config_from_dict({**TINY, "targets": ["pid", "adrc", "pid-dob"]})
+    for target in ("pid", "adrc"):
+        ckpt = {"config": config.to_dict(), "target": target, "state": {"kept": [], "x": 1}}
+        (tmp_path / checkpoint_name(target)).write_text(json.dumps(ckpt))
     with pytest.raises(TuningFailed) as failed:
         run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=2)
-    assert "pid (exit code 2)" in str(failed.value) and "adrc (exit code 2)" in str(failed.value)
-    with pytest.raises(ConfigError, match="different settings"):  # in process: the error itself
-        run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=1)
+    assert "pid (exit code 1)" in str(failed.value) and "adrc (exit code 1)" in str(failed.value)
+    assert "pid-dob" not in str(failed.value) and not (tmp_path / "tuned_pid-dob.json").exists()
+    (tmp_path / checkpoint_name("adrc")).write_text(
+        json.dumps({"config": {"other": 1}, "target": "adrc", "state": {}})
+    )
+    for jobs in (1, 2):
+        with pytest.raises(ConfigError, match=r"adrc\.json was made with different settings"):
+            run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=jobs)
 
 
 @pytest.mark.parametrize(
@@ -754,14 +759,14 @@ def test_small_float64_batches_share_one_program_and_padding_changes_no_value():
     space = GainSpace.default("adrc")
     model = Model(substeps=2, x64=True)
     cases = (Case("tracking", 0.7), Case("tracking", 2.0), Case("varying-mass"))
-    thetas = space.encode()[None] + 0.1 * np.random.default_rng(2).standard_normal((20, 3))
+    thetas = space.encode()[None] + 0.1 * np.random.default_rng(2).standard_normal((50, 3))
     sizes, first = [], []
-    for n_sets in (1, 4, 20):  # 3, 12 and 60 runs: one batch of X64_MIN_RUNS
+    for n_sets in (1, 4, 20, 50):  # 3, 12 and 60 runs: one batch of X64_MIN_RUNS; 150: 256
         m = evaluate(space, thetas[:n_sets], cases, model, duration=0.0731)
         sizes.append(_flat_fn(space, model, None, True, None)._cache_size())
         first.append(m.iae[0])
-    assert 3 * 20 <= X64_MIN_RUNS and sizes[0] == sizes[1] == sizes[2] >= 1
-    assert first[0].tobytes() == first[1].tobytes() == first[2].tobytes()
+    assert 3 * 20 <= X64_MIN_RUNS < 3 * 50 and sizes[0] == sizes[1] == sizes[2] == sizes[3] - 1
+    assert len({f.tobytes() for f in first}) == 1
 
 
 def test_polish_steps_share_one_compiled_gradient(tiny_methods):

@@ -25,6 +25,7 @@ import time
 from collections.abc import Callable
 
 from ..io import write_json_atomic
+from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
 from .pipeline import run_method
 
@@ -49,15 +50,42 @@ def checkpoint_name(target: str) -> str:
     return f"checkpoint_{target}.json"
 
 
+def _same_settings(saved: dict | None, config: TuneConfig) -> bool:
+    """Whether settings saved with a result or checkpoint are ``config``'s, apart from the
+    list of targets (one target's run does not depend on which others run)."""
+    if not isinstance(saved, dict):
+        return False
+    mine = config.to_dict()
+    return {k: v for k, v in saved.items() if k != "targets"} == {
+        k: v for k, v in mine.items() if k != "targets"
+    }
+
+
 def finished_result(config: TuneConfig, out_dir: str, target: str) -> dict | None:
-    """The result in ``out_dir`` of ``target`` made with exactly these settings, or None."""
+    """The result in ``out_dir`` of ``target`` made with these settings, or None."""
     path = os.path.join(out_dir, result_name(target))
     if os.path.exists(path) and not os.path.exists(os.path.join(out_dir, checkpoint_name(target))):
         with open(path) as f:
             result = json.load(f)
-        if result.get("settings") == config.to_dict():
+        if _same_settings(result.get("settings"), config):
             return result
     return None
+
+
+def _load_checkpoint(config: TuneConfig, out_dir: str, target: str) -> dict | None:
+    """The checkpoint of ``target`` in ``out_dir`` (None if there is none); ConfigError if
+    it was made with other settings."""
+    path = os.path.join(out_dir, checkpoint_name(target))
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        saved = json.load(f)
+    if not _same_settings(saved.get("config"), config) or saved.get("target") != target:
+        raise ConfigError(
+            f"--resume: the checkpoint in {path} was made with different settings; "
+            "rerun without --resume, or with the same settings"
+        )
+    return saved
 
 
 def tune_target(
@@ -74,15 +102,9 @@ def tune_target(
     and returns its result."""
     path = os.path.join(out_dir, checkpoint_name(target))
     ckpt = {"config": config.to_dict(), "target": target, "state": {}}
-    if resume and os.path.exists(path):
-        with open(path) as f:
-            saved = json.load(f)
-        if saved.get("config") != ckpt["config"] or saved.get("target") != target:
-            raise ConfigError(
-                f"--resume: the checkpoint in {path} was made with different settings; "
-                "rerun without --resume, or with the same settings"
-            )
-        ckpt = saved
+    saved = _load_checkpoint(config, out_dir, target) if resume else None
+    if saved is not None:
+        ckpt["state"] = saved["state"]
         log(f"[{target}] resuming from {path}")
     stop = should_stop or (lambda: False)
 
@@ -125,16 +147,20 @@ def run_tuning(
     if not (isinstance(jobs, int) and jobs >= 1):
         raise ConfigError(f"jobs must be an integer >= 1; got {jobs!r}")
     os.makedirs(out_dir, exist_ok=True)
+    if resume and os.path.exists(os.path.join(out_dir, "checkpoint.json")):
+        log(f"note: {out_dir}/checkpoint.json is of an older version and is not resumed from")
     results, todo = {}, []
-    for target in config.targets:
+    for target in dict.fromkeys(config.targets):
         done = finished_result(config, out_dir, target) if resume else None
         if done is not None:
             log(f"[{target}] done (from {os.path.join(out_dir, result_name(target))})")
             results[target] = done
         else:
+            if resume:
+                _load_checkpoint(config, out_dir, target)  # a bad one fails here, before work
             todo.append(target)
     if jobs > 1 and len(todo) > 1:
-        _run_processes(config, out_dir, todo, resume, log, should_stop, jobs)
+        _run_processes(config, out_dir, todo, resume, should_stop, jobs, mesh_size(mesh), log)
         for target in todo:
             with open(os.path.join(out_dir, result_name(target))) as f:
                 results[target] = json.load(f)
@@ -143,7 +169,7 @@ def run_tuning(
             results[target] = tune_target(
                 config, target, out_dir, resume=resume, log=log, mesh=mesh, should_stop=should_stop
             )
-    results = {t: results[t] for t in config.targets}
+    results = {t: results[t] for t in dict.fromkeys(config.targets)}
     if write_report:
         from .report import write_tune_report
 
@@ -167,13 +193,24 @@ def _jax_options() -> dict:
     return {k: getattr(jax.config, k) for k in _MIRRORED_JAX_OPTIONS}
 
 
-def _worker(config, target, out_dir, resume, jax_options, devices):
+def _worker(config, target, out_dir, resume, jax_options, devices, mesh_devices, ready):
     """One target in a spawned process: JAX set up as in the parent (its XLA_FLAGS come with
-    the environment), the same device count, its own Ctrl-C / SIGTERM handling."""
+    the environment), the same device count and mesh size, its own Ctrl-C / SIGTERM handling
+    (``ready`` is set once it is installed); it stops too if the parent is gone."""
     import jax
 
     from ..sharding import resolve_mesh
 
+    stop = {"requested": False}
+
+    def handler(signum, frame):
+        if stop["requested"] and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop["requested"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    ready.set()
     for key, value in jax_options.items():
         jax.config.update(key, value)
     if jax.device_count() != devices:
@@ -184,18 +221,13 @@ def _worker(config, target, out_dir, resume, jax_options, devices):
             flush=True,
         )
         sys.exit(2)
-    stop = {"requested": False}
+    parent = multiprocessing.parent_process()
 
-    def handler(signum, frame):
-        if stop["requested"] and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        stop["requested"] = True
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    def should_stop():
+        return stop["requested"] or (parent is not None and not parent.is_alive())
 
     def log(s):
-        print(s if s.startswith("[") else f"[{target}]{s}", flush=True)
+        print(s if s.startswith("[") else f"[{target}] {s.strip()}", flush=True)
 
     try:
         tune_target(
@@ -204,8 +236,8 @@ def _worker(config, target, out_dir, resume, jax_options, devices):
             out_dir,
             resume=resume,
             log=log,
-            mesh=resolve_mesh("auto"),
-            should_stop=lambda: stop["requested"],
+            mesh=resolve_mesh(mesh_devices) if mesh_devices > 1 else None,
+            should_stop=should_stop,
         )
     except TuningInterrupted:
         sys.exit(EXIT_INTERRUPTED)
@@ -214,48 +246,66 @@ def _worker(config, target, out_dir, resume, jax_options, devices):
         sys.exit(2)
 
 
-def _run_processes(config, out_dir, targets, resume, log, should_stop, jobs):
-    """Run ``tune_target`` for each target in spawned processes, ``jobs`` at a time. A stop
-    request lets the running ones finish their step and checkpoint (Ctrl-C reaches them with
-    the terminal's process group; a SIGTERM to this process alone is passed on) and starts no
-    more; a failed target stops the others the same way and raises."""
+def _exit_text(code: int) -> str:
+    if code < 0:
+        return f"killed by {signal.Signals(-code).name}"
+    return f"exit code {code}"
+
+
+def _run_processes(config, out_dir, targets, resume, should_stop, jobs, mesh_devices, log):
+    """Run ``tune_target`` for each target in spawned processes, ``jobs`` at a time, each
+    sharded over ``mesh_devices`` devices (1: none) as the caller's mesh; their progress lines
+    go to stdout. A stop request lets the running ones finish their step and checkpoint
+    (Ctrl-C reaches them with the terminal's process group; a SIGTERM to this process alone is
+    passed on) and starts no more; a failed target stops the others the same way and raises.
+    Controllers and plants must be registered on import (a worker imports the package anew)."""
     import jax
 
     ctx = multiprocessing.get_context("spawn")
     stop = should_stop or (lambda: False)
     opts, devices = _jax_options(), jax.device_count()
     pending, running, failed, stopped = list(targets), {}, [], []
-    passed_on = False
+    told = set()  # workers sent SIGTERM
     log(f"{len(targets)} targets, {min(jobs, len(targets))} at a time, {devices} device(s) each")
     try:
-        while pending or running:
+        while running or (pending and not (stop() or failed)):
             while pending and len(running) < jobs and not (stop() or failed):
                 target = pending.pop(0)
+                ready = ctx.Event()
                 p = ctx.Process(
                     target=_worker,
-                    args=(config, target, out_dir, resume, opts, devices),
+                    args=(config, target, out_dir, resume, opts, devices, mesh_devices, ready),
                     name=f"tune-{target}",
                 )
-                p.start()
-                running[target] = p
-            if (stop() or failed) and not passed_on:
-                passed_on = True
-                for p in running.values():
-                    os.kill(p.pid, signal.SIGTERM)
-            for target, p in list(running.items()):
+                # a Ctrl-C while the worker starts (before its handler) is ignored there; the
+                # SIGTERM below reaches it once its handler is in place
+                previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+                try:
+                    p.start()
+                finally:
+                    signal.signal(signal.SIGINT, previous)
+                running[target] = (p, ready)
+            if stop() or failed:
+                for target, (p, ready) in running.items():
+                    if target not in told and ready.is_set():
+                        told.add(target)
+                        os.kill(p.pid, signal.SIGTERM)
+            for target, (p, _) in list(running.items()):
                 if p.exitcode is None:
                     continue
                 del running[target]
                 if p.exitcode == EXIT_INTERRUPTED:
                     stopped.append(target)
                 elif p.exitcode != 0:
-                    failed.append(f"{target} (exit code {p.exitcode})")
+                    failed.append(f"{target} ({_exit_text(p.exitcode)})")
             time.sleep(0.1)
     finally:
-        for p in running.values():  # only after an exception here (e.g. a second Ctrl-C)
-            p.terminate()
+        for p, _ in running.values():  # only after an exception here (e.g. a second Ctrl-C)
+            p.kill()
+            p.join()
+    resumable = ", ".join(checkpoint_name(t) for t in stopped)
     if failed:
-        raise TuningFailed(f"tuning failed: {', '.join(failed)}; see the messages above")
+        more = f"; stopped with checkpoints in {out_dir}: {resumable}" if stopped else ""
+        raise TuningFailed(f"tuning failed: {', '.join(failed)} (see the messages above){more}")
     if stopped or pending:
-        names = ", ".join(checkpoint_name(t) for t in stopped)
-        raise TuningInterrupted(f"stopped; checkpoints in {out_dir}: {names or 'none yet'}")
+        raise TuningInterrupted(f"stopped; checkpoints in {out_dir}: {resumable or 'none yet'}")
