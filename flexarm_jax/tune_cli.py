@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 import time
 
@@ -87,27 +86,6 @@ def overrides_from_args(args) -> dict:
     return over
 
 
-class StopFlag:
-    """First Ctrl-C/SIGTERM: stop after the current step; second Ctrl-C: stop now."""
-
-    def __init__(self):
-        self.requested = False
-
-    def __call__(self):
-        return self.requested
-
-    def handler(self, signum, frame):
-        if self.requested and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.requested = True
-        print(
-            f"\n{signal.Signals(signum).name}: stopping after the current step "
-            "(Ctrl-C again to abort at once)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-
 def run(args, prog="flexarm tune") -> int:
     use_all_cores(args.devices)
     import jax
@@ -145,12 +123,10 @@ def run(args, prog="flexarm tune") -> int:
         return 0
 
     from .tuning.report import tune_table
-    from .tuning.run import TuningFailed, TuningInterrupted, run_tuning
+    from .tuning.run import StopFlag, TuningFailed, TuningInterrupted, run_tuning
 
     out = args.out or "results/tune"
-    stop = StopFlag()
-    signal.signal(signal.SIGINT, stop.handler)
-    signal.signal(signal.SIGTERM, stop.handler)
+    stop = StopFlag().install()
     log(
         f"tuning {', '.join(config.targets)} on {jax.device_count()} XLA device(s); "
         f"results in {out}"

@@ -40,6 +40,34 @@ class TuningFailed(RuntimeError):
     """A target's worker process failed (its error is printed above); the others stopped."""
 
 
+class StopFlag:
+    """First Ctrl-C/SIGTERM: stop after the current step (``announce``: say so on stderr);
+    second Ctrl-C: stop now. Call it to ask whether a stop was requested."""
+
+    def __init__(self, announce: bool = True):
+        self.requested, self.announce = False, announce
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def handler(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        if self.announce:
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after the current step "
+                "(Ctrl-C again to abort at once)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def install(self) -> StopFlag:
+        signal.signal(signal.SIGINT, self.handler)
+        signal.signal(signal.SIGTERM, self.handler)
+        return self
+
+
 def result_name(target: str, method: str = "gradient", seed: int | None = None) -> str:
     if method == "gradient" and seed is None:
         return f"tuned_{target}.json"
@@ -55,10 +83,11 @@ def _same_settings(saved: dict | None, config: TuneConfig) -> bool:
     list of targets (one target's run does not depend on which others run)."""
     if not isinstance(saved, dict):
         return False
-    mine = config.to_dict()
-    return {k: v for k, v in saved.items() if k != "targets"} == {
-        k: v for k, v in mine.items() if k != "targets"
-    }
+
+    def others(d):
+        return {k: v for k, v in d.items() if k != "targets"}
+
+    return others(saved) == others(config.to_dict())
 
 
 def finished_result(config: TuneConfig, out_dir: str, target: str) -> dict | None:
@@ -201,15 +230,7 @@ def _worker(config, target, out_dir, resume, jax_options, devices, mesh_devices,
 
     from ..sharding import resolve_mesh
 
-    stop = {"requested": False}
-
-    def handler(signum, frame):
-        if stop["requested"] and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        stop["requested"] = True
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    stop = StopFlag(announce=False).install()  # the parent announces the stop
     ready.set()
     for key, value in jax_options.items():
         jax.config.update(key, value)
@@ -224,7 +245,7 @@ def _worker(config, target, out_dir, resume, jax_options, devices, mesh_devices,
     parent = multiprocessing.parent_process()
 
     def should_stop():
-        return stop["requested"] or (parent is not None and not parent.is_alive())
+        return stop() or (parent is not None and not parent.is_alive())
 
     def log(s):
         print(s if s.startswith("[") else f"[{target}] {s.strip()}", flush=True)
