@@ -265,6 +265,12 @@ def _worker(config, target, out_dir, resume, jax_options, devices, mesh_devices,
     except ConfigError as exc:
         print(f"[{target}] error: {exc}", file=sys.stderr, flush=True)
         sys.exit(2)
+    finally:
+        # the work is over (done, stopped or failed): a stop signal from the parent must not
+        # kill the interpreter's shutdown (it restores the default handlers), or a finished or
+        # failed worker would be reported as killed
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _exit_text(code: int) -> str:
