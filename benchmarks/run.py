@@ -298,9 +298,9 @@ def gradients(args, scenario):
 
 def tuner_gradients(args):
     """The polish stage's smoothed per-run gradients (`polish.smoothed_gradients`, the shipped
-    code, default `[polish]` settings: S = 10, exact friction, tanh sign) in both of its modes
-    on one step's batch of 16 candidates, float32, every device: which mode the tuner should
-    use. Interleaved, best of 3."""
+    code, default `[polish]` settings: S = 10, exact friction, tanh sign) in each of its modes
+    on one step's batch of 16 candidates per target, float32, every device: which mode the
+    tuner should use. Interleaved, best of 3."""
     from flexarm_jax import sharding
     from flexarm_jax.tuning import polish
     from flexarm_jax.tuning.config import load_config
@@ -310,14 +310,14 @@ def tuner_gradients(args):
     cfg = load_config(overrides={"benchmark": {"duration": args.duration}})
     mesh = sharding.resolve_mesh("auto")
     rows = []
-    for target in ("pid", "sm-adrc"):
+    for target in ("pid", "pid-dob", "adrc", "sm-adrc", "sm-adrc-bl"):
         ctx = Context(cfg, target, 0, mesh, log=lambda m: None)
         rng = np.random.default_rng(0)
         lo, hi = ctx.space.log_lower, ctx.space.log_upper
         k = 2 if args.quick else cfg.polish.starts
         thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (k, ctx.space.dim))
         calls, budgets = {}, {}
-        for mode in ("forward", "reverse"):
+        for mode in polish.MODES:
             pcfg = dataclasses.replace(cfg.polish, mode=mode)
             budgets[mode] = Budget()
             calls[mode] = functools.partial(

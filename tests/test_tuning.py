@@ -260,6 +260,11 @@ def test_forward_mode_gradient_matches_central_differences(target):
     loss_r, grad_r = smoothed_gradients(space, theta, CASES, rev, budget=Budget(), **kw)
     np.testing.assert_allclose(loss_r, loss_f, rtol=1e-12)
     np.testing.assert_allclose(grad_r, grad_f, rtol=1e-9, atol=1e-12)
+    # so does jacfwd inside the per-run vmap (tangents run-major instead of gain-major)
+    per_run = dataclasses.replace(cfg, mode="forward-per-run")
+    loss_p, grad_p = smoothed_gradients(space, theta, CASES, per_run, budget=Budget(), **kw)
+    np.testing.assert_allclose(loss_p, loss_f, rtol=1e-12)
+    np.testing.assert_allclose(grad_p, grad_f, rtol=1e-9, atol=1e-12)
 
 
 def test_minimax_direction_weights_the_worst_run():

@@ -149,8 +149,8 @@ class PolishConfig:
     mode: str = _f(
         "forward",
         kind="str",
-        choices=("forward", "reverse"),
-        doc="jacfwd over the gains, or reverse mode checkpointed per 100 periods",
+        choices=("forward", "forward-per-run", "reverse"),
+        doc="a tangent per gain over the batch, jacfwd per run, or reverse (checkpointed)",
     )
 
 

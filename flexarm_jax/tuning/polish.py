@@ -7,7 +7,7 @@ Per step and candidate k:
    of the margin score's coarse set (benchmark + jittered plant copies). Each run's loss is the
    bounded IAE of the gradient model (switching law as tanh of width ``eps``; ``friction``
    exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
-   (`jax.jacfwd`, 3-7 gains: one pass with the tangents, no stored trajectory), or with
+   (3-7 gains: one pass with a tangent per free gain, no stored trajectory), or with
    ``mode = "reverse"`` in checkpointed reverse mode (slower on this batch). Averaging over
    the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
@@ -44,27 +44,49 @@ from ..simulate import _simulate
 from .evaluate import Budget, Model, as_float, bucket, case_arrays, gain_offsets
 from .targets import GainSpace, build_controller
 
+MODES = ("forward", "forward-per-run", "reverse")
+
 
 @functools.lru_cache(maxsize=16)
 def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward"):
     """Jitted (eps, (theta (N, d), scen, ratio, plant)) -> (loss (N,), dloss/dtheta (N, d)).
 
-    ``mode`` "forward": `jax.jacfwd` (one tangent per free gain, nothing stored); "reverse":
-    `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; forward
-    is the faster at the tuner's S = 10 (benchmarks/run.py, "tuner's gradient model")."""
-    if mode not in ("forward", "reverse"):
-        raise ValueError(f"[polish] mode must be one of forward, reverse; got {mode!r}")
+    ``mode`` "forward": one `jax.jvp` of the whole batch per free gain (tangent k = gain k of
+    every run; run n depends on its own theta only, so its output tangent is dloss_n/dtheta_nk),
+    the d tangents batched gain-major, (d, N): XLA:CPU vectorises over the runs.
+    "forward-per-run": `jax.jacfwd` inside the per-run `vmap`, the tangents (N, d): the same
+    arithmetic, the shipped mode until session 15 and what `optimize/compare.toml` keeps (its
+    results differ at float32 rounding, which the search then amplifies). "reverse":
+    `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; the
+    fastest at the tuner's S = 10 is "forward" (benchmarks/run.py, "tuner's gradient model")."""
+    if mode not in MODES:
+        raise ValueError(f"[polish] mode must be one of {', '.join(MODES)}; got {mode!r}")
     config = model.sim_config()
     if mode == "reverse":
         config = dataclasses.replace(config, checkpoint=True)
 
+    def run_loss(th, sc, m, pl, eps):
+        ctrl, gains = build_controller(space.target, space.full_vector(th), "smooth", eps)
+        return _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
+
     def flat(shared, batched):
         (eps,) = shared
+        theta, scen, ratio, plant = batched
+        if mode == "forward":
+
+            def batch_loss(th):
+                return jax.vmap(run_loss, in_axes=(0, 0, 0, 0, None))(th, scen, ratio, plant, eps)
+
+            d = theta.shape[1]
+            basis = jnp.broadcast_to(jnp.eye(d, dtype=theta.dtype)[:, None, :], (d, *theta.shape))
+            value, cols = jax.vmap(
+                lambda tangent: jax.jvp(batch_loss, (theta,), (tangent,)), out_axes=(None, 0)
+            )(basis)
+            return value, cols.T
 
         def one(th, sc, m, pl):
             def loss(t):
-                ctrl, gains = build_controller(space.target, space.full_vector(t), "smooth", eps)
-                value = _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
+                value = run_loss(t, sc, m, pl, eps)
                 return value, value
 
             if mode == "reverse":
