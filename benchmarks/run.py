@@ -303,7 +303,7 @@ def tuner_gradients(args):
     tuner should use. Interleaved, best of 3."""
     from flexarm_jax import sharding
     from flexarm_jax.tuning import polish
-    from flexarm_jax.tuning.config import load_config
+    from flexarm_jax.tuning.config import POLISH_MODES, load_config
     from flexarm_jax.tuning.evaluate import Budget
     from flexarm_jax.tuning.pipeline import Context
 
@@ -317,7 +317,7 @@ def tuner_gradients(args):
         k = 2 if args.quick else cfg.polish.starts
         thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (k, ctx.space.dim))
         calls, budgets = {}, {}
-        for mode in polish.MODES:
+        for mode in POLISH_MODES:
             pcfg = dataclasses.replace(cfg.polish, mode=mode)
             budgets[mode] = Budget()
             calls[mode] = functools.partial(

@@ -19,15 +19,22 @@ def _speed(wall, batch):
     }
 
 
-def _tuner_rows(reverse_s):
-    row = {"target": "pid", "gains": 3, "runs": 576, "substeps": 10, "mean_loss": 0.1}
-    return [
-        dict(row, mode="forward", wall_s=1.0, runs_per_s=576.0, default=True),
-        dict(row, mode="reverse", wall_s=reverse_s, runs_per_s=576 / reverse_s, default=False),
-    ]
+def _tuner_rows(reverse_s, per_run_s=1.04):
+    rows = []
+    for target in ("pid", "sm-adrc"):
+        row = {"target": target, "gains": 3, "runs": 576, "substeps": 10, "mean_loss": 0.1}
+        for mode, wall in (
+            ("forward", 1.0),
+            ("forward-per-run", per_run_s),
+            ("reverse", reverse_s),
+        ):
+            rows.append(
+                dict(row, mode=mode, wall_s=wall, runs_per_s=576 / wall, default=mode == "forward")
+            )
+    return rows
 
 
-def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
+def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0, per_run_s=1.04):
     b = 65536
     forward = [
         {
@@ -79,7 +86,7 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0):
         ],
         "substeps": substeps,
         "gradients": gradients,
-        "tuner_gradients": _tuner_rows(reverse_s),
+        "tuner_gradients": _tuner_rows(reverse_s, per_run_s),
         "sweep": {
             "runs": b,
             "command": "flexarm sweep",
@@ -106,9 +113,10 @@ def test_targets_are_judged_from_the_rows():
     assert any(ok for name, ok in met.items() if name.startswith("whole-process"))
     grad = [(n, v, ok) for n, v, ok in report.targets(_result()) if "gradient" in n]
     assert grad[0][2] and "forward mode" in grad[0][0] and grad[0][1] == "3.50x"
-    assert met["the tuner's gradient uses the faster mode (polish batch, S = 10)"] is True
-    wrong = {n: ok for n, _, ok in report.targets(_result(reverse_s=0.5))}
-    assert wrong["the tuner's gradient uses the faster mode (polish batch, S = 10)"] is False
+    assert met[report.TUNER_MODE_TARGET] is True  # forward-per-run 4 % slower: a tie
+    for slower in ({"reverse_s": 0.5}, {"per_run_s": 0.9}):
+        wrong = {n: ok for n, _, ok in report.targets(_result(**slower))}
+        assert wrong[report.TUNER_MODE_TARGET] is False
     slow = {n.split(":")[0]: ok for n, _, ok in report.targets(_result(sweep_s=20.0))}
     assert not any(ok for name, ok in slow.items() if name.startswith("whole-process"))
 

@@ -71,6 +71,23 @@ TWO_DEVICES = textwrap.dedent(
         else np.allclose(one[k], two[k], rtol=1e-6, atol=1e-9)
         for k in one
     )
+    from flexarm_jax.tuning.config import load_config
+    from flexarm_jax.tuning.evaluate import Budget, Case
+    from flexarm_jax.tuning.polish import smoothed_gradients
+    from flexarm_jax.tuning.targets import GainSpace
+
+    # the polish's forward-mode gradient (tangents over the whole batch) under shard_map
+    space, pcfg = GainSpace.default("pid"), load_config().polish
+    theta = np.stack([space.encode(), space.encode() + 0.1])
+    cases = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
+    grads = [
+        smoothed_gradients(space, theta, cases, pcfg, seed=0, step=0, vmax=10.0, duration=1.0,
+                           mesh=m, budget=Budget())
+        for m in (None, sharding.resolve_mesh("auto"))
+    ]
+    out["polish_equal"] = all(
+        np.allclose(a, b, rtol=1e-9, atol=1e-12) for a, b in zip(*grads)
+    )
     mesh = sharding.batch_mesh()
     f = sharding.batch_jit(lambda shared, b: b * shared, mesh)
     y = f(np.float64(2.0), sharding.put_batched(np.arange(32.0), mesh))
@@ -108,6 +125,7 @@ def test_sharded_equals_unsharded_on_two_cpu_devices():
     assert out["evaluate_points_equal"]
     assert out["output_devices"] == 2 and out["shard_shapes"] == [[16], [16]]
     assert out["values_ok"]
+    assert out["polish_equal"]
 
 
 SIDE_BY_SIDE = textwrap.dedent(

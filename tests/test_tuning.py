@@ -253,9 +253,13 @@ def test_forward_mode_gradient_matches_central_differences(target):
         plus = evaluate(space, theta + e, CASES, model, duration=SHORT).iae_bounded[0]
         minus = evaluate(space, theta - e, CASES, model, duration=SHORT).iae_bounded[0]
         np.testing.assert_allclose(grad[0, :, i], (plus - minus) / (2 * h), rtol=2e-4, atol=1e-9)
-    # reverse mode (checkpointed per 100 periods: 2.55 s = 25 chunks + 50) gives the same
+    # reverse mode (checkpointed per 100 periods: 2.55 s = 25 chunks + 50) gives the same,
+    # run by run, for two distinct candidates in one batch (the forward mode's tangents span
+    # the whole batch: a run must get its own row's derivatives)
     kw["duration"] = SHORT + 0.05
+    theta = np.concatenate([theta, space.clip(theta + 0.1 * (-1.0) ** np.arange(space.dim))])
     loss_f, grad_f = smoothed_gradients(space, theta, CASES, cfg, budget=Budget(), **kw)
+    assert np.all(np.abs(grad_f[0] - grad_f[1]) > 1e-6 * np.abs(grad_f[0]))
     rev = dataclasses.replace(cfg, mode="reverse")
     loss_r, grad_r = smoothed_gradients(space, theta, CASES, rev, budget=Budget(), **kw)
     np.testing.assert_allclose(loss_r, loss_f, rtol=1e-12)

@@ -122,6 +122,11 @@ class SearchConfig:
     )
 
 
+# the polish's gradient: a jvp of the batch per free gain (tangents gain-major), jacfwd inside
+# the per-run vmap (tangents run-major), checkpointed reverse mode (tuning.polish)
+POLISH_MODES = ("forward", "forward-per-run", "reverse")
+
+
 @dataclasses.dataclass(frozen=True)
 class PolishConfig:
     """Gradient stage: smoothed gradients, log-sum-exp minimax steps, exact line search."""
@@ -149,7 +154,7 @@ class PolishConfig:
     mode: str = _f(
         "forward",
         kind="str",
-        choices=("forward", "forward-per-run", "reverse"),
+        choices=POLISH_MODES,
         doc="a tangent per gain over the batch, jacfwd per run, or reverse (checkpointed)",
     )
 

@@ -7,8 +7,9 @@ Per step and candidate k:
    of the margin score's coarse set (benchmark + jittered plant copies). Each run's loss is the
    bounded IAE of the gradient model (switching law as tanh of width ``eps``; ``friction``
    exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
-   (3-7 gains: one pass with a tangent per free gain, no stored trajectory), or with
-   ``mode = "reverse"`` in checkpointed reverse mode (slower on this batch). Averaging over
+   (3-6 gains: one pass with a tangent per free gain, no stored trajectory; ``mode =
+   "forward-per-run"``: the same by `jax.jacfwd` per run), or with ``mode = "reverse"`` in
+   checkpointed reverse mode (both slower on this batch). Averaging over
    the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
@@ -41,10 +42,9 @@ import numpy as np
 
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import _simulate
+from .config import POLISH_MODES
 from .evaluate import Budget, Model, as_float, bucket, case_arrays, gain_offsets
 from .targets import GainSpace, build_controller
-
-MODES = ("forward", "forward-per-run", "reverse")
 
 
 @functools.lru_cache(maxsize=16)
@@ -59,8 +59,8 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward
     results differ at float32 rounding, which the search then amplifies). "reverse":
     `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; the
     fastest at the tuner's S = 10 is "forward" (benchmarks/run.py, "tuner's gradient model")."""
-    if mode not in MODES:
-        raise ValueError(f"[polish] mode must be one of {', '.join(MODES)}; got {mode!r}")
+    if mode not in POLISH_MODES:
+        raise ValueError(f"[polish] mode must be one of {', '.join(POLISH_MODES)}; got {mode!r}")
     config = model.sim_config()
     if mode == "reverse":
         config = dataclasses.replace(config, checkpoint=True)
