@@ -662,6 +662,41 @@ def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_w
             run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=jobs)
 
 
+def test_a_worker_ignores_stop_signals_once_its_work_is_over(monkeypatch, tmp_path):
+    """After its target is done or has failed, a worker ignores SIGTERM and Ctrl-C: the parent
+    stops the other workers with SIGTERM, and one arriving during the interpreter's shutdown
+    (which restores the default handlers) killed a worker that had already ended (CI)."""
+    import multiprocessing
+    import signal
+
+    import jax
+
+    from flexarm_jax.tuning import run
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("target failed")
+
+    monkeypatch.setattr(run, "tune_target", fails)
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        with pytest.raises(RuntimeError, match="target failed"):
+            run._worker(
+                config_from_dict(TINY),
+                "pid",
+                str(tmp_path),
+                False,
+                {},
+                jax.device_count(),
+                1,
+                multiprocessing.Event(),
+            )
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
 @pytest.mark.parametrize(
     ("data", "message"),
     [
