@@ -9,9 +9,11 @@ Forward variants (`FORWARD_VARIANTS`), each one call a user makes:
   as constants);
 * ``constant model, forward only`` (ablation only): also ``SimConfig(forward_only=True)``
   (O8: the state is not frozen after a divergence; same metrics);
-* ``sweep engine``: `flexarm_jax.sweep.evaluate_points` (what ``flexarm sweep`` runs: constant
-  model, forward only, the batch split over every visible device, chunks of
-  `sweep.DEFAULT_CHUNK`), results fetched to the host;
+* ``sweep engine, gains traced`` (ablation only): `flexarm_jax.sweep.evaluate_points` with the
+  gains as per-run traced values (``gains_batched=True``: constant model, forward only, the
+  batch split over every visible device, chunks of `sweep.DEFAULT_CHUNK`);
+* ``sweep engine``: `flexarm_jax.sweep.evaluate_points` (what ``flexarm sweep`` runs): the same
+  with the unswept gains compiled in as constants too (O12), results fetched to the host;
 * ``sweep engine, score metrics``: the same with ``metrics=SCORE_METRICS`` (IAE and the
   divergence flag, what every tuning stage and the judge read): XLA drops the other nine
   metrics' bookkeeping from the loop.
@@ -39,11 +41,13 @@ from flexarm_jax import sweep
 from flexarm_jax.tuning.evaluate import SCORE_METRICS
 
 FORWARD_VARIANTS = ("simulate_batch", "constant model", "sweep engine", SCORED)
+TRACED_GAINS = "sweep engine, gains traced"
 # One engine option added at a time (the optimisations' effects), at one batch size.
 ABLATION_VARIANTS = (
     "simulate_batch",
     "constant model",
     "constant model, forward only",
+    "sweep engine, gains traced",
     "sweep engine",
 )
 GRADIENT_VARIANTS = ("reverse", "reverse, checkpointed", "forward mode (jacfwd)", NO_O11)
@@ -53,15 +57,16 @@ def forward_call(variant, controller, scenario, config, masses, chunk_size=None)
     """A zero-argument callable running the batch ``masses`` with ``variant``; it returns
     the metrics (device arrays, or NumPy for the sweep engine, which runs chunks of
     ``chunk_size`` runs, default `sweep.DEFAULT_CHUNK`)."""
-    if variant in ("sweep engine", SCORED):
+    if variant in ("sweep engine", SCORED, TRACED_GAINS):
         masses = np.asarray(masses)
         chunk = chunk_size or sweep.DEFAULT_CHUNK
         return functools.partial(
             sweep.evaluate_points,
             controller,
-            None,
+            controller.default_gains(),
             scenario,
             masses,
+            gains_batched=variant == TRACED_GAINS,
             config=config,
             chunk_size=chunk,
             metrics=SCORE_METRICS if variant == SCORED else None,

@@ -54,6 +54,10 @@ PAD_MULTIPLE = 16
 # constants (`simulate.Constant`, O4 in docs/performance.md) and runs with
 # `SimConfig.forward_only` (O8; the same metrics).
 CONSTANT_MODEL = True
+# Gains that no grid axis sweeps are compiled in too (O12): XLA folds wc**2, wo**3, 1 / bhat
+# and the like once instead of every period (a sweep compiles once per gain set; the tuner,
+# whose gains differ run by run, does not come here).
+CONSTANT_GAINS = True
 
 
 def _float_dtype():
@@ -251,17 +255,25 @@ def make_cases(
 @lru_cache(maxsize=64)
 def _evaluator(config: SimConfig, mesh, model: Constant | None = None, metrics=None):
     """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
-    with ``model``, one constant scenario and plant): ``fn(shared, (gains, mass))``; with
-    ``metrics``, only those `Metrics` fields (`simulate.batched_runs`)."""
+    with ``model``, one constant scenario and plant, and possibly gains):
+    ``fn(shared, (gains, mass))``, or ``fn(shared, mass)`` when ``model`` holds the gains;
+    with ``metrics``, only those `Metrics` fields (`simulate.batched_runs`)."""
     # no gradients, no traces: the state need not be frozen after a divergence
     config = dataclasses.replace(config, forward_only=True)
 
     def assemble(shared, row):
         if model is None:
             controller, scenario, plant = shared
-        else:  # scenario and plant compiled in as constants (faster, equal to rounding)
-            (controller,), (scenario, plant) = shared, model.value()
-        gains, mass = row
+            gains, mass = row
+            return controller, gains, scenario, mass, plant
+        # scenario and plant (O4), and unswept gains (O12), compiled in as constants: XLA
+        # folds the arithmetic on them (faster, equal to rounding)
+        (controller,), constants = shared, model.value()
+        if len(constants) == 3:
+            scenario, plant, gains = constants
+            mass = row
+        else:
+            (scenario, plant), (gains, mass) = constants, row
         return controller, gains, scenario, mass, plant
 
     return batched_runs(assemble, config, mesh, metrics=metrics)
@@ -288,11 +300,20 @@ def _evaluate_case(
     done_before=0,
     timer: _Timer | None = None,
     metrics=None,
+    gains_shared: bool = False,
 ) -> dict:
-    """Metrics (NumPy, shape (n_points,)) of ``point_fn(indices) -> (gains, mass_ratios)``."""
+    """Metrics (NumPy, shape (n_points,)) of ``point_fn(indices) -> (gains, mass_ratios)``.
+
+    ``gains_shared``: every point has ``case.gains`` (nothing swept but the mass): they are
+    compiled in with the model (`CONSTANT_GAINS`) and ``point_fn``'s gains are not used."""
     n_dev = sharding.mesh_size(mesh)
     size = sharding.round_up(min(chunk_size, n_points), PAD_MULTIPLE * n_dev)
-    model = Constant.of((case.scenario, case.plant)) if CONSTANT_MODEL else None
+    model = None
+    if CONSTANT_MODEL and CONSTANT_GAINS and gains_shared:
+        model = Constant.of((case.scenario, case.plant, case.gains))
+    constant_gains = model is not None  # None: something is being traced
+    if CONSTANT_MODEL and model is None:
+        model = Constant.of((case.scenario, case.plant))
     evaluator = _evaluator(case.config, mesh, model, metrics)
     traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
     shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
@@ -331,7 +352,8 @@ def _evaluate_case(
         idx = np.arange(start, start + size)
         idx[stop - start :] = stop - 1  # pad by repeating the last point
         gains, mass = point_fn(idx)
-        batched = sharding.put_batched((gains, np.asarray(mass)), mesh)
+        row = np.asarray(mass) if constant_gains else (gains, np.asarray(mass))
+        batched = sharding.put_batched(row, mesh)
         result = evaluator(shared, batched)  # dispatched asynchronously
         if pending is not None:
             collect(pending)
@@ -452,6 +474,7 @@ def run_sweep(
             progress=bar,
             done_before=c * n_points,
             timer=timer,
+            gains_shared=not gain_axes,
         )
         per_case.append({k: v.reshape(shape) for k, v in out.items()})
     if bar is not None:
@@ -537,6 +560,7 @@ def evaluate_points(
         progress=bar,
         timer=timer,
         metrics=None if metrics is None else tuple(metrics),
+        gains_shared=not gains_batched,
     )
     if bar is not None:
         bar.close()

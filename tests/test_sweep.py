@@ -106,6 +106,34 @@ def test_batched_gains_points():
         _assert_metrics_close({k: v[i] for k, v in out.items()}, single.metrics, i)
 
 
+def test_unswept_gains_compiled_in_equal_traced_gains():
+    # O12: gains nothing sweeps are compiled in as constants (one program per gain set); the
+    # same points with the gains as traced per-run values give the same metrics to rounding
+    from flexarm_jax import sweep
+
+    ratios = np.array([0.3, 1.0, 4.0])
+    gains = {"wc": 6.5, "wo": 45.0, "bhat": 70.0}
+    sweep._evaluator.cache_clear()
+    const = evaluate_points("adrc", gains, SC, ratios, mesh=None)
+    const_again = evaluate_points("adrc", dict(gains), SC, ratios, mesh=None)
+    assert sweep._evaluator.cache_info().currsize == 1  # equal gains: the same program
+    traced = evaluate_points("adrc", gains, SC, ratios, gains_batched=True, mesh=None)
+    assert sweep._evaluator.cache_info().currsize == 2
+    other = evaluate_points("adrc", {**gains, "wc": 4.0}, SC, ratios, mesh=None)
+    assert sweep._evaluator.cache_info().currsize == 3  # other gains: another constant
+    assert np.all(const["iae"] > 1e-4)
+    for k in const:
+        np.testing.assert_array_equal(const[k], const_again[k], err_msg=k)
+        if const[k].dtype == bool:
+            np.testing.assert_array_equal(const[k], traced[k], err_msg=k)
+        else:  # float64; constant folding changes the last bits only
+            np.testing.assert_allclose(const[k], traced[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    assert not np.allclose(other["iae"], const["iae"], rtol=1e-3)
+    for i in range(3):  # and they are the gains asked for, not the defaults
+        single = simulate("adrc", gains, SC, ratios[i]).metrics
+        _assert_metrics_close({k: v[i] for k, v in const.items()}, single, i)
+
+
 def test_cases_product_and_per_case_values():
     cases = make_cases(
         ("pid", "sm-adrc"), signs=("exact", "smooth"), presets=("paper", "realistic"), duration=2.0
