@@ -44,6 +44,8 @@ from flexarm_jax.tuning.run import (
     TuningFailed,
     TuningInterrupted,
     checkpoint_name,
+    finished_result,
+    provenance,
     run_tuning,
 )
 from flexarm_jax.tuning.screen import hard_cases, screen, screen_runs, sobol_candidates
@@ -648,7 +650,12 @@ def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_w
     time); a checkpoint of other settings is refused before any worker starts."""
     config = config_from_dict({**TINY, "targets": ["pid", "adrc", "pid-dob"]})
     for target in ("pid", "adrc"):
-        ckpt = {"config": config.to_dict(), "target": target, "state": {"kept": [], "x": 1}}
+        ckpt = {
+            "config": config.to_dict(),
+            "provenance": provenance(),
+            "target": target,
+            "state": {"kept": [], "x": 1},
+        }
         (tmp_path / checkpoint_name(target)).write_text(json.dumps(ckpt))
     with pytest.raises(TuningFailed) as failed:
         run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=2)
@@ -660,6 +667,76 @@ def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_w
     for jobs in (1, 2):
         with pytest.raises(ConfigError, match=r"adrc\.json was made with different settings"):
             run_tuning(config, str(tmp_path), resume=True, log=lambda s: None, jobs=jobs)
+
+
+def test_results_and_checkpoints_of_other_code_or_settings_are_not_reused(tmp_path):
+    """A finished result counts only if made with these settings by this code (the package's
+    sources and the library versions: `provenance`); a checkpoint of other code is refused."""
+    config = config_from_dict({**TINY, "targets": ["pid"]})
+    here = provenance()
+    assert set(here) == {"sources", "jax", "jaxlib", "numpy", "cma"} and len(here["sources"]) == 16
+    path = tmp_path / "tuned_pid.json"
+    for prov, settings, kept in [
+        (here, config.to_dict(), True),
+        ({**here, "sources": "0" * 16}, config.to_dict(), False),  # other code
+        ({**here, "jax": "0.0.1"}, config.to_dict(), False),  # another JAX
+        (None, config.to_dict(), False),  # from before results recorded their provenance
+        (here, {**config.to_dict(), "seed": 7}, False),  # other settings
+    ]:
+        path.write_text(json.dumps({"gains": {}, "settings": settings, "provenance": prov}))
+        assert (finished_result(config, str(tmp_path), "pid") is not None) is kept, prov
+    ckpt = {"config": config.to_dict(), "target": "pid", "state": {}}
+    (tmp_path / checkpoint_name("pid")).write_text(
+        json.dumps({**ckpt, "provenance": {**here, "sources": "0" * 16}})
+    )
+    with pytest.raises(ConfigError, match=r"made by other code or libraries \(sources 0+ -> "):
+        run_tuning(config, str(tmp_path), resume=True, log=lambda s: None)
+
+
+def test_compare_redoes_stale_results_and_the_baselines_given_their_runs(monkeypatch, tmp_path):
+    """`run_compare` reuses a result file only if made with the same settings (bar the seed
+    list) by the same code; a redone gradient pipeline redoes its seed's baselines (they get
+    its run count); the page reads only current results."""
+    from flexarm_jax.tuning import compare
+
+    calls = []
+
+    def fake_run_method(config, target, method, seed, total_runs=None, **kw):
+        calls.append((method, seed, total_runs))
+        runs = 100 + seed if method == "gradient" else total_runs
+        return {"target": target, "method": method, "seed": seed, "runs": runs}
+
+    monkeypatch.setattr(compare, "run_method", fake_run_method)
+    config = config_from_dict({**TINY, "targets": ["pid"]})
+    out = str(tmp_path)
+    compare.run_compare(config, out, (0, 1), log=lambda s: None)
+    assert calls == [
+        ("gradient", 0, None),
+        ("random", 0, 100),
+        ("cma", 0, 100),
+        ("gradient", 1, None),
+        ("random", 1, 101),
+        ("cma", 1, 101),
+    ]
+    calls.clear()
+    other_seed = config_from_dict({**TINY, "targets": ["pid", "adrc"], "seed": 1})
+    got = compare.run_compare(other_seed, out, (1,), log=lambda s: None)
+    # pid's seed-1 results are kept (the seed list and targets differ, nothing else): only
+    # adrc runs
+    assert calls == [("gradient", 1, None), ("random", 1, 101), ("cma", 1, 101)]
+    assert len(got["pid"]["gradient"]) == 1 and got["adrc"]["cma"][0]["target"] == "adrc"
+    calls.clear()
+    stale = tmp_path / "gradient_pid_seed0.json"
+    r = json.loads(stale.read_text())
+    stale.write_text(json.dumps({**r, "provenance": {**r["provenance"], "sources": "0" * 16}}))
+    assert compare.load_results(out, (0, 1), config)["pid"]["gradient"] == [
+        json.loads((tmp_path / "gradient_pid_seed1.json").read_text())
+    ]
+    lines = []
+    compare.run_compare(config, out, (0, 1), log=lines.append)
+    assert calls == [("gradient", 0, None), ("random", 0, 100), ("cma", 0, 100)]
+    assert any("made by other code" in s and "redoing" in s for s in lines)
+    assert len(compare.load_results(out, (0, 1), config)["pid"]["cma"]) == 2
 
 
 def test_a_worker_ignores_stop_signals_once_its_work_is_over(monkeypatch, tmp_path):

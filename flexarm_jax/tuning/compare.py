@@ -2,7 +2,8 @@
 
 For each target and seed the gradient pipeline runs first; random search and CMA-ES then get
 exactly its number of runs (to within one gain set's runs) and the same final pick and judge.
-Each (method, target, seed) result is written as JSON when done (a rerun skips finished ones),
+Each (method, target, seed) result is written as JSON when done (a rerun skips finished ones
+made with the same settings by the same code, and redoes the others),
 then ``docs/tuning_results.md`` (tables: median and range over seeds, runs, wall time) and
 ``docs/figures/tuning_*.png`` are written from all the results found.
 """
@@ -22,8 +23,11 @@ import numpy as np
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
 from .pipeline import METHODS, run_method
 from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_markdown
-from .run import result_name
+from .run import provenance, result_name, reusable
 from .targets import target_label
+
+# a compare result depends on the settings but the seed list, and on its own seed only
+_PER_SEED = ("targets", "seed")
 
 
 def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) -> dict:
@@ -33,31 +37,44 @@ def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) 
             grad = None
             for method in METHODS:
                 path = os.path.join(out_dir, result_name(target, method, seed))
+                r = None
                 if os.path.exists(path):
                     with open(path) as f:
                         r = json.load(f)
-                else:
+                    why = reusable(r, config, ignore=_PER_SEED)
+                    # a baseline is only as current as the pipeline run it was given
+                    if why is None and grad is not None and grad.get("redone"):
+                        why = "given the run count of a redone gradient pipeline"
+                    if why is not None:
+                        log(f"== {target} seed {seed}: {METHOD_LABELS[method]}: {why}; redoing")
+                        r = None
+                if r is None:
                     total = None if grad is None else grad["runs"]
                     log(f"== {target} seed {seed}: {METHOD_LABELS[method]}")
                     r = run_method(
                         config, target, method, seed=seed, mesh=mesh, log=log, total_runs=total
                     )
+                    r["settings"], r["provenance"] = config.to_dict(), provenance()
                     write_json_atomic(path, r)
+                    r = {**r, "redone": True}
                 if method == "gradient":
                     grad = r
-    return load_results(out_dir, seeds)
+    return load_results(out_dir, seeds, config)
 
 
-def load_results(out_dir: str, seeds=None) -> dict:
+def load_results(out_dir: str, seeds=None, config=None) -> dict:
     """{target: {method: [result per seed]}} of every finished result file (of ``seeds``
-    only, if given)."""
+    only, if given; with ``config``, only those made with its settings by this code)."""
     out: dict = {}
     for name in sorted(os.listdir(out_dir)):
         if name.endswith(".json") and "_seed" in name:
             with open(os.path.join(out_dir, name)) as f:
                 r = json.load(f)
-            if seeds is None or r["seed"] in seeds:
-                out.setdefault(r["target"], {}).setdefault(r["method"], []).append(r)
+            if seeds is not None and r["seed"] not in seeds:
+                continue
+            if config is not None and reusable(r, config, ignore=_PER_SEED) is not None:
+                continue
+            out.setdefault(r["target"], {}).setdefault(r["method"], []).append(r)
     return out
 
 

@@ -16,6 +16,9 @@ compiles, runs Python and runs the small float64 judge batches (latency, not ari
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
 import json
 import multiprocessing
 import os
@@ -78,41 +81,90 @@ def checkpoint_name(target: str) -> str:
     return f"checkpoint_{target}.json"
 
 
-def _same_settings(saved: dict | None, config: TuneConfig) -> bool:
+def _same_settings(saved: dict | None, config: TuneConfig, ignore=("targets",)) -> bool:
     """Whether settings saved with a result or checkpoint are ``config``'s, apart from the
     list of targets (one target's run does not depend on which others run)."""
     if not isinstance(saved, dict):
         return False
 
     def others(d):
-        return {k: v for k, v in d.items() if k != "targets"}
+        return {k: v for k, v in d.items() if k not in ignore}
 
     return others(saved) == others(config.to_dict())
 
 
+_VERSIONED = ("jax", "jaxlib", "numpy", "cma")  # libraries whose version can change a result
+
+
+@functools.lru_cache(maxsize=1)
+def provenance() -> dict:
+    """What made a result besides its settings: a hash of this package's Python sources and
+    the versions of the libraries that compute it. A result or checkpoint saved with another
+    provenance (other code, a local edit, another JAX) is not reused: the same settings need
+    not give the same numbers then."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # flexarm_jax/
+    digest = hashlib.sha256()
+    for dirpath, dirnames, files in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+        for name in sorted(f for f in files if f.endswith(".py")):
+            path = os.path.join(dirpath, name)
+            digest.update(os.path.relpath(path, root).encode() + b"\0")
+            with open(path, "rb") as f:
+                digest.update(f.read() + b"\0")
+    out = {"sources": digest.hexdigest()[:16]}
+    for lib in _VERSIONED:
+        try:
+            out[lib] = importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            out[lib] = None
+    return out
+
+
+def _provenance_change(saved) -> str | None:
+    """None if ``saved`` (a stored provenance) is this process's, else what differs."""
+    now = provenance()
+    if not isinstance(saved, dict):
+        return "no provenance stored (made before results recorded theirs)"
+    diff = [f"{k} {saved.get(k)} -> {v}" for k, v in now.items() if saved.get(k) != v]
+    return ", ".join(diff) if diff else None
+
+
+def reusable(saved: dict, config: TuneConfig, settings_key="settings", ignore=("targets",)):
+    """None if a stored result (or checkpoint) was made with ``config``'s settings by this
+    code, else why not (a short phrase for the log or an error)."""
+    if not _same_settings(saved.get(settings_key), config, ignore):
+        return "made with different settings"
+    change = _provenance_change(saved.get("provenance"))
+    return None if change is None else f"made by other code or libraries ({change})"
+
+
 def finished_result(config: TuneConfig, out_dir: str, target: str) -> dict | None:
-    """The result in ``out_dir`` of ``target`` made with these settings, or None."""
+    """The result in ``out_dir`` of ``target`` made with these settings by this code, or
+    None."""
     path = os.path.join(out_dir, result_name(target))
     if os.path.exists(path) and not os.path.exists(os.path.join(out_dir, checkpoint_name(target))):
         with open(path) as f:
             result = json.load(f)
-        if _same_settings(result.get("settings"), config):
+        if reusable(result, config) is None:
             return result
     return None
 
 
 def _load_checkpoint(config: TuneConfig, out_dir: str, target: str) -> dict | None:
     """The checkpoint of ``target`` in ``out_dir`` (None if there is none); ConfigError if
-    it was made with other settings."""
+    it was made with other settings or by other code."""
     path = os.path.join(out_dir, checkpoint_name(target))
     if not os.path.exists(path):
         return None
     with open(path) as f:
         saved = json.load(f)
-    if not _same_settings(saved.get("config"), config) or saved.get("target") != target:
+    why = reusable(saved, config, settings_key="config")
+    if why is None and saved.get("target") != target:
+        why = "made for another target"
+    if why is not None:
         raise ConfigError(
-            f"--resume: the checkpoint in {path} was made with different settings; "
-            "rerun without --resume, or with the same settings"
+            f"--resume: the checkpoint in {path} was {why}; "
+            "rerun without --resume, or with the same settings and code"
         )
     return saved
 
@@ -130,7 +182,7 @@ def tune_target(
     """The gradient pipeline on one target, checkpointed after every stage and step; writes
     and returns its result."""
     path = os.path.join(out_dir, checkpoint_name(target))
-    ckpt = {"config": config.to_dict(), "target": target, "state": {}}
+    ckpt = {"config": config.to_dict(), "provenance": provenance(), "target": target, "state": {}}
     saved = _load_checkpoint(config, out_dir, target) if resume else None
     if saved is not None:
         ckpt["state"] = saved["state"]
@@ -153,7 +205,7 @@ def tune_target(
         state=ckpt["state"],
         save=save,
     )
-    result["settings"] = config.to_dict()
+    result["settings"], result["provenance"] = config.to_dict(), provenance()
     write_json_atomic(os.path.join(out_dir, result_name(target)), result)
     if os.path.exists(path):
         os.remove(path)
