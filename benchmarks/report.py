@@ -16,7 +16,7 @@ LABELS = {
     "constant model": "simulate_batch(constant_model=True)",
     "sweep engine, gains traced": "sweep engine without O12 (gains traced per run)",
     "sweep engine": "sweep engine (constant model and gains, forward only, all devices)",
-    SCORED: "sweep engine, only iae and diverged (the tuner's metrics)",
+    SCORED: "sweep engine, only iae and diverged (the metrics the tuner reads)",
     "numba": "numba prange loop",
     "numpy": "NumPy loop",
 }
@@ -223,7 +223,8 @@ def targets(res):
         best = max(r[SCORED]["runs_per_s"] for r in fw)
         out.append(
             (
-                "the same, only iae and diverged (what the tuner reads): >= 30 000 runs/s",
+                "the same, only iae and diverged (the metrics the tuner reads; the tuner's own "
+                "batches trace their gains, so O12 is not theirs): >= 30 000 runs/s",
                 fmt(best),
                 best >= 3e4,
             )

@@ -253,11 +253,18 @@ def make_cases(
 
 # ------------------------------------------------------------------------------- the engine
 @lru_cache(maxsize=64)
-def _evaluator(config: SimConfig, mesh, model: Constant | None = None, metrics=None):
+def _evaluator(
+    config: SimConfig,
+    mesh,
+    model: Constant | None = None,
+    metrics=None,
+    gains_in_model: bool = False,
+):
     """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
-    with ``model``, one constant scenario and plant, and possibly gains):
-    ``fn(shared, (gains, mass))``, or ``fn(shared, mass)`` when ``model`` holds the gains;
-    with ``metrics``, only those `Metrics` fields (`simulate.batched_runs`)."""
+    with ``model``, one constant (scenario, plant), or with ``gains_in_model`` one constant
+    (scenario, plant, gains)): ``fn(shared, (gains, mass))``, or ``fn(shared, mass)`` when
+    the model holds the gains; with ``metrics``, only those `Metrics` fields
+    (`simulate.batched_runs`)."""
     # no gradients, no traces: the state need not be frozen after a divergence
     config = dataclasses.replace(config, forward_only=True)
 
@@ -265,15 +272,10 @@ def _evaluator(config: SimConfig, mesh, model: Constant | None = None, metrics=N
         if model is None:
             controller, scenario, plant = shared
             gains, mass = row
-            return controller, gains, scenario, mass, plant
-        # scenario and plant (O4), and unswept gains (O12), compiled in as constants: XLA
-        # folds the arithmetic on them (faster, equal to rounding)
-        (controller,), constants = shared, model.value()
-        if len(constants) == 3:
-            scenario, plant, gains = constants
-            mass = row
-        else:
-            (scenario, plant), (gains, mass) = constants, row
+        elif gains_in_model:  # O12: the unswept gains compiled in as well
+            (controller,), (scenario, plant, gains), mass = shared, model.value(), row
+        else:  # scenario and plant compiled in as constants (O4: faster, equal to rounding)
+            (controller,), (scenario, plant), (gains, mass) = shared, model.value(), row
         return controller, gains, scenario, mass, plant
 
     return batched_runs(assemble, config, mesh, metrics=metrics)
@@ -311,10 +313,12 @@ def _evaluate_case(
     model = None
     if CONSTANT_MODEL and CONSTANT_GAINS and gains_shared:
         model = Constant.of((case.scenario, case.plant, case.gains))
+        if model is not None:  # the gains as floats, as the traced path has them
+            model = Constant((case.scenario, case.plant, jax.tree.map(float, case.gains)))
     constant_gains = model is not None  # None: something is being traced
     if CONSTANT_MODEL and model is None:
         model = Constant.of((case.scenario, case.plant))
-    evaluator = _evaluator(case.config, mesh, model, metrics)
+    evaluator = _evaluator(case.config, mesh, model, metrics, constant_gains)
     traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
     shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
     out: dict[str, np.ndarray] = {}

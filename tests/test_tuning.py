@@ -699,11 +699,11 @@ def test_compare_redoes_stale_results_and_the_baselines_given_their_runs(monkeyp
     its run count); the page reads only current results."""
     from flexarm_jax.tuning import compare
 
-    calls = []
+    calls, bump = [], {"runs": 0}
 
     def fake_run_method(config, target, method, seed, total_runs=None, **kw):
         calls.append((method, seed, total_runs))
-        runs = 100 + seed if method == "gradient" else total_runs
+        runs = 100 + seed + bump["runs"] if method == "gradient" else total_runs
         return {"target": target, "method": method, "seed": seed, "runs": runs}
 
     monkeypatch.setattr(compare, "run_method", fake_run_method)
@@ -726,17 +726,46 @@ def test_compare_redoes_stale_results_and_the_baselines_given_their_runs(monkeyp
     assert calls == [("gradient", 1, None), ("random", 1, 101), ("cma", 1, 101)]
     assert len(got["pid"]["gradient"]) == 1 and got["adrc"]["cma"][0]["target"] == "adrc"
     calls.clear()
-    stale = tmp_path / "gradient_pid_seed0.json"
-    r = json.loads(stale.read_text())
-    stale.write_text(json.dumps({**r, "provenance": {**r["provenance"], "sources": "0" * 16}}))
+
+    def make_stale(seed):
+        stale = tmp_path / f"gradient_pid_seed{seed}.json"
+        r = json.loads(stale.read_text())
+        stale.write_text(json.dumps({**r, "provenance": {**r["provenance"], "sources": "0" * 16}}))
+
+    make_stale(0)
     assert compare.load_results(out, (0, 1), config)["pid"]["gradient"] == [
         json.loads((tmp_path / "gradient_pid_seed1.json").read_text())
     ]
-    lines = []
+    lines, bump["runs"] = [], 5  # the redone pipeline uses other runs: its baselines follow
     compare.run_compare(config, out, (0, 1), log=lines.append)
-    assert calls == [("gradient", 0, None), ("random", 0, 100), ("cma", 0, 100)]
+    assert calls == [("gradient", 0, None), ("random", 0, 105), ("cma", 0, 105)]
     assert any("made by other code" in s and "redoing" in s for s in lines)
+    assert any("given 100 runs, the gradient pipeline used 105; redoing" in s for s in lines)
     assert len(compare.load_results(out, (0, 1), config)["pid"]["cma"]) == 2
+    calls.clear()
+    make_stale(1)
+    bump["runs"] = 0  # redone with the same runs: its baselines stand
+    compare.run_compare(config, out, (0, 1), log=lambda s: None)
+    assert calls == [("gradient", 1, None)]
+
+
+def test_the_sources_hash_follows_the_python_files_only(tmp_path):
+    from flexarm_jax.tuning.run import sources_hash
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    first = sources_hash(str(tmp_path))
+    assert len(first) == 16 and sources_hash(str(tmp_path)) == first
+    (tmp_path / "__pycache__").mkdir()
+    (tmp_path / "__pycache__" / "a.cpython-311.pyc").write_bytes(b"\0\1")
+    (tmp_path / "notes.txt").write_text("not code")
+    assert sources_hash(str(tmp_path)) == first
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")  # an edit
+    edited = sources_hash(str(tmp_path))
+    assert edited != first
+    (tmp_path / "sub" / "b.py").rename(tmp_path / "sub" / "c.py")  # a rename
+    assert sources_hash(str(tmp_path)) not in (first, edited)
 
 
 def test_a_worker_ignores_stop_signals_once_its_work_is_over(monkeypatch, tmp_path):

@@ -3,7 +3,8 @@
 For each target and seed the gradient pipeline runs first; random search and CMA-ES then get
 exactly its number of runs (to within one gain set's runs) and the same final pick and judge.
 Each (method, target, seed) result is written as JSON when done (a rerun skips finished ones
-made with the same settings by the same code, and redoes the others),
+made with the same settings by the same code, and the baselines given the pipeline's current
+run count; it redoes the others),
 then ``docs/tuning_results.md`` (tables: median and range over seeds, runs, wall time) and
 ``docs/figures/tuning_*.png`` are written from all the results found.
 """
@@ -32,31 +33,33 @@ _PER_SEED = ("targets", "seed")
 
 def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) -> dict:
     os.makedirs(out_dir, exist_ok=True)
+    made_by = provenance()  # the code as it is now, before any work
     for target in config.targets:
         for seed in seeds:
             grad = None
             for method in METHODS:
                 path = os.path.join(out_dir, result_name(target, method, seed))
+                total = None if grad is None else grad["runs"]
                 r = None
                 if os.path.exists(path):
                     with open(path) as f:
                         r = json.load(f)
                     why = reusable(r, config, ignore=_PER_SEED)
-                    # a baseline is only as current as the pipeline run it was given
-                    if why is None and grad is not None and grad.get("redone"):
-                        why = "given the run count of a redone gradient pipeline"
+                    # a baseline gets the pipeline's runs: it is stale if that count changed
+                    if why is None and total is not None and r.get("given_runs") != total:
+                        why = (
+                            f"given {r.get('given_runs')} runs, the gradient pipeline used {total}"
+                        )
                     if why is not None:
                         log(f"== {target} seed {seed}: {METHOD_LABELS[method]}: {why}; redoing")
                         r = None
                 if r is None:
-                    total = None if grad is None else grad["runs"]
                     log(f"== {target} seed {seed}: {METHOD_LABELS[method]}")
                     r = run_method(
                         config, target, method, seed=seed, mesh=mesh, log=log, total_runs=total
                     )
-                    r["settings"], r["provenance"] = config.to_dict(), provenance()
+                    r.update(settings=config.to_dict(), provenance=made_by, given_runs=total)
                     write_json_atomic(path, r)
-                    r = {**r, "redone": True}
                 if method == "gradient":
                     grad = r
     return load_results(out_dir, seeds, config)

@@ -22,6 +22,7 @@ import importlib.metadata
 import json
 import multiprocessing
 import os
+import pathlib
 import signal
 import sys
 import time
@@ -96,22 +97,27 @@ def _same_settings(saved: dict | None, config: TuneConfig, ignore=("targets",)) 
 _VERSIONED = ("jax", "jaxlib", "numpy", "cma")  # libraries whose version can change a result
 
 
+def sources_hash(root: str) -> str:
+    """sha256 (16 hex digits) of the ``.py`` files under ``root``: their paths (relative,
+    with ``/``) and contents, in sorted order; nothing else (``__pycache__``, data) counts."""
+    digest = hashlib.sha256()
+    for dirpath, dirnames, files in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+        for name in sorted(f for f in files if f.endswith(".py")):
+            path = os.path.join(dirpath, name)
+            digest.update(pathlib.Path(os.path.relpath(path, root)).as_posix().encode() + b"\0")
+            with open(path, "rb") as f:
+                digest.update(f.read() + b"\0")
+    return digest.hexdigest()[:16]
+
+
 @functools.lru_cache(maxsize=1)
 def provenance() -> dict:
     """What made a result besides its settings: a hash of this package's Python sources and
     the versions of the libraries that compute it. A result or checkpoint saved with another
     provenance (other code, a local edit, another JAX) is not reused: the same settings need
     not give the same numbers then."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # flexarm_jax/
-    digest = hashlib.sha256()
-    for dirpath, dirnames, files in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
-        for name in sorted(f for f in files if f.endswith(".py")):
-            path = os.path.join(dirpath, name)
-            digest.update(os.path.relpath(path, root).encode() + b"\0")
-            with open(path, "rb") as f:
-                digest.update(f.read() + b"\0")
-    out = {"sources": digest.hexdigest()[:16]}
+    out = {"sources": sources_hash(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))}
     for lib in _VERSIONED:
         try:
             out[lib] = importlib.metadata.version(lib)
@@ -138,16 +144,22 @@ def reusable(saved: dict, config: TuneConfig, settings_key="settings", ignore=("
     return None if change is None else f"made by other code or libraries ({change})"
 
 
+def _finished(config: TuneConfig, out_dir: str, target: str):
+    """(the result in ``out_dir`` of ``target`` made with these settings by this code, or
+    None; why a result file there is not that, or None)."""
+    path = os.path.join(out_dir, result_name(target))
+    if not os.path.exists(path) or os.path.exists(os.path.join(out_dir, checkpoint_name(target))):
+        return None, None
+    with open(path) as f:
+        result = json.load(f)
+    why = reusable(result, config)
+    return (result, None) if why is None else (None, why)
+
+
 def finished_result(config: TuneConfig, out_dir: str, target: str) -> dict | None:
     """The result in ``out_dir`` of ``target`` made with these settings by this code, or
     None."""
-    path = os.path.join(out_dir, result_name(target))
-    if os.path.exists(path) and not os.path.exists(os.path.join(out_dir, checkpoint_name(target))):
-        with open(path) as f:
-            result = json.load(f)
-        if reusable(result, config) is None:
-            return result
-    return None
+    return _finished(config, out_dir, target)[0]
 
 
 def _load_checkpoint(config: TuneConfig, out_dir: str, target: str) -> dict | None:
@@ -230,13 +242,17 @@ def run_tuning(
     os.makedirs(out_dir, exist_ok=True)
     if resume and os.path.exists(os.path.join(out_dir, "checkpoint.json")):
         log(f"note: {out_dir}/checkpoint.json is of an older version and is not resumed from")
+    provenance()  # of the code as it is now, before any work (a later edit is not this run's)
     results, todo = {}, []
     for target in dict.fromkeys(config.targets):
-        done = finished_result(config, out_dir, target) if resume else None
+        done, why = _finished(config, out_dir, target) if resume else (None, None)
+        path = os.path.join(out_dir, result_name(target))
         if done is not None:
-            log(f"[{target}] done (from {os.path.join(out_dir, result_name(target))})")
+            log(f"[{target}] done (from {path})")
             results[target] = done
         else:
+            if why is not None:
+                log(f"[{target}] {path} was {why}: tuning it again")
             if resume:
                 _load_checkpoint(config, out_dir, target)  # a bad one fails here, before work
             todo.append(target)
