@@ -4,10 +4,12 @@ how low the judge can go (`flexarm_jax.tuning.optimum`); writes docs/tuning_opti
 
 Start 0 polishes the tuner's pick (``--picks``, default results/tune from ``make tune``) under
 the judge; the other starts come from random points of the box. Each finished target is saved
-in ``--out`` (a rerun skips it; delete the folder to start over).
+in ``--out`` (a rerun skips it if made with the same settings, given gains and code, see
+`flexarm_jax.tuning.run.provenance`; delete the folder to start over).
 """
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -39,6 +41,7 @@ def main(argv=None) -> int:
         optimum_markdown,
         write_page,
     )
+    from flexarm_jax.tuning.run import provenance
 
     over = {"targets": args.target} if args.target else {}
     if args.duration is not None:
@@ -62,14 +65,32 @@ def main(argv=None) -> int:
                 pick = json.load(f)
             x0 = config.gains[target].encode(pick["gains"])
         path = os.path.join(args.out, f"optimum_{target}.json")
+        # what the result depends on: reused only if all of it is the same (as JSON reads back)
+        made_with = {
+            "settings": {k: v for k, v in config.to_dict().items() if k != "targets"},
+            "optimum": dataclasses.asdict(settings),
+            "given": None if x0 is None else [float(v) for v in x0],
+            "provenance": provenance(),
+        }
+        made_with = json.loads(json.dumps(made_with))
+        res = None
         if os.path.exists(path):
             with open(path) as f:
                 res = json.load(f)
-            print(f"[{target}] done (from {path})", flush=True)
-        else:
+            if res.get("made_with") == made_with:
+                print(f"[{target}] done (from {path})", flush=True)
+            else:
+                print(
+                    f"[{target}] {path} was made with other settings, given gains or code: "
+                    "running it again",
+                    flush=True,
+                )
+                res = None
+        if res is None:
             res = judge_optimum(
                 config, target, settings, x0=x0, mesh=mesh, log=lambda s: print(s, flush=True)
             )
+            res["made_with"] = made_with
             write_json_atomic(path, res)
         results.append(res)
     body = [

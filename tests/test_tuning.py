@@ -1060,6 +1060,14 @@ def test_judge_optimum_script_writes_its_page(tmp_path):
     assert "| PID | given gains |" in page and "--generations 1" in page
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "done (from" in again.stdout
+    # a result made by other code (or with other settings or given gains) is not reused
+    made = res["made_with"]
+    stale = {**res, "made_with": {**made, "provenance": {**made["provenance"], "jax": "0.0.1"}}}
+    (out / "optimum_pid.json").write_text(json.dumps(stale))
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0 and "done (from" not in rerun.stdout, rerun.stdout
+    assert "was made with other settings, given gains or code: running it again" in rerun.stdout
+    assert json.loads((out / "optimum_pid.json").read_text())["made_with"] == made
     bad = subprocess.run([*cmd[:2], "--starts", "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "optimum starts must be an integer >= 1" in bad.stderr
 
