@@ -84,7 +84,8 @@ def checkpoint_name(target: str) -> str:
 
 def _same_settings(saved: dict | None, config: TuneConfig, ignore=("targets",)) -> bool:
     """Whether settings saved with a result or checkpoint are ``config``'s, apart from the
-    list of targets (one target's run does not depend on which others run)."""
+    keys in ``ignore``: the list of targets (one target's run does not depend on which others
+    run) and, for a compare result, the seed (each result file is of one seed)."""
     if not isinstance(saved, dict):
         return False
 
