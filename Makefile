@@ -57,7 +57,7 @@ tune-optimum: $(STAMP)
 	$(PY) optimize/judge_optimum.py
 
 tune-grid: $(STAMP)
-	$(PY) optimize/judge_grid.py --points 21 --half-width 1.0
+	$(PY) optimize/judge_grid.py --points 21 --half-width 1.0 --box 41 --basin-points 21 --below 0.039
 
 tune-rig: $(STAMP)
 	$(PY) optimize/tune_gains.py --config optimize/rig.toml --out results/tune-rig

@@ -38,13 +38,28 @@ def main(argv=None) -> int:
     p.add_argument("--levels", type=int, default=2, help="each one step of the last (2)")
     p.add_argument("--optimum", default="results/tune-optimum", help="optimum_<target>.json")
     p.add_argument("--picks", default="results/tune", help="folder of tuned_<target>.json")
+    p.add_argument("--box", type=int, default=0, help="also a grid over the whole box (0: no)")
+    p.add_argument("--basins", type=int, default=4, help="box grid: basins gridded finer (4)")
+    p.add_argument("--basin-points", type=int, default=11, help="per gain in a basin (11)")
+    p.add_argument("--below", type=float, default=None, help="box grid: count points <= this")
+    p.add_argument(
+        "--knife-edge", type=int, default=16, help="box grid: the judged points <= below checked"
+    )
     p.add_argument("--doc", default="docs/tuning_grid.md")
     args = p.parse_args(argv)
     use_all_cores()
 
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.optimum import grid_check, grid_markdown, write_page
+    from flexarm_jax.tuning.optimum import (
+        box_bound,
+        box_markdown,
+        grid_check,
+        grid_markdown,
+        knife_edge,
+        knife_edge_markdown,
+        write_page,
+    )
     from flexarm_jax.tuning.pipeline import Context
 
     try:
@@ -75,6 +90,54 @@ def main(argv=None) -> int:
             )
         named = {k: v for k, v in ctx.space.gains_dict(centre).items() if k in ctx.space.free}
         parts += [f"Centre: {source}.", "", grid_markdown(target, named, levels), ""]
+        if args.box:
+            try:
+                box = box_bound(
+                    ctx,
+                    points=args.box,
+                    below=args.below,
+                    basins=args.basins,
+                    basin_points=args.basin_points,
+                    log=lambda s: print(s, flush=True),
+                )
+            except ValueError as exc:
+                print(f"judge_grid.py: error: {exc}", file=sys.stderr)
+                return 2
+            print(f"[{target}] whole box: lowest {box['lowest']:.6g}", flush=True)
+            parts += [box_markdown(target, box), ""]
+            sets = box["judged_below_sets"][: args.knife_edge]
+            if sets:
+                # the tuner's pick as the last row, when there is one: the margin's choice
+                pick = os.path.join(args.picks, f"tuned_{target}.json")
+                if os.path.exists(pick):
+                    with open(pick) as f:
+                        tuned = json.load(f)
+                    if "judge" in tuned:
+                        theta = ctx.space.encode(tuned["gains"])
+                        sets.append({"score": tuned["judge"]["score"], "theta": theta, "pick": 1})
+                rows = knife_edge(ctx, [s["theta"] for s in sets])
+                for r, s in zip(rows, sets, strict=True):
+                    r["score"], r["label"] = s["score"], "the tuner's pick: " if "pick" in s else ""
+                spread = 100 * config.margin.spread
+                n = config.judge.sensitivity_samples
+                parts += [
+                    f"How the {len(rows)} lowest of them fare when the model or the plant moves"
+                    " a little (`optimum.knife_edge`): the benchmark in float32 at the judge's"
+                    " first substep count, in float64 at S = 20 and 10, and as the margin score"
+                    f" runs it (float32, S = {config.margin.substeps}); the margin score's"
+                    f" jittered plant copies (mass, c, J and Coulomb friction within +-{spread:g}"
+                    f" %) of run seeds 0-{rows[0]['copy_seeds'] - 1} at the judge's first count"
+                    " in float64; for how many of those seeds the margin score itself passes"
+                    " the gain set (no diverged run: the tuner could rank it);"
+                    f" and {n} gain sets with every free log-gain off by"
+                    f" N(0, {rows[0]['gain_error']:g}^2), judged without the grid."
+                    + (
+                        f" The last row is the tuner's pick ({pick})." if "pick" in sets[-1] else ""
+                    ),
+                    "",
+                    knife_edge_markdown(ctx.space, rows),
+                    "",
+                ]
     body = [
         f"Every point of a grid of {args.points} values per free log-gain, {args.half_width:g}"
         " either side of the centre (clipped to the box), runs the benchmark at the judge's"
@@ -84,6 +147,22 @@ def main(argv=None) -> int:
         " score from below. The best few are then judged in full. Each next level is a grid"
         " one step of the previous wide around its best judged point.",
         "",
+        *(
+            [
+                "With `--box N`, a grid of N points per free log-gain spanning the whole"
+                " tuning box follows, searched by branch and bound (`optimum.box_bound`):"
+                " every point runs the varying-mass run alone at the judge's first substep"
+                " count, whose IAE bounds its worst IAE from below, and the points get the"
+                " other runs in increasing order of that bound until it reaches the lowest"
+                " worst IAE found; so the lowest and the count of points under a value are"
+                " the grid's exact ones. Then the best few distinct basins within 1.5x of"
+                " that lowest are gridded finer, one box step either side. A grid bounds its"
+                " points only: between them, the judged score can be lower.",
+                "",
+            ]
+            if args.box
+            else []
+        ),
         *parts,
     ]
     title = "A full grid around the lowest judged gains"

@@ -1103,3 +1103,63 @@ def test_grid_check_bounds_the_judged_scores_of_its_points(tmp_path):
     assert level["lower_bound"] == pytest.approx(worst_score(m).min(), rel=1e-12)
     bad = subprocess.run([*cmd[:4], "--points", "1"], capture_output=True, text=True)
     assert bad.returncode == 2 and "grid needs points >= 2" in bad.stderr
+
+
+def test_box_bound_finds_the_grids_exact_minimum_while_pruning(tmp_path):
+    """`optimum.box_bound` (`make tune-grid --box N`): its branch and bound runs only part of
+    the box grid in full, yet its lowest worst IAE and the count of points under a value are
+    those of running every point on every run; the page's table is written by the script."""
+    from flexarm_jax.tuning.optimum import _grid_minimum, box_bound
+
+    cfg, picks = _tiny_judge_files(tmp_path, {"kp": 30.0, "ki": 20.0})
+    config = load_config(str(cfg), {"targets": ["pid"]})
+    ctx = pipeline.Context(config, "pid", 0, None, lambda s: None)
+    sp, model = ctx.space, Model(substeps=4, x64=True, vmax=10.0)
+    axes = [np.linspace(lo, hi, 4) for lo, hi in zip(sp.log_lower, sp.log_upper, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, sp.dim)
+    full = worst_score(evaluate(sp, grid, ctx.cases, model, duration=2.5))
+    # bounded by tracking at 4 m0 (a weak bound here: 4 points must be run in full), and by
+    # the varying-mass run (the default)
+    for first in (ctx.cases[1:2], None):
+        lower, worst, done = _grid_minimum(ctx, grid, model, Budget(), chunk=1, first=first)
+        assert done < len(grid)  # pruned: not every point was run in full
+        assert worst.min() == pytest.approx(full.min(), rel=1e-12)
+        run = np.isfinite(worst)
+        assert np.allclose(worst[run], full[run], rtol=1e-12)
+        assert np.all(lower <= full + 1e-12)  # the bounding run's IAE is at most the worst
+        assert np.all(lower[~run] >= full.min())  # no pruned point could be the lowest
+        assert np.all(run[lower < full.min()])  # and every point that could was run in full
+    below = float(np.sort(full)[2])
+    r = box_bound(ctx, points=4, below=below, basins=1, basin_points=2, log=lambda s: None)
+    assert r["box_lowest"] == pytest.approx(full.min(), rel=1e-12) and r["points"] == 64
+    assert r["n_below"] >= int(np.sum(full <= below)) and r["lowest"] <= r["box_lowest"]
+    # the judge takes the worse over S = 4 and 8 (and the grid): never below the S = 4 lowest
+    assert r["score"] >= r["lowest"] - 1e-12 and r["judged_below"] <= r["judged_passed"]
+    assert r["judged"] >= min(r["n_below"], r["judged_max"])
+    # knife_edge: a passing gain set on copies that equal the plant (spread 0) and under a
+    # negligible gain error passes everywhere; gains far past the stability edge fail all
+    from flexarm_jax.tuning.optimum import knife_edge
+
+    flat = load_config(str(cfg), {"targets": ["pid"], "margin": {"spread": 0.0}})
+    ctx0 = pipeline.Context(flat, "pid", 0, None, lambda s: None)
+    judged = judge(sp, grid, ctx.cases, config.judge, budget=Budget(), **ctx.kw)
+    ok = next(j for j in judged if j["passed"])
+    bad = sp.encode({"kp": 200.0, "ki": 500.0, "kd": 1e-3})
+    a, b = knife_edge(ctx0, [ok["theta"], bad], copy_seeds=2, gain_error=1e-9)
+    assert a["copy_seeds_diverged"] == 0 and a["gain_error_failed"] == 0.0
+    assert all(b["models"].values()) and b["copy_seeds_diverged"] == 2
+    assert b["gain_error_failed"] == 1.0 and b["margin_passed_seeds"] == 0
+    doc = tmp_path / "grid.md"
+    pick = {"gains": {"kp": 30.0, "ki": 20.0, "kd": 0.26}, "judge": {"score": 0.5}}
+    (picks / "tuned_pid.json").write_text(json.dumps(pick))
+    cmd = [sys.executable, os.path.join(ROOT, "optimize", "judge_grid.py"), "--config", str(cfg)]
+    cmd += ["--points", "2", "--half-width", "0.1", "--levels", "1", "--picks", str(picks)]
+    cmd += ["--optimum", str(tmp_path / "none"), "--doc", str(doc), "--box", "3"]
+    cmd += ["--basins", "1", "--basin-points", "2", "--below", "1", "--knife-edge", "2"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    page = doc.read_text()
+    assert "| whole box | - | - | 27 |" in page and "at most 1 at S = 4: **" in page
+    assert "| diverges at S = 4, float32 | diverges at S = 20, float64 |" in page
+    assert "| the tuner's pick: kp = 30, ki = 20, kd = 0.26 | 0.5 |" in page
+    assert "diverges at S = 10, float32 | copy seeds diverging (of 6) | seeds whose" in page

@@ -34,9 +34,12 @@ from .evaluate import (
     Model,
     distinct_best,
     evaluate,
+    jittered_cases,
     worst_score,
 )
-from .judge import judge, judge_runs
+from .judge import gain_sensitivity, judge, judge_runs
+from .margin import MarginObjective
+from .screen import hard_cases
 from .targets import target_label
 
 
@@ -236,6 +239,243 @@ def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, 
         )
         c, hw = space.encode(pick["gains"]), 2 * hw / (points - 1)
     return out
+
+
+def _grid_minimum(ctx, grid, model, budget, batch=8192, chunk=1024, first=None, log=None):
+    """Branch and bound over the gain sets ``grid`` (theta rows): every one first runs the
+    varying-mass run alone, whose IAE bounds its worst IAE from below; then, in increasing
+    order of that bound, the other benchmark runs, until the bound reaches the lowest worst
+    IAE found. Returns (lower bound per point, worst IAE per point (inf where pruned), how
+    many were run in full). The minimum of the worst IAE is the grid's exact one, and so is
+    the set of points below any value under it (``chunk``: points run in full per call;
+    ``first``: the bounding runs instead, a tuple of benchmark cases)."""
+    first = first or hard_cases(ctx.cases, "varying-mass")[:1]
+    rest = tuple(c for c in ctx.cases if c not in first)
+    kw = {"duration": ctx.kw["duration"], "mesh": ctx.kw["mesh"], "metrics": SCORE_METRICS}
+    kw |= {"budget": budget, "stage": "box"}
+    t0, lower = time.perf_counter(), np.empty(len(grid))
+    for i in range(0, len(grid), batch):
+        lower[i : i + batch] = worst_score(
+            evaluate(ctx.space, grid[i : i + batch], first, model, **kw)
+        )
+        if log:
+            n = min(i + batch, len(grid))
+            log(
+                f"[{ctx.target}] box grid: {n}/{len(grid)} points, {time.perf_counter() - t0:.0f} s"
+            )
+    order = np.argsort(lower, kind="stable")
+    worst, best, done = np.full(len(grid), np.inf), np.inf, 0
+    while done < len(order) and lower[order[done]] < best:
+        idx = order[done : done + chunk]
+        m = evaluate(ctx.space, grid[idx], rest, model, **kw) if rest else None
+        worst[idx] = lower[idx] if m is None else np.maximum(lower[idx], worst_score(m))
+        best, done = min(best, float(worst[idx].min())), done + len(idx)
+    return lower, worst, done
+
+
+def box_bound(
+    ctx,
+    *,
+    points: int,
+    below=None,
+    basins=4,
+    basin_ratio=1.5,
+    basin_points=11,
+    judged=64,
+    log=print,
+) -> dict:
+    """The lowest worst IAE over the whole log-gain box, on grids at the judge's first
+    substep count (float64, exact laws; `_grid_minimum`, exact on each grid): first
+    ``points`` per free gain over the box; then, around each of the ``basins`` best grid
+    points at least two steps apart whose worst IAE is within ``basin_ratio`` of the lowest,
+    ``basin_points`` per gain one box step either side. Counts the points at most ``below``;
+    judges in full (grid included) the lowest point of every grid and the ``judged`` lowest
+    of those at most ``below``, and counts how many of those pass the judge."""
+    space, cfg = ctx.space, ctx.config.judge
+    if points < 2 or points**space.dim > 10**7 or basin_points < 2:
+        raise ValueError(f"box grid needs 2 <= points, points^dim <= 10^7; got {points}")
+    model = Model(substeps=cfg.substeps[0], x64=True, vmax=ctx.kw["vmax"])
+    axes = [
+        np.linspace(lo, hi, points) for lo, hi in zip(space.log_lower, space.log_upper, strict=True)
+    ]
+    step = np.array([a[1] - a[0] for a in axes])
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, space.dim)
+    budget, t0 = Budget(), time.perf_counter()
+    lower, worst, done = _grid_minimum(ctx, grid, model, budget, log=log)
+    box_min = float(worst.min())
+    limit = -np.inf if below is None else below
+    n_below = int(np.sum(worst <= limit))
+    close = np.nonzero(worst <= basin_ratio * box_min)[0]
+    centres = close[distinct_best(grid[close] / step, worst[close], basins, 2.0)]
+    found = [(box_min, grid[int(np.argmin(worst))])]
+    under = [(float(worst[i]), grid[i]) for i in np.nonzero(worst <= limit)[0]]
+    basin_rows = []
+    for c in centres:
+        ax = [np.linspace(-h, h, basin_points) for h in step]
+        local = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, space.dim)
+        local = np.unique(space.clip(grid[c] + local), axis=0)
+        _, w, d = _grid_minimum(ctx, local, model, budget)
+        n_below += int(np.sum(w <= limit))
+        k = int(np.argmin(w))
+        found.append((float(w[k]), local[k]))
+        under += [(float(w[i]), local[i]) for i in np.nonzero(w <= limit)[0]]
+        basin_rows.append(
+            {
+                "centre": {k: v for k, v in space.gains_dict(grid[c]).items() if k in space.free},
+                "centre_worst": float(worst[c]),
+                "points": len(local),
+                "fully_run": int(d),
+                "lowest": float(w[k]),
+            }
+        )
+        log(f"[{ctx.target}] basin {len(basin_rows)}: {worst[c]:.5g} -> {w[k]:.5g}")
+    lowest = min(f[0] for f in found)
+    # each grid's lowest, then the ``judged`` lowest under ``below`` (each gain set once)
+    chosen = {}
+    for _, t in found + sorted(under, key=lambda f: f[0])[:judged]:
+        chosen.setdefault(tuple(t), t)
+    res = judge(space, np.array(list(chosen.values())), ctx.cases, cfg, budget=budget, **ctx.kw)
+    pick = min(res, key=lambda j: j["score"])
+    good = sorted((j for j in res if j["passed"] and j["score"] <= limit), key=lambda j: j["score"])
+    passed_below = len(good)
+    return {
+        "points": len(grid),
+        "per_gain": points,
+        "step": step.tolist(),
+        "substeps": cfg.substeps[0],
+        "passing_first": int(np.sum(lower < DIVERGED_PENALTY)),
+        "fully_run": int(done),
+        "box_lowest": box_min,
+        "basins": basin_rows,
+        "basin_step": (2 * step / (basin_points - 1)).tolist(),
+        "lowest": lowest,
+        "below": below,
+        "n_below": None if below is None else n_below,
+        "judged": len(res),
+        "judged_max": judged,
+        "judged_passed": sum(j["passed"] for j in res),
+        "judged_below": None if below is None else int(passed_below),
+        "judged_below_sets": [{"score": j["score"], "theta": list(j["theta"])} for j in good],
+        "score": pick["score"],
+        "passed": pick["passed"],
+        "gains": pick["gains"],
+        "runs": budget.total,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def knife_edge(ctx, thetas, *, copy_seeds: int = 6, gain_error: float = 0.003) -> list[dict]:
+    """How gain sets (theta rows) that pass the judge fare when the model or the plant moves a
+    little. Per gain set, whether the benchmark diverges: in float32 at the judge's first
+    substep count, in float64 at S = 20 and S = 10, and as the margin score runs it (float32
+    at ``[margin] substeps``); on how many of ``copy_seeds`` run seeds' jittered plant copies
+    (the margin score's copies: mass, c, J, Coulomb friction within +-``[margin] spread``)
+    it diverges, at the judge's first count in float64; for how many of those seeds the
+    margin score passes it (no diverged run: the tuner could rank it); and
+    the fraction of gain sets whose free log-gains are off by N(0, ``gain_error``^2) that fail
+    the judge (`judge.gain_sensitivity`, without the grid)."""
+    cfg, kw0 = ctx.config, ctx.kw
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    first = cfg.judge.substeps[0]
+    kw = {"duration": kw0["duration"], "mesh": kw0["mesh"], "metrics": SCORE_METRICS}
+    out = [{"theta": list(map(float, t)), "models": {}} for t in thetas]
+    for s, x64 in ((first, False), (20, True), (10, True), (cfg.margin.substeps, False)):
+        m = evaluate(
+            ctx.space, thetas, ctx.cases, Model(substeps=s, x64=x64, vmax=kw0["vmax"]), **kw
+        )
+        for o, d in zip(out, m.diverged.any(axis=1), strict=True):
+            o["models"][f"S = {s}, {'float64' if x64 else 'float32'}"] = bool(d)
+    mc = cfg.margin
+    copies = sum(
+        (jittered_cases(ctx.cases, mc.copies, mc.spread, k) for k in range(copy_seeds)), ()
+    )
+    m = evaluate(ctx.space, thetas, copies, Model(substeps=first, x64=True, vmax=kw0["vmax"]), **kw)
+    per_seed = m.diverged.reshape(len(thetas), copy_seeds, -1).any(axis=2)
+    # the margin score each of those run seeds gives them (the tuner's ranking, `margin.py`)
+    margin_ok = np.zeros(len(thetas), int)
+    for k in range(copy_seeds):
+        score = MarginObjective(
+            ctx.space, ctx.cases, mc, judge_substeps=cfg.judge.substeps, seed=k, **kw0
+        )(thetas, Budget(), "knife-edge")
+        margin_ok += score < DIVERGED_PENALTY
+    sens_cfg = dataclasses.replace(cfg.judge, sensitivity=(gain_error,))
+    for i, o in enumerate(out):
+        o["copy_seeds"], o["copy_seeds_diverged"] = copy_seeds, int(per_seed[i].sum())
+        o["margin_passed_seeds"] = int(margin_ok[i])
+        (sens,) = gain_sensitivity(ctx.space, thetas[i], ctx.cases, sens_cfg, seed=0, **kw0)
+        o["gain_error"], o["gain_error_failed"] = gain_error, sens["diverged_fraction"]
+    return out
+
+
+def knife_edge_markdown(space, rows: list[dict]) -> str:
+    """The table of `knife_edge` (scores from ``rows[i]["score"]``)."""
+    if not rows:
+        return ""
+    models = list(rows[0]["models"])
+    head = " | ".join(f"diverges at {m}" for m in models)
+    r0 = rows[0]
+    lines = [
+        f"| gains | judged worst IAE | {head} | copy seeds diverging (of {r0['copy_seeds']}) | "
+        f"seeds whose margin score passes it | gain errors {100 * r0['gain_error']:g} %: "
+        "failing |",
+        "|---|---|" + "---|" * len(models) + "---|---|---|",
+    ]
+    for r in rows:
+        g = ", ".join(
+            f"{k} = {v:.4g}"
+            for k, v in space.gains_dict(np.array(r["theta"])).items()
+            if k in space.free
+        )
+        yes = " | ".join("yes" if r["models"][m] else "no" for m in models)
+        lines.append(
+            f"| {r.get('label', '')}{g} | {r['score']:.5g} | {yes} | {r['copy_seeds_diverged']} | "
+            f"{r['margin_passed_seeds']} | {100 * r['gain_error_failed']:.0f} % |"
+        )
+    return "\n".join(lines)
+
+
+def box_markdown(target: str, r: dict) -> str:
+    """The table of one target's `box_bound`."""
+    step = ", ".join(f"{x:.3g}" for x in r["step"])
+    bstep = ", ".join(f"{x:.3g}" for x in r["basin_step"])
+    g = ", ".join(f"{k} = {v:.4g}" for k, v in r["gains"].items())
+    rows = [
+        f"**{target_label(target)}**: {r['per_gain']} points per free gain over the whole box "
+        f"(log steps {step}), {r['points']} points; {r['passing_first']} pass the varying-mass "
+        f"run at S = {r['substeps']}, {r['fully_run']} were run in full. Then each basin: "
+        f"log steps {bstep}.",
+        "",
+        "| grid | centre | its worst IAE | points | run in full | lowest worst IAE (S = "
+        f"{r['substeps']}) |",
+        "|---|---|---|---|---|---|",
+        f"| whole box | - | - | {r['points']} | {r['fully_run']} | {r['box_lowest']:.6g} |",
+    ]
+    for i, b in enumerate(r["basins"], 1):
+        c = ", ".join(f"{k} = {v:.4g}" for k, v in b["centre"].items())
+        rows.append(
+            f"| basin {i} | {c} | {b['centre_worst']:.6g} | {b['points']} | {b['fully_run']} | "
+            f"{b['lowest']:.6g} |"
+        )
+    below, which = "", "each grid's lowest point"
+    if r["below"] is not None:
+        below = f" Points with a worst IAE at most {r['below']:g} at S = {r['substeps']}: "
+        below += f"**{r['n_below']}**."
+        which += f" and the lowest (at most {r['judged_max']}) of those at most {r['below']:g}"
+        below_passed = (
+            f"; **{r['judged_below']}** of them pass it with a judged worst IAE at most "
+            f"{r['below']:g}"
+        )
+    else:
+        below_passed = ""
+    rows += [
+        "",
+        f"Lowest worst IAE on these grids at S = {r['substeps']}: **{r['lowest']:.6g}**.{below} "
+        f"Judged in full (the worse of the judge's substep counts and the 64-ratio grid): "
+        f"{which}, {r['judged']} gain sets, {r['judged_passed']} pass the judge{below_passed}. "
+        f"Best judged: **{r['score']:.6g}** ({'passed' if r['passed'] else 'failed'}), {g}. "
+        f"{r['runs']} runs, {r['wall_s']:.0f} s.",
+    ]
+    return "\n".join(rows)
 
 
 def grid_markdown(target: str, center: dict, levels: list[dict]) -> str:
