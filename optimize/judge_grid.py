@@ -121,7 +121,8 @@ def main(argv=None) -> int:
                 spread = 100 * config.margin.spread
                 n = config.judge.sensitivity_samples
                 parts += [
-                    f"How the {len(rows)} lowest of them fare when the model or the plant moves"
+                    f"How the {len(box['judged_below_sets'][: args.knife_edge])} lowest of them"
+                    " fare when the model or the plant moves"
                     " a little (`optimum.knife_edge`): the benchmark in float32 at the judge's"
                     " first substep count, in float64 at S = 20 and 10, and as the margin score"
                     f" runs it (float32, S = {config.margin.substeps}); the margin score's"
@@ -153,11 +154,15 @@ def main(argv=None) -> int:
                 " tuning box follows, searched by branch and bound (`optimum.box_bound`):"
                 " every point runs the varying-mass run alone at the judge's first substep"
                 " count, whose IAE bounds its worst IAE from below, and the points get the"
-                " other runs in increasing order of that bound until it reaches the lowest"
-                " worst IAE found; so the lowest and the count of points under a value are"
-                " the grid's exact ones. Then the best few distinct basins within 1.5x of"
-                " that lowest are gridded finer, one box step either side. A grid bounds its"
-                " points only: between them, the judged score can be lower.",
+                " other runs in increasing order of that bound while it is at most 1.5x the"
+                " lowest worst IAE found or at most `--below`. So the lowest, the points"
+                " within 1.5x of it and those at most `--below` are the grid's exact ones."
+                f" Then the {args.basins} best distinct basins (grid points at least two"
+                " steps apart) within 1.5x of that lowest are gridded finer, one box step"
+                " either side, and run the same way (to the lowest, and every point at most"
+                " `--below`). Counts of points are of distinct points over all the grids."
+                " A grid bounds its points only: between them, and outside the basins' grids,"
+                " the judged score can be lower.",
                 "",
             ]
             if args.box

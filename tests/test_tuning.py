@@ -1129,10 +1129,15 @@ def test_box_bound_finds_the_grids_exact_minimum_while_pruning(tmp_path):
         assert np.all(lower <= full + 1e-12)  # the bounding run's IAE is at most the worst
         assert np.all(lower[~run] >= full.min())  # no pruned point could be the lowest
         assert np.all(run[lower < full.min()])  # and every point that could was run in full
-    below = float(np.sort(full)[2])
-    r = box_bound(ctx, points=4, below=below, basins=1, basin_points=2, log=lambda s: None)
+    # with ``keep``, every point at most it is run in full: its count is exact
+    below = float(np.sort(full)[5])
+    _, worst, done = _grid_minimum(ctx, grid, model, Budget(), chunk=1, keep=below)
+    assert np.sum(worst <= below) == np.sum(full <= below) == 6 and done < len(grid)
+    # basin grids of 3 points per gain are box points again (one step either side): the
+    # count is of distinct points
+    r = box_bound(ctx, points=4, below=below, basins=2, basin_points=3, log=lambda s: None)
     assert r["box_lowest"] == pytest.approx(full.min(), rel=1e-12) and r["points"] == 64
-    assert r["n_below"] >= int(np.sum(full <= below)) and r["lowest"] <= r["box_lowest"]
+    assert r["n_below"] == 6 and r["lowest"] == pytest.approx(r["box_lowest"], rel=1e-12)
     # the judge takes the worse over S = 4 and 8 (and the grid): never below the S = 4 lowest
     assert r["score"] >= r["lowest"] - 1e-12 and r["judged_below"] <= r["judged_passed"]
     assert r["judged"] >= min(r["n_below"], r["judged_max"])

@@ -35,6 +35,7 @@ from .evaluate import (
     distinct_best,
     evaluate,
     jittered_cases,
+    worst_parts,
     worst_score,
 )
 from .judge import gain_sensitivity, judge, judge_runs
@@ -241,34 +242,50 @@ def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, 
     return out
 
 
-def _grid_minimum(ctx, grid, model, budget, batch=8192, chunk=1024, first=None, log=None):
+def _grid_minimum(
+    ctx,
+    grid,
+    model,
+    budget,
+    *,
+    keep=-np.inf,
+    ratio=1.0,
+    batch=8192,
+    chunk=1024,
+    first=None,
+    log=None,
+):
     """Branch and bound over the gain sets ``grid`` (theta rows): every one first runs the
-    varying-mass run alone, whose IAE bounds its worst IAE from below; then, in increasing
-    order of that bound, the other benchmark runs, until the bound reaches the lowest worst
-    IAE found. Returns (lower bound per point, worst IAE per point (inf where pruned), how
-    many were run in full). The minimum of the worst IAE is the grid's exact one, and so is
-    the set of points below any value under it (``chunk``: points run in full per call;
-    ``first``: the bounding runs instead, a tuple of benchmark cases)."""
+    varying-mass run alone (``first``: other benchmark cases instead), whose worst IAE
+    bounds its worst over all runs from below; then, in increasing order of that bound, the
+    other benchmark runs, ``chunk`` points per call, while the bound is at most ``ratio``
+    times the lowest worst IAE found or at most ``keep``. Returns (lower bound per point,
+    worst IAE per point (inf where not run in full), how many were run in full). Every point
+    whose worst IAE is at most that threshold was run in full: the minimum is the grid's
+    exact one, and so is the set of points at most ``keep`` or ``ratio`` x the minimum."""
     first = first or hard_cases(ctx.cases, "varying-mass")[:1]
     rest = tuple(c for c in ctx.cases if c not in first)
     kw = {"duration": ctx.kw["duration"], "mesh": ctx.kw["mesh"], "metrics": SCORE_METRICS}
     kw |= {"budget": budget, "stage": "box"}
-    t0, lower = time.perf_counter(), np.empty(len(grid))
+    t0, w1, d1 = time.perf_counter(), np.empty(len(grid)), np.zeros(len(grid), bool)
     for i in range(0, len(grid), batch):
-        lower[i : i + batch] = worst_score(
-            evaluate(ctx.space, grid[i : i + batch], first, model, **kw)
-        )
+        m = evaluate(ctx.space, grid[i : i + batch], first, model, **kw)
+        w1[i : i + batch], d1[i : i + batch] = worst_parts(m)
         if log:
             n = min(i + batch, len(grid))
             log(
                 f"[{ctx.target}] box grid: {n}/{len(grid)} points, {time.perf_counter() - t0:.0f} s"
             )
+    lower = w1 + DIVERGED_PENALTY * d1
     order = np.argsort(lower, kind="stable")
     worst, best, done = np.full(len(grid), np.inf), np.inf, 0
-    while done < len(order) and lower[order[done]] < best:
+    while done < len(order) and lower[order[done]] <= max(ratio * best, keep):
         idx = order[done : done + chunk]
-        m = evaluate(ctx.space, grid[idx], rest, model, **kw) if rest else None
-        worst[idx] = lower[idx] if m is None else np.maximum(lower[idx], worst_score(m))
+        if rest:
+            w2, d2 = worst_parts(evaluate(ctx.space, grid[idx], rest, model, **kw))
+            worst[idx] = np.maximum(w1[idx], w2) + DIVERGED_PENALTY * (d1[idx] | d2)
+        else:
+            worst[idx] = lower[idx]
         best, done = min(best, float(worst[idx].min())), done + len(idx)
     return lower, worst, done
 
@@ -288,12 +305,16 @@ def box_bound(
     substep count (float64, exact laws; `_grid_minimum`, exact on each grid): first
     ``points`` per free gain over the box; then, around each of the ``basins`` best grid
     points at least two steps apart whose worst IAE is within ``basin_ratio`` of the lowest,
-    ``basin_points`` per gain one box step either side. Counts the points at most ``below``;
-    judges in full (grid included) the lowest point of every grid and the ``judged`` lowest
-    of those at most ``below``, and counts how many of those pass the judge."""
+    ``basin_points`` per gain one box step either side. Counts the distinct points at most
+    ``below`` (exactly: every point of every grid that could be was run in full); judges in
+    full (grid included) the lowest point of every grid and the ``judged`` lowest of those
+    at most ``below``, and counts how many of those pass the judge."""
     space, cfg = ctx.space, ctx.config.judge
     if points < 2 or points**space.dim > 10**7 or basin_points < 2:
-        raise ValueError(f"box grid needs 2 <= points, points^dim <= 10^7; got {points}")
+        raise ValueError(
+            "box grid needs points >= 2 with points^dim <= 10^7, and basin points >= 2; "
+            f"got {points} and {basin_points}"
+        )
     model = Model(substeps=cfg.substeps[0], x64=True, vmax=ctx.kw["vmax"])
     axes = [
         np.linspace(lo, hi, points) for lo, hi in zip(space.log_lower, space.log_upper, strict=True)
@@ -301,24 +322,31 @@ def box_bound(
     step = np.array([a[1] - a[0] for a in axes])
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, space.dim)
     budget, t0 = Budget(), time.perf_counter()
-    lower, worst, done = _grid_minimum(ctx, grid, model, budget, log=log)
-    box_min = float(worst.min())
     limit = -np.inf if below is None else below
-    n_below = int(np.sum(worst <= limit))
-    close = np.nonzero(worst <= basin_ratio * box_min)[0]
+    kw = {"keep": limit, "ratio": basin_ratio}
+    lower, worst, done = _grid_minimum(ctx, grid, model, budget, log=log, **kw)
+    box_min = float(worst.min())
+    close = np.nonzero(worst <= basin_ratio * box_min)[0]  # all of them were run in full
     centres = close[distinct_best(grid[close] / step, worst[close], basins, 2.0)]
-    found = [(box_min, grid[int(np.argmin(worst))])]
-    under = [(float(worst[i]), grid[i]) for i in np.nonzero(worst <= limit)[0]]
+    lowest_of = [(box_min, grid[int(np.argmin(worst))])]
+    # every point run in full, once (basin grids share points with the box grid and with
+    # each other, up to rounding): its worst IAE by its rounded log-gains
+    seen = {}
+
+    def record(thetas, w):
+        for t, v in zip(thetas[np.isfinite(w)], w[np.isfinite(w)], strict=True):
+            seen.setdefault(tuple(np.round(t, 9)), (float(v), t))
+
+    record(grid, worst)
     basin_rows = []
     for c in centres:
         ax = [np.linspace(-h, h, basin_points) for h in step]
         local = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, space.dim)
         local = np.unique(space.clip(grid[c] + local), axis=0)
-        _, w, d = _grid_minimum(ctx, local, model, budget)
-        n_below += int(np.sum(w <= limit))
+        _, w, d = _grid_minimum(ctx, local, model, budget, keep=limit)
+        record(local, w)
         k = int(np.argmin(w))
-        found.append((float(w[k]), local[k]))
-        under += [(float(w[i]), local[i]) for i in np.nonzero(w <= limit)[0]]
+        lowest_of.append((float(w[k]), local[k]))
         basin_rows.append(
             {
                 "centre": {k: v for k, v in space.gains_dict(grid[c]).items() if k in space.free},
@@ -329,15 +357,15 @@ def box_bound(
             }
         )
         log(f"[{ctx.target}] basin {len(basin_rows)}: {worst[c]:.5g} -> {w[k]:.5g}")
-    lowest = min(f[0] for f in found)
+    under = sorted((v for v in seen.values() if v[0] <= limit), key=lambda v: v[0])
+    lowest = min(f[0] for f in lowest_of)
     # each grid's lowest, then the ``judged`` lowest under ``below`` (each gain set once)
     chosen = {}
-    for _, t in found + sorted(under, key=lambda f: f[0])[:judged]:
-        chosen.setdefault(tuple(t), t)
+    for _, t in lowest_of + under[:judged]:
+        chosen.setdefault(tuple(np.round(t, 9)), t)
     res = judge(space, np.array(list(chosen.values())), ctx.cases, cfg, budget=budget, **ctx.kw)
     pick = min(res, key=lambda j: j["score"])
     good = sorted((j for j in res if j["passed"] and j["score"] <= limit), key=lambda j: j["score"])
-    passed_below = len(good)
     return {
         "points": len(grid),
         "per_gain": points,
@@ -347,15 +375,17 @@ def box_bound(
         "fully_run": int(done),
         "box_lowest": box_min,
         "basins": basin_rows,
+        "basin_ratio": basin_ratio,
         "basin_step": (2 * step / (basin_points - 1)).tolist(),
         "lowest": lowest,
         "below": below,
-        "n_below": None if below is None else n_below,
+        "n_below": None if below is None else len(under),
         "judged": len(res),
         "judged_max": judged,
         "judged_passed": sum(j["passed"] for j in res),
-        "judged_below": None if below is None else int(passed_below),
+        "judged_below": None if below is None else len(good),
         "judged_below_sets": [{"score": j["score"], "theta": list(j["theta"])} for j in good],
+        "grid_points": cfg.grid_points,
         "score": pick["score"],
         "passed": pick["passed"],
         "gains": pick["gains"],
@@ -379,15 +409,28 @@ def knife_edge(ctx, thetas, *, copy_seeds: int = 6, gain_error: float = 0.003) -
     first = cfg.judge.substeps[0]
     kw = {"duration": kw0["duration"], "mesh": kw0["mesh"], "metrics": SCORE_METRICS}
     out = [{"theta": list(map(float, t)), "models": {}} for t in thetas]
-    for s, x64 in ((first, False), (20, True), (10, True), (cfg.margin.substeps, False)):
+    variants = ((first, False), (20, True), (10, True), (cfg.margin.substeps, False))
+    for s, x64 in dict.fromkeys(variants):  # each model once
         m = evaluate(
             ctx.space, thetas, ctx.cases, Model(substeps=s, x64=x64, vmax=kw0["vmax"]), **kw
         )
         for o, d in zip(out, m.diverged.any(axis=1), strict=True):
             o["models"][f"S = {s}, {'float64' if x64 else 'float32'}"] = bool(d)
     mc = cfg.margin
+    # the copies the margin score of run seed k meets (`MarginObjective`)
     copies = sum(
-        (jittered_cases(ctx.cases, mc.copies, mc.spread, k) for k in range(copy_seeds)), ()
+        (
+            jittered_cases(
+                ctx.cases,
+                mc.copies,
+                mc.spread,
+                k if mc.seed < 0 else mc.seed,
+                mc.gain_spread,
+                ctx.space.dim,
+            )
+            for k in range(copy_seeds)
+        ),
+        (),
     )
     m = evaluate(ctx.space, thetas, copies, Model(substeps=first, x64=True, vmax=kw0["vmax"]), **kw)
     per_seed = m.diverged.reshape(len(thetas), copy_seeds, -1).any(axis=2)
@@ -470,7 +513,8 @@ def box_markdown(target: str, r: dict) -> str:
     rows += [
         "",
         f"Lowest worst IAE on these grids at S = {r['substeps']}: **{r['lowest']:.6g}**.{below} "
-        f"Judged in full (the worse of the judge's substep counts and the 64-ratio grid): "
+        f"Judged in full (the worse of the judge's substep counts and the {r['grid_points']}-ratio "
+        "grid): "
         f"{which}, {r['judged']} gain sets, {r['judged_passed']} pass the judge{below_passed}. "
         f"Best judged: **{r['score']:.6g}** ({'passed' if r['passed'] else 'failed'}), {g}. "
         f"{r['runs']} runs, {r['wall_s']:.0f} s.",
