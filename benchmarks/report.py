@@ -163,6 +163,17 @@ def effects(res):
                 f"IAE rel. diff. median {row['iae_rel_diff']['median']:.2g})",
             )
         )
+    for row in res.get("unroll", []):
+        out.append(
+            (
+                "O13 substep loop not unrolled (plant and scenario compiled in) instead of "
+                "unrolled by 5 substeps",
+                f"sweep engine, B = {row['batch']}, S = {row['substeps']}",
+                f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
+                f"{fmt(row['unrolled_runs_per_s'])} -> {fmt(row['not_unrolled_runs_per_s'])} "
+                f"runs/s; IAE rel. diff. median {row['iae_rel_diff']['median']:.2g})",
+            )
+        )
     f64 = res.get("float64")
     row32 = next(
         (r for r in res.get("forward", []) if r["batch"] == (f64 or {}).get("batch")), None
@@ -489,17 +500,21 @@ def write_page(res, path, figure):
         "Tried in one-off experiments during issue 12 (not rerun by this program) and not",
         "kept: packing the loop state and the accumulators into one stacked array per run",
         "(one update kernel instead of ~26) was slower on XLA:CPU (the (B, n) layout makes",
-        "every read strided); unrolling the substep loop by 1, 5, 10, 25 or 50 substeps per",
-        "iteration made no measurable difference at S = 50 (the substeps are",
-        "arithmetic-bound, not loop-bound); keeping unswept gains unbatched (but traced) in",
+        "every read strided); unrolling the period loop by 2 or 4 periods was slower at",
+        "S = 1 (session 18); keeping unswept gains unbatched (but traced) in",
         "the sweep was within noise once the model is constant (compiling them in, O12, is",
         "what paid). XLA:CPU flags (session 16, S = 1 and S = 50): the concurrency-optimised",
         "scheduler, `xla_cpu_parallel_codegen_split_count=1` and fast min/max made no",
         "difference beyond this machine's run-to-run noise, a preferred vector width of 128",
-        "bits was slower. At S = 50 each substep runs as 5 small kernels (each new state",
-        "feeds both the rest of its substep and the next one, so XLA:CPU does not fuse the",
-        "chain): larger batches amortise them (the sweep's chunk of 16384 runs is faster than",
-        "4096 there).",
+        "bits was slower. The substep loop (O13, session 18): each new state feeds both the",
+        "rest of its substep and the next substep, so XLA:CPU does not fuse a substep into one",
+        "kernel; unrolled by 5 it runs 5 small kernels a substep, not unrolled 4 (and the",
+        "row above measures the difference). The sweep engine runs it not unrolled; the",
+        "tuner's batches (plant and scenario traced, mass and disturbance recurrences in the",
+        "loop) keep 5: in a one-off timing of 256 SM-ADRC gain sets x the 6 SPEC 10 runs,",
+        "unrolled by 1, 5, 10 or 25 they ran within 10 % of each other at S = 10 (float32)",
+        "and S = 50, 100 (float64), none consistently faster, and at S = 50 in float32",
+        "(`benchmarks/substeps.py`'s batch) 1 was slower than 5 (817 against 1214 runs/s).",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

@@ -240,6 +240,46 @@ def forward_vs_substeps(args, scenario):
     return rows
 
 
+def unroll_ablation(args, scenario):
+    """O13: the sweep engine with its substep loop not unrolled (`sweep.SUBSTEP_UNROLL` = 1,
+    shipped) against unrolled by 5 (the `SimConfig` default), at S = 10 and the largest S of
+    the substep section, interleaved."""
+    from flexarm_jax import sweep
+
+    m = masses_for(args.substep_batch, np.float32)
+    rows = []
+    for s in sorted({10, max(args.substeps)}):
+        base = shipped.forward_call("sweep engine", CONTROLLER, scenario, SimConfig(substeps=s), m)
+
+        def with_unroll(unroll, call=base):
+            def run():
+                saved, sweep.SUBSTEP_UNROLL = sweep.SUBSTEP_UNROLL, unroll
+                try:
+                    return call()
+                finally:
+                    sweep.SUBSTEP_UNROLL = saved
+
+            return run
+
+        calls = {"unrolled": with_unroll(None), "not unrolled": with_unroll(1)}
+        reps = 2 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) * s <= 5e7 else 1
+        best = interleaved(calls, reps)
+        (w5, c5, r5), (w1, c1, r1) = best["unrolled"], best["not unrolled"]
+        rows.append(
+            {
+                "substeps": s,
+                "batch": len(m),
+                "unrolled_runs_per_s": len(m) / w5,
+                "not_unrolled_runs_per_s": len(m) / w1,
+                "speedup": w5 / w1,
+                "cpu_ratio": c5 / c1,
+                "iae_rel_diff": _rel(shipped.iae_of(r1), shipped.iae_of(r5)),
+            }
+        )
+        log(f"unroll ablation S={s}: {rows[-1]['speedup']:.2f}x")
+    return rows
+
+
 def profile_and_compile(scenario, batch):
     """Compile times and ops/kernels per period of the shipped batch program (traced and
     constant model), float32."""
@@ -558,6 +598,7 @@ def main(argv=None):
     res["ablation"] = ablation(args, sc)
     res["fusion"] = fusion_ablation(args)
     res["substeps"] = forward_vs_substeps(args, sc)
+    res["unroll"] = unroll_ablation(args, sc)
     res["gradients"] = gradients(args, sc)
     res["tuner_gradients"] = tuner_gradients(args)
     res["sweep"] = sweep_vs_numba(args)

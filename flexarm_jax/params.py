@@ -63,6 +63,11 @@ class SimConfig:
         metrics are gated by the divergence flag and come out the same; the state of a
         diverged run may then overflow, so gradients through such a run can be NaN). Faster;
         for sweeps, never for gradients. Traces always freeze.
+      substep_unroll: substeps per iteration of the substep loop (`lax.scan`'s ``unroll``);
+        the same arithmetic, so the values agree to rounding (XLA fuses differently). 5 is
+        the faster for the traced model of `simulate_batch` and the tuner's batches; the
+        sweep engine, whose plant and scenario are compiled in, runs 1, which is faster there
+        (docs/performance.md, O13, measures both).
     """
 
     ts: float = 1e-3
@@ -75,6 +80,7 @@ class SimConfig:
     signals: str = "recurrence"
     checkpoint: bool = False
     forward_only: bool = False
+    substep_unroll: int = 5
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")
@@ -84,6 +90,9 @@ class SimConfig:
             or self.substeps < 1
         ):
             raise ValidationError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        unroll = self.substep_unroll
+        if not isinstance(unroll, int) or isinstance(unroll, bool) or unroll < 1:
+            raise ValidationError(f"substep_unroll must be an integer >= 1, got {unroll!r}")
         if self.friction not in FRICTION_MODES:
             raise ValidationError(
                 f"friction must be one of {', '.join(FRICTION_MODES)}; got {self.friction!r}"

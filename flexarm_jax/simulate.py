@@ -162,7 +162,10 @@ def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, 
         (pstate, _, _), _ = substep(carry0, jnp.zeros((), jnp.int32))
     else:
         (pstate, _, _), _ = jax.lax.scan(
-            substep, carry0, jnp.arange(n_sub, dtype=jnp.int32), unroll=min(n_sub, 5)
+            substep,
+            carry0,
+            jnp.arange(n_sub, dtype=jnp.int32),
+            unroll=min(n_sub, config.substep_unroll),
         )
     outputs = {"u": u, "voltage": v, "voltage_raw": v_raw, "kappa": info["kappa"]}
     return LoopState(pstate, ctrl_state, inner), outputs

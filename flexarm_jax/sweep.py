@@ -58,6 +58,11 @@ CONSTANT_MODEL = True
 # and the like once instead of every period (a sweep compiles once per gain set; the tuner,
 # whose gains differ run by run, does not come here).
 CONSTANT_GAINS = True
+# With the plant and scenario compiled in, the substep loop runs one substep per iteration
+# (`SimConfig.substep_unroll`, O13): XLA:CPU then runs 4 kernels a substep instead of 5
+# (in a body of 5 unrolled substeps), faster by about 1.4x at S = 50 (docs/performance.md
+# measures it); the traced model of the tuner's batches is not faster so. None: the config's.
+SUBSTEP_UNROLL: int | None = 1
 
 
 def _float_dtype():
@@ -259,14 +264,18 @@ def _evaluator(
     model: Constant | None = None,
     metrics=None,
     gains_in_model: bool = False,
+    substep_unroll: int | None = None,
 ):
     """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
     with ``model``, one constant (scenario, plant), or with ``gains_in_model`` one constant
     (scenario, plant, gains)): ``fn(shared, (gains, mass))``, or ``fn(shared, mass)`` when
     the model holds the gains; with ``metrics``, only those `Metrics` fields
     (`simulate.batched_runs`)."""
-    # no gradients, no traces: the state need not be frozen after a divergence
+    # no gradients, no traces: the state need not be frozen after a divergence (O8); with the
+    # plant and scenario compiled in, ``substep_unroll`` substeps per loop iteration (O13)
     config = dataclasses.replace(config, forward_only=True)
+    if model is not None and substep_unroll is not None:
+        config = dataclasses.replace(config, substep_unroll=substep_unroll)
 
     def assemble(shared, row):
         if model is None:
@@ -318,7 +327,7 @@ def _evaluate_case(
     constant_gains = model is not None  # None: something is being traced
     if CONSTANT_MODEL and model is None:
         model = Constant.of((case.scenario, case.plant))
-    evaluator = _evaluator(case.config, mesh, model, metrics, constant_gains)
+    evaluator = _evaluator(case.config, mesh, model, metrics, constant_gains, SUBSTEP_UNROLL)
     traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
     shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
     out: dict[str, np.ndarray] = {}

@@ -85,6 +85,17 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0, per_run_s=1.04):
             for v, w in (("simulate_batch", 1.0), ("constant model", 0.8), ("sweep engine", 0.4))
         ],
         "substeps": substeps,
+        "unroll": [
+            {
+                "substeps": 50,
+                "batch": 4096,
+                "unrolled_runs_per_s": 2000.0,
+                "not_unrolled_runs_per_s": 3000.0,
+                "speedup": 1.5,
+                "cpu_ratio": 1.4,
+                "iae_rel_diff": {"median": 1e-5, "max": 0.1},
+            }
+        ],
         "gradients": gradients,
         "tuner_gradients": _tuner_rows(reverse_s, per_run_s),
         "sweep": {
@@ -141,6 +152,9 @@ def test_page_and_plot_are_written(tmp_path):
     assert "empty compile cache (the first sweep: compiles, writes the cache): 3.00 s" in text
     assert "(20.33x)" in text and "compile cache warm" in text
     assert "speed-up 1.25x" in text and "speed-up 2.00x" in text  # ablation rows, in order
+    o13 = next(r for r in report.effects(res) if r[0].startswith("O13"))
+    assert o13[1] == "sweep engine, B = 4096, S = 50" and o13[2].startswith("speed-up 1.50x")
+    assert "2e+03 -> 3e+03 runs/s" in o13[2]
     o11 = next(r for r in report.effects(res) if r[0].startswith("O11"))
     assert o11[2] == "speed-up 0.75x (gradient / forward 3.00x -> 4.00x)"
     assert not any(r[0].startswith("gradient: " + report.NO_O11) for r in report.effects(res))

@@ -61,6 +61,15 @@ def test_options_match_numpy_reference(options):
     np.testing.assert_allclose(np.asarray(res.trace.theta_t), ref["theta_t"], atol=1e-8, rtol=0)
 
 
+@pytest.mark.parametrize("unroll", [1, 3, 7])
+def test_substep_unroll_keeps_the_numpy_reference(unroll):
+    """The substep loop unrolled by 1, 3 (7 = 2 x 3 + 1: a remainder) or all 7 substeps
+    (`SimConfig.substep_unroll`; the sweep engine runs 1) computes the same trajectory."""
+    res = _jax_run("pid-dob", "varying-mass", 0.5, substeps=7, vmax=10.0, substep_unroll=unroll)
+    ref = simulate_reference("pid-dob", {}, "varying-mass", 0.5, substeps=7, vmax=10.0)
+    np.testing.assert_allclose(np.asarray(res.trace.theta_t), ref["theta_t"], atol=1e-8, rtol=0)
+
+
 @pytest.mark.parametrize(
     "controller",
     [
@@ -249,6 +258,9 @@ def test_bad_inputs_raise_clear_errors():
         fj.simulate("pid", scenario="ramp")
     with pytest.raises(ValueError, match="substeps must be an integer >= 1"):
         fj.SimConfig(substeps=0)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="substep_unroll must be an integer >= 1"):
+            fj.SimConfig(substep_unroll=bad)
     with pytest.raises(ValueError, match="friction must be one of exact, smooth, off"):
         fj.SimConfig(friction="viscous")
     with pytest.raises(ValueError, match="vmax must be finite and > 0"):

@@ -12,7 +12,7 @@ import pytest
 
 from flexarm_jax import cli
 from flexarm_jax.controllers import make_controller
-from flexarm_jax.params import PAPER_CONFIG, REALISTIC_CONFIG
+from flexarm_jax.params import PAPER_CONFIG, REALISTIC_CONFIG, SimConfig
 from flexarm_jax.scenarios import make_scenario
 from flexarm_jax.simulate import Metrics, simulate
 from flexarm_jax.sweep import (
@@ -57,10 +57,14 @@ CASES = [
         MASSES[1:],
     ),
     ("pid", {}, PAPER_CONFIG, ["kp=0.8:1.6:2", "kd=0.1:0.4:2"], MASSES),
+    # plant substeps: the sweep's substep loop is not unrolled (O13), simulate's is
+    ("pid-dob", {}, SimConfig(substeps=7, vmax=10.0), ["kp=0.8:1.6:2", "wq=20:60:2"], MASSES),
 ]
 
 
-@pytest.mark.parametrize("name, options, config, grid, masses", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize(
+    "name, options, config, grid, masses", CASES, ids=[f"{c[0]}-S{c[2].substeps}" for c in CASES]
+)
 def test_grid_points_equal_single_runs(name, options, config, grid, masses):
     ctrl = make_controller(name, **options)
     res = sweep_grid(ctrl, None, SC, masses, grid, config=config, chunk_size=8, mesh=None)
