@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """`make tune-grid`: a full log-gain grid around the lowest judged gain set, per target, as a
-check of how low the judge can go there (`flexarm_jax.tuning.optimum.grid_check`); writes
+check of how low the judge can go there (`flexarm_jax.tuning.grid.grid_check`); writes
 docs/tuning_grid.md.
 
 The centre is, per target, the lowest gain set `make tune-optimum` found (``--optimum``,
@@ -51,15 +51,15 @@ def main(argv=None) -> int:
 
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.optimum import (
+    from flexarm_jax.tuning.grid import (
         box_bound,
         box_markdown,
         grid_check,
         grid_markdown,
         knife_edge,
         knife_edge_markdown,
-        write_page,
     )
+    from flexarm_jax.tuning.optimum import write_page
     from flexarm_jax.tuning.pipeline import Context
 
     try:
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
                 parts += [
                     f"How the {len(box['judged_below_sets'][: args.knife_edge])} lowest of them"
                     " fare when the model or the plant moves"
-                    " a little (`optimum.knife_edge`): the benchmark in float32 at the judge's"
+                    " a little (`grid.knife_edge`): the benchmark in float32 at the judge's"
                     " first substep count, in float64 at S = 20 and 10, and as the margin score"
                     f" runs it (float32, S = {config.margin.substeps}); the margin score's"
                     f" jittered plant copies (mass, c, J and Coulomb friction within +-{spread:g}"
@@ -151,7 +151,7 @@ def main(argv=None) -> int:
         *(
             [
                 "With `--box N`, a grid of N points per free log-gain spanning the whole"
-                " tuning box follows, searched by branch and bound (`optimum.box_bound`):"
+                " tuning box follows, searched by branch and bound (`grid.box_bound`):"
                 " every point runs the varying-mass run alone at the judge's first substep"
                 " count, whose IAE bounds its worst IAE from below, and the points get the"
                 " other runs in increasing order of that bound while it is at most 1.5x the"

@@ -1087,7 +1087,7 @@ def test_grid_check_bounds_the_judged_scores_of_its_points(tmp_path):
     page = doc.read_text()
     assert "the tuner's pick" in page and "| 1 | 27 | 0.2 | 0.2 |" in page and "| 2 | 27 |" in page
 
-    from flexarm_jax.tuning.optimum import grid_check
+    from flexarm_jax.tuning.grid import grid_check
 
     config = load_config(str(cfg), {"targets": ["pid"]})
     ctx = pipeline.Context(config, "pid", 0, None, lambda s: None)
@@ -1106,10 +1106,10 @@ def test_grid_check_bounds_the_judged_scores_of_its_points(tmp_path):
 
 
 def test_box_bound_finds_the_grids_exact_minimum_while_pruning(tmp_path):
-    """`optimum.box_bound` (`make tune-grid --box N`): its branch and bound runs only part of
+    """`grid.box_bound` (`make tune-grid --box N`): its branch and bound runs only part of
     the box grid in full, yet its lowest worst IAE and the count of points under a value are
     those of running every point on every run; the page's table is written by the script."""
-    from flexarm_jax.tuning.optimum import _grid_minimum, box_bound
+    from flexarm_jax.tuning.grid import _grid_minimum, box_bound
 
     cfg, picks = _tiny_judge_files(tmp_path, {"kp": 30.0, "ki": 20.0})
     config = load_config(str(cfg), {"targets": ["pid"]})
@@ -1143,7 +1143,7 @@ def test_box_bound_finds_the_grids_exact_minimum_while_pruning(tmp_path):
     assert r["judged"] >= min(r["n_below"], r["judged_max"])
     # knife_edge: a passing gain set on copies that equal the plant (spread 0) and under a
     # negligible gain error passes everywhere; gains far past the stability edge fail all
-    from flexarm_jax.tuning.optimum import knife_edge
+    from flexarm_jax.tuning.grid import knife_edge
 
     flat = load_config(str(cfg), {"targets": ["pid"], "margin": {"spread": 0.0}})
     ctx0 = pipeline.Context(flat, "pid", 0, None, lambda s: None)

@@ -16,6 +16,8 @@ way (`config.TuneConfig` -> `pipeline.run_method`):
 * `judge`: float64, exact laws, worse of S = 50 and 100, 64-ratio grid (SPEC 10).
 * `pipeline`: the methods (gradient, random, cma) at equal runs; `run`: `make tune`;
   `compare`: `make tune-compare`; `report`: markdown and figures.
+* references, not tuning methods: `optimum` (CMA-ES on the judge itself, `make tune-optimum`)
+  and `grid` (exhaustive grids and knife-edge checks, `make tune-grid`).
 """
 
 from .config import ConfigError, TuneConfig, config_from_dict, load_config
