@@ -950,6 +950,37 @@ def test_surrogate_sign_simulates_the_exact_law_with_a_tanh_gradient():
     assert np.isfinite(g_sur) and g_sur != g_exact  # the exact sign's derivative is 0 a.e.
 
 
+def test_polish_gradient_model_follows_its_sign_setting_and_floors_thin_layers():
+    """[polish] sign = "surrogate" simulates the exact law (its loss is the deployed law's
+    bounded IAE; a "smooth" model's is not), and a boundary-layer target's gradient model
+    runs tanh(s / sqrt(eps^2 + [polish] eps^2)): at eps = 1e-4 rad/s it is the deployed law
+    at sqrt(1e-8 + 1e-4), not at 1e-4."""
+    cfg = load_config(overrides={"polish": {"copies": 1, "substeps": 2, "friction": "exact"}})
+    kw = {"seed": 0, "step": 0, "vmax": 10.0, "duration": SHORT, "mesh": None}
+    deployed = Model(substeps=2, vmax=10.0)
+
+    def loss(space, theta, polish):
+        mean, _ = smoothed_gradients(space, theta[None], CASES, polish, budget=Budget(), **kw)
+        return mean[0]
+
+    def bounded_iae(space, theta):
+        return evaluate(space, theta[None], CASES, deployed, duration=SHORT).iae_bounded[0]
+
+    sm = GainSpace.default("sm-adrc")
+    theta = sm.encode()
+    surrogate = loss(sm, theta, dataclasses.replace(cfg.polish, sign="surrogate"))
+    np.testing.assert_allclose(surrogate, bounded_iae(sm, theta), rtol=1e-9)
+    smooth = loss(sm, theta, cfg.polish)
+    assert not np.allclose(smooth, surrogate, rtol=1e-6)
+
+    bl = GainSpace.default("sm-adrc-bl")
+    thin = bl.encode({**bl.gains_dict(bl.encode()), "eps": 1e-4})
+    floored = bl.encode({**bl.gains_dict(bl.encode()), "eps": float(np.hypot(1e-4, 0.01))})
+    got = loss(bl, thin, cfg.polish)
+    np.testing.assert_allclose(got, bounded_iae(bl, floored), rtol=1e-9)
+    assert not np.allclose(got, bounded_iae(bl, thin), rtol=1e-6)
+
+
 def test_compare_verdicts_follow_the_medians_and_the_spread():
     from flexarm_jax.tuning.compare import verdict_table
 

@@ -66,7 +66,7 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward
         config = dataclasses.replace(config, checkpoint=True)
 
     def run_loss(th, sc, m, pl, eps):
-        ctrl, gains = build_controller(space.target, space.full_vector(th), "smooth", eps)
+        ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, eps)
         return _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
 
     def flat(shared, batched):

@@ -181,8 +181,11 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
 
     law "deployed": the law the target deploys (exact sign, or tanh with the tuned eps);
     law "smooth": the switching law as tanh(s / smooth_eps), for gradients; law "surrogate":
-    the exact switching law differentiated as tanh(s / smooth_eps). Boundary-layer targets
-    always keep their own tanh law.
+    the exact switching law differentiated as tanh(s / smooth_eps). A boundary-layer target
+    keeps its own tanh law; as a gradient model ("smooth" or "surrogate") its width is
+    sqrt(eps^2 + smooth_eps^2), at least the exact-sign targets' smoothing: the thin layers
+    of its best basin (eps of 1e-3 rad/s and less) would otherwise give the polish the
+    chattering gradient of an exact sign (docs/tuning.md, polish).
     """
     name, bl, option = _parse(target)
     ctrl = make_controller(name)
@@ -190,7 +193,9 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
     gains = ctrl.gains_type(*(vector[i] for i in range(n)))
     if option:
         ctrl = dataclasses.replace(ctrl, **{option[0]: vector[n]})
-    if bl:
+    if bl and law != "deployed" and smooth_eps is not None:
+        ctrl = ctrl.smoothed(jnp.sqrt(vector[n] ** 2 + jnp.asarray(smooth_eps) ** 2))
+    elif bl:
         ctrl = ctrl.smoothed(vector[n])
     elif law == "smooth" and ctrl.has_switching_law:
         ctrl = ctrl.smoothed(smooth_eps)
