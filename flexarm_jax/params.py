@@ -67,7 +67,7 @@ class SimConfig:
         the same arithmetic, so the values agree to rounding (XLA fuses differently). 5 is
         the faster for the traced model of `simulate_batch` and the tuner's batches; the
         sweep engine, whose plant and scenario are compiled in, runs 1, which is faster there
-        (docs/performance.md, O13, measures both).
+        (docs/performance.md, O13).
     """
 
     ts: float = 1e-3

@@ -60,8 +60,9 @@ CONSTANT_MODEL = True
 CONSTANT_GAINS = True
 # With the plant and scenario compiled in, the substep loop runs one substep per iteration
 # (`SimConfig.substep_unroll`, O13): XLA:CPU then runs 4 kernels a substep instead of 5
-# (in a body of 5 unrolled substeps), faster by about 1.4x at S = 50 (docs/performance.md
-# measures it); the traced model of the tuner's batches is not faster so. None: the config's.
+# (in a body of 5 unrolled substeps): 1.36-1.47x faster at S = 50 in one-off timings
+# (docs/performance.md, O13, measures S = 10 and 100); the traced model of the tuner's
+# batches is not faster so. None: the config's.
 SUBSTEP_UNROLL: int | None = 1
 
 
