@@ -174,6 +174,17 @@ def effects(res):
                 f"runs/s; IAE rel. diff. median {row['iae_rel_diff']['median']:.2g})",
             )
         )
+    for row in res.get("window", []):
+        out.append(
+            (
+                "O14 the periods as three scans split at the 6-7 s window of iae_6_7 "
+                "instead of one",
+                f"sweep engine, all metrics, B = {row['batch']}, S = {row['substeps']}",
+                f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
+                f"{fmt(row['one_scan_runs_per_s'])} -> {fmt(row['three_scans_runs_per_s'])} "
+                f"runs/s; iae_6_7 max. abs. diff. {row['iae_6_7_max_abs_diff']:.2g} rad s)",
+            )
+        )
     f64 = res.get("float64")
     row32 = next(
         (r for r in res.get("forward", []) if r["batch"] == (f64 or {}).get("batch")), None
@@ -515,6 +526,16 @@ def write_page(res, path, figure):
         "unrolled by 1, 5, 10 or 25 they ran within 10 % of each other at S = 10 (float32)",
         "and S = 50, 100 (float64), none consistently faster, and at S = 50 in float32",
         "(`benchmarks/substeps.py`'s batch) 1 was slower than 5 (817 against 1214 runs/s).",
+        "O14 (session 19) has a second part that this program cannot switch off: the",
+        "divergence check tests the loop state's finiteness as one NaN-propagating sum of",
+        "x * 0 over its leaves instead of an isfinite and an AND per leaf. In one-off A/B",
+        "timings of the sweep engine (B = 16384, S = 1, 2 devices, old and new code in",
+        "alternating processes, 2 rounds) both parts together took all metrics from",
+        "2.49e4-2.64e4 to 2.64e4-2.73e4 runs/s and the score metrics from 3.03e4-3.04e4 to",
+        "3.26e4-3.38e4. Measured per metric in the same way (the score metrics plus one),",
+        "the bounded IAE's tanh (~12 %) and the last good kappa (~5-10 %) are what the",
+        "other metrics cost most; folding the divergence flag into the good-sample count",
+        "(one carry fewer) was not faster.",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

@@ -280,6 +280,40 @@ def unroll_ablation(args, scenario):
     return rows
 
 
+def window_ablation(args, scenario):
+    """O14: the sweep engine (all metrics, S = 1) with its periods as three scans split at the
+    6-7 s window of iae_6_7 (`sweep.WINDOW_SCANS`, shipped) against one scan, interleaved."""
+    from flexarm_jax import sweep
+
+    m = masses_for(args.ablation_batch, np.float32)
+    base = shipped.forward_call("sweep engine", CONTROLLER, scenario, PAPER_CONFIG, m)
+
+    def with_window_scans(on):
+        def run():
+            saved, sweep.WINDOW_SCANS = sweep.WINDOW_SCANS, on
+            try:
+                return base()
+            finally:
+                sweep.WINDOW_SCANS = saved
+
+        return run
+
+    calls = {"one scan": with_window_scans(False), "three scans": with_window_scans(True)}
+    best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
+    (w1, c1, r1), (w3, c3, r3) = best["one scan"], best["three scans"]
+    row = {
+        "substeps": 1,
+        "batch": len(m),
+        "one_scan_runs_per_s": len(m) / w1,
+        "three_scans_runs_per_s": len(m) / w3,
+        "speedup": w1 / w3,
+        "cpu_ratio": c1 / c3,
+        "iae_6_7_max_abs_diff": float(np.max(np.abs(r1["iae_6_7"] - r3["iae_6_7"]))),
+    }
+    log(f"window ablation: {row['speedup']:.2f}x")
+    return [row]
+
+
 def profile_and_compile(scenario, batch):
     """Compile times and ops/kernels per period of the shipped batch program (traced and
     constant model), float32."""
@@ -599,6 +633,7 @@ def main(argv=None):
     res["fusion"] = fusion_ablation(args)
     res["substeps"] = forward_vs_substeps(args, sc)
     res["unroll"] = unroll_ablation(args, sc)
+    res["window"] = window_ablation(args, sc)
     res["gradients"] = gradients(args, sc)
     res["tuner_gradients"] = tuner_gradients(args)
     res["sweep"] = sweep_vs_numba(args)

@@ -171,6 +171,17 @@ def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, 
     return LoopState(pstate, ctrl_state, inner), outputs
 
 
+def all_finite(tree) -> jax.Array:
+    """True iff every element of every leaf of ``tree`` is finite (a scalar bool).
+
+    O14: one NaN-propagating sum of x * 0 (0 for a finite x, NaN for inf or NaN) and one
+    isfinite, instead of an isfinite and an AND per leaf; huge finite values cannot overflow it.
+    """
+    return jnp.isfinite(
+        sum(jnp.sum(jnp.asarray(x, _float_dtype()) * 0) for x in jax.tree.leaves(tree))
+    )
+
+
 def _region(fn, k, *args):
     """fn(*args) computed as its own XLA region, so that XLA cannot fuse it into (and duplicate
     it in) each of its ~20 consumers: an always-taken `lax.cond` on CPU (XLA:CPU drops
@@ -224,7 +235,19 @@ def _scan_periods(step, init, n_steps, checkpoint):
     return carry, jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rec, rec_rest)
 
 
-def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig, trace: bool):
+def _simulate(
+    controller,
+    gains,
+    scenario,
+    mass_ratio,
+    plant,
+    config: SimConfig,
+    trace: bool,
+    window_scans: bool = False,
+):
+    """One run's `SimResult`. ``window_scans`` (static, ignored with ``trace``): run the periods
+    as three scans split at the 6-7 s window of ``iae_6_7`` (O14: faster when that metric is
+    read; three copies of the loop to compile)."""
     ts = config.ts
     n_steps = scenario.n_steps(ts)
     dtype = _float_dtype()
@@ -237,7 +260,9 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         *(zero,) * 5, jnp.zeros((), jnp.int32), *(zero,) * 3, jnp.zeros((), bool), zero, no_sat
     )
 
-    def body(carry, k):
+    def body(carry, k, window):
+        # window: True inside the 6-7 s window, False outside it, None when the phase is
+        # not static (one scan over every period)
         loop, acc = carry
 
         def period(lp):
@@ -250,8 +275,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
             t1 = sample_time(k1, ts)
             r1 = scenario.reference(t1)[0]
             e = r1 - plant.tip_angle(new_loop.plant)
-            leaves = jax.tree.leaves(new_loop)
-            finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in leaves]))
+            finite = all_finite(new_loop)
             # a finite but huge command (the plant held back by the voltage limit) would
             # overflow the total variation: such a sample counts as the divergence
             finite = finite & jnp.isfinite(tv_u + jnp.abs(out["u"] - u_prev))
@@ -270,10 +294,14 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
         flags = _region(check, k, new_loop, out, acc.diverged, acc.u_prev, acc.tv_u)
         t1, r1, bad, good, e_safe, u, v, saturated = flags
         ae = jnp.abs(e_safe)
-        in_window = (k1 >= k_lo) & (k1 <= k_hi)
+        if window is None:
+            in_window = (k1 >= k_lo) & (k1 <= k_hi)
+            iae_6_7 = acc.iae_6_7 + jnp.where(in_window, ts * ae, 0.0)
+        else:
+            iae_6_7 = acc.iae_6_7 + ts * ae if window else ()
         acc = _Acc(
             iae=acc.iae + ts * ae,
-            iae_6_7=acc.iae_6_7 + jnp.where(in_window, ts * ae, 0.0),
+            iae_6_7=iae_6_7,
             max_e=jnp.maximum(acc.max_e, ae),
             max_v=jnp.maximum(acc.max_v, jnp.abs(v)),
             sum_v2=acc.sum_v2 + v**2,
@@ -309,15 +337,37 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
 
     loop0 = initial_loop_state(controller, gains, plant)
 
-    def step(carry, _):
+    def step(window, carry, _):
         # The step index is carried, not scanned over: an index array in the loop state
         # makes XLA:CPU run the while loop on its slow path (~4x slower for small batches).
         state, k = carry
-        state, rec = body(state, k)
+        state, rec = body(state, k, window)
         return (state, k + 1), rec
 
     init = ((loop0, acc0), jnp.zeros((), jnp.int32))
-    ((_, acc), _), rec = _scan_periods(step, init, n_steps, config.checkpoint)
+    if window_scans and not trace:
+        # O14: three scans (before, in and after the 6-7 s window), so that iae_6_7 is carried
+        # and summed only inside the window (the same sums: outside it one scan adds 0)
+        a = min(max(k_lo - 1, 0), n_steps)
+        b = min(max(k_hi, a), n_steps)
+        (loop, acc), k = init
+        iae_6_7, acc = acc.iae_6_7, acc._replace(iae_6_7=())
+        for window, length in ((False, a), (True, b - a), (False, n_steps - b)):
+            if length == 0:
+                continue
+            if window:
+                acc = acc._replace(iae_6_7=iae_6_7)
+            carry = ((loop, acc), k)
+            ((loop, acc), k), _ = _scan_periods(
+                functools.partial(step, window), carry, length, config.checkpoint
+            )
+            if window:
+                iae_6_7, acc = acc.iae_6_7, acc._replace(iae_6_7=())
+        acc, rec = acc._replace(iae_6_7=iae_6_7), None
+    else:
+        ((_, acc), _), rec = _scan_periods(
+            functools.partial(step, None), init, n_steps, config.checkpoint
+        )
     # the good samples are t_1 .. t_{n_good}, so the first bad one is t_{n_good + 1}
     t_div = jnp.where(acc.diverged, sample_time(acc.n_good + 1, ts), -1.0)
     metrics = Metrics(
@@ -336,7 +386,7 @@ def _simulate(controller, gains, scenario, mass_ratio, plant, config: SimConfig,
     return SimResult(metrics, rec)
 
 
-_STATIC = ("config", "trace")
+_STATIC = ("config", "trace", "window_scans")
 _simulate_jit = jax.jit(_simulate, static_argnames=_STATIC)
 _batch_mass = jax.jit(
     jax.vmap(_simulate, in_axes=(None, None, None, 0, None, None, None)), static_argnums=(5, 6)
@@ -545,7 +595,15 @@ def simulate_batch(
     return _batch_mass(controller, gains, scenario, mass_ratios, plant, config, trace)
 
 
-def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False, metrics=None):
+def batched_runs(
+    assemble,
+    config: SimConfig,
+    mesh=None,
+    *,
+    trace: bool = False,
+    metrics=None,
+    window_scans: bool = True,
+):
     """The one batched evaluation that sweeps, the tuner (and its judge), `flexarm stress` and
     `flexarm reproduce` share: a jitted ``fn(shared, rows)`` that simulates run i from
     ``assemble(shared, row_i) = (controller, gains, scenario, mass_ratio, plant)``, vmapped
@@ -557,7 +615,9 @@ def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False,
 
     ``metrics`` (static): the names of the `Metrics` fields to return; the others come back
     as None, and XLA removes their bookkeeping from the loop (the tuner reads two of the
-    eleven: ``benchmarks/run.py`` measures the effect). None: all of them."""
+    eleven: ``benchmarks/run.py`` measures the effect). None: all of them.
+    ``window_scans`` (static): when ``iae_6_7`` is returned, run the periods as three scans
+    split at its window (O14, `_simulate`); False: one scan."""
     from .sharding import batch_jit
 
     drop = {}
@@ -570,9 +630,12 @@ def batched_runs(assemble, config: SimConfig, mesh=None, *, trace: bool = False,
             )
         drop = {f: None for f in Metrics._fields if f not in metrics}
 
+    # O14 only where iae_6_7 is read: the tuner's score batches compile one loop, not three
+    window_scans = window_scans and (metrics is None or "iae_6_7" in metrics)
+
     def fn(shared, rows):
         def one(row):
-            result = _simulate(*assemble(shared, row), config, trace)
+            result = _simulate(*assemble(shared, row), config, trace, window_scans)
             if trace:
                 return result._replace(metrics=result.metrics._replace(**drop))
             return result.metrics._replace(**drop)

@@ -64,6 +64,9 @@ CONSTANT_GAINS = True
 # (docs/performance.md, O13, measures S = 10 and 100); the traced model of the tuner's
 # batches is not faster so. None: the config's.
 SUBSTEP_UNROLL: int | None = 1
+# The periods run as three scans split at the 6-7 s window of iae_6_7 (O14), so that metric
+# is summed only inside it (`simulate.batched_runs`'s ``window_scans``).
+WINDOW_SCANS = True
 
 
 def _float_dtype():
@@ -266,6 +269,7 @@ def _evaluator(
     metrics=None,
     gains_in_model: bool = False,
     substep_unroll: int | None = None,
+    window_scans: bool = True,
 ):
     """The jitted (and, with a mesh, sharded) chunk evaluation for one static config (and,
     with ``model``, one constant (scenario, plant), or with ``gains_in_model`` one constant
@@ -288,7 +292,7 @@ def _evaluator(
             (controller,), (scenario, plant), (gains, mass) = shared, model.value(), row
         return controller, gains, scenario, mass, plant
 
-    return batched_runs(assemble, config, mesh, metrics=metrics)
+    return batched_runs(assemble, config, mesh, metrics=metrics, window_scans=window_scans)
 
 
 @dataclasses.dataclass
@@ -328,7 +332,9 @@ def _evaluate_case(
     constant_gains = model is not None  # None: something is being traced
     if CONSTANT_MODEL and model is None:
         model = Constant.of((case.scenario, case.plant))
-    evaluator = _evaluator(case.config, mesh, model, metrics, constant_gains, SUBSTEP_UNROLL)
+    evaluator = _evaluator(
+        case.config, mesh, model, metrics, constant_gains, SUBSTEP_UNROLL, WINDOW_SCANS
+    )
     traced = (case.controller,) if model else (case.controller, case.scenario, case.plant)
     shared = sharding.put_replicated(sharding.host_leaves(traced), mesh)
     out: dict[str, np.ndarray] = {}

@@ -96,6 +96,17 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0, per_run_s=1.04):
                 "iae_rel_diff": {"median": 1e-5, "max": 0.1},
             }
         ],
+        "window": [
+            {
+                "substeps": 1,
+                "batch": 4096,
+                "one_scan_runs_per_s": 2.5e4,
+                "three_scans_runs_per_s": 2.75e4,
+                "speedup": 1.1,
+                "cpu_ratio": 1.09,
+                "iae_6_7_max_abs_diff": 0.0,
+            }
+        ],
         "gradients": gradients,
         "tuner_gradients": _tuner_rows(reverse_s, per_run_s),
         "sweep": {
@@ -155,6 +166,9 @@ def test_page_and_plot_are_written(tmp_path):
     o13 = next(r for r in report.effects(res) if r[0].startswith("O13"))
     assert o13[1] == "sweep engine, B = 4096, S = 50" and o13[2].startswith("speed-up 1.50x")
     assert "2e+03 -> 3e+03 runs/s" in o13[2]
+    o14 = next(r for r in report.effects(res) if r[0].startswith("O14"))
+    assert o14[1] == "sweep engine, all metrics, B = 4096, S = 1"
+    assert o14[2].startswith("speed-up 1.10x") and "2.5e+04 -> 2.75e+04 runs/s" in o14[2]
     o11 = next(r for r in report.effects(res) if r[0].startswith("O11"))
     assert o11[2] == "speed-up 0.75x (gradient / forward 3.00x -> 4.00x)"
     assert not any(r[0].startswith("gradient: " + report.NO_O11) for r in report.effects(res))

@@ -350,3 +350,65 @@ def test_forward_only_gives_the_same_metrics_bitwise_also_after_a_divergence():
     traced = fj.simulate("adrc", None, sc, 0.05, config=fast, trace=True).trace
     valid = np.asarray(traced.valid)
     assert not valid.all() and np.all(np.diff(np.asarray(traced.theta_t)[~valid]) == 0)
+
+
+def test_window_scans_give_the_metrics_of_one_scan():
+    """O14: the periods as three scans split at the 6-7 s window (`batched_runs`' default when
+    iae_6_7 is read) give every metric of one scan: window cut, whole or empty, diverged runs
+    (ADRC at mass ratio 0.05) included, with and without a forward-only loop."""
+    import dataclasses
+
+    from flexarm_jax.simulate import _simulate
+
+    run = jax.jit(_simulate, static_argnums=(5, 6, 7))
+    ctrl = fj.make_controller("adrc")
+    gains = ctrl.default_gains()
+    for duration, window in ((3.0, 0.0), (6.5, 0.5), (8.0, 1.0)):
+        sc = fj.make_scenario("tracking", duration)
+        for config in (fj.SimConfig(), dataclasses.replace(fj.SimConfig(), forward_only=True)):
+            for mass in (0.05, 1.0):
+                args = (ctrl, gains, sc, mass, fj.PAPER_PLANT, config, False)
+                one, three = run(*args, False).metrics, run(*args, True).metrics
+                for field in fj.Metrics._fields:
+                    np.testing.assert_allclose(
+                        np.asarray(getattr(three, field)),
+                        np.asarray(getattr(one, field)),
+                        rtol=1e-12,
+                        atol=0,
+                        err_msg=f"{field}, {duration} s, mass {mass}",
+                    )
+                if mass == 1.0:  # stable: the window's IAE is there iff the window is
+                    assert bool(window) == (float(three.iae_6_7) > 0.0)
+                    assert float(three.iae_6_7) <= window * float(three.max_abs_error) + 1e-15
+
+
+def test_all_finite_agrees_with_a_check_per_leaf():
+    """O14's one-sum finiteness check against np.isfinite leaf by leaf: infinities and NaNs in
+    any leaf, shape or dtype; huge finite values (whose plain sum would overflow) stay finite."""
+    from flexarm_jax.simulate import all_finite
+
+    rng = np.random.default_rng(0)
+    specials = (np.inf, -np.inf, np.nan, 1e308, -1e308, 0.0)
+    checked = jax.jit(all_finite)
+    for _ in range(200):
+        tree = {
+            "a": rng.normal(size=3),
+            "b": (rng.normal(), rng.normal(size=(2, 2))),
+            "n": np.int32(rng.integers(-5, 5)),
+            "f": np.asarray(rng.normal(), np.float32),
+        }
+        leaves, treedef = jax.tree.flatten(tree)
+        leaves = [np.asarray(x) for x in leaves]
+        for _ in range(rng.integers(0, 3)):  # 0-2 special values in random places
+            i = rng.integers(len(leaves))
+            if np.issubdtype(leaves[i].dtype, np.floating):
+                x = np.array(leaves[i], dtype=float, copy=True)
+                x.flat[rng.integers(x.size)] = rng.choice(specials)
+                with np.errstate(over="ignore"):  # 1e308 as float32 is inf
+                    leaves[i] = x.astype(leaves[i].dtype)
+        tree = jax.tree.unflatten(treedef, leaves)
+        expected = all(np.all(np.isfinite(np.asarray(x, float))) for x in leaves)
+        assert bool(all_finite(tree)) == expected == bool(checked(tree)), tree
+    huge = {"x": np.array([1e308, 1e308]), "y": np.float32(3e38), "z": (np.float32(3e38),)}
+    assert bool(all_finite(huge)) and bool(checked(huge))
+    assert not bool(checked({"x": np.array([1.0, np.inf]), "y": np.float32(-np.inf)}))
