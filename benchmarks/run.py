@@ -584,6 +584,11 @@ def parse_args(argv=None):
     p.add_argument("--agree-batch", type=int, default=None, help="batch of the agreement checks")
     p.add_argument("--doc", default=None, help="markdown page to write")
     p.add_argument("--json", default=None, help="JSON results path")
+    p.add_argument(
+        "--page-only",
+        action="store_true",
+        help="measure nothing: rewrite the page and plot from the JSON results of a run",
+    )
     args = p.parse_args(argv)
     q = args.quick
 
@@ -612,6 +617,16 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.page_only:
+        with open(args.json) as f:
+            res = json.load(f)
+        figure = os.path.join(
+            os.path.dirname(os.path.abspath(args.doc)), "figures", "performance.png"
+        )
+        report.plot(res, figure)
+        report.write_page(res, args.doc, figure)
+        log(f"rewrote {args.doc} and {figure} from {args.json} (measured {res['date']})")
+        return
     t_start = time.perf_counter()
     argv = sys.argv[1:] if argv is None else argv
     res = {
