@@ -240,6 +240,20 @@ def forward_vs_substeps(args, scenario):
     return rows
 
 
+def _with_setting(module, name, value, call):
+    """``call`` run with ``module.name`` set to ``value`` (restored afterwards)."""
+
+    def run():
+        saved = getattr(module, name)
+        setattr(module, name, value)
+        try:
+            return call()
+        finally:
+            setattr(module, name, saved)
+
+    return run
+
+
 def unroll_ablation(args, scenario):
     """O13: the sweep engine with its substep loop not unrolled (`sweep.SUBSTEP_UNROLL` = 1,
     shipped) against unrolled by 5 (the `SimConfig` default), at S = 10 and the largest S of
@@ -251,17 +265,10 @@ def unroll_ablation(args, scenario):
     for s in sorted({10, max(args.substeps)}):
         base = shipped.forward_call("sweep engine", CONTROLLER, scenario, SimConfig(substeps=s), m)
 
-        def with_unroll(unroll, call=base):
-            def run():
-                saved, sweep.SUBSTEP_UNROLL = sweep.SUBSTEP_UNROLL, unroll
-                try:
-                    return call()
-                finally:
-                    sweep.SUBSTEP_UNROLL = saved
-
-            return run
-
-        calls = {"unrolled": with_unroll(None), "not unrolled": with_unroll(1)}
+        calls = {
+            "unrolled": _with_setting(sweep, "SUBSTEP_UNROLL", None, base),
+            "not unrolled": _with_setting(sweep, "SUBSTEP_UNROLL", 1, base),
+        }
         reps = 2 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) * s <= 5e7 else 1
         best = interleaved(calls, reps)
         (w5, c5, r5), (w1, c1, r1) = best["unrolled"], best["not unrolled"]
@@ -288,17 +295,10 @@ def window_ablation(args, scenario):
     m = masses_for(args.ablation_batch, np.float32)
     base = shipped.forward_call("sweep engine", CONTROLLER, scenario, PAPER_CONFIG, m)
 
-    def with_window_scans(on):
-        def run():
-            saved, sweep.WINDOW_SCANS = sweep.WINDOW_SCANS, on
-            try:
-                return base()
-            finally:
-                sweep.WINDOW_SCANS = saved
-
-        return run
-
-    calls = {"one scan": with_window_scans(False), "three scans": with_window_scans(True)}
+    calls = {
+        "one scan": _with_setting(sweep, "WINDOW_SCANS", False, base),
+        "three scans": _with_setting(sweep, "WINDOW_SCANS", True, base),
+    }
     best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
     (w1, c1, r1), (w3, c3, r3) = best["one scan"], best["three scans"]
     row = {
