@@ -351,18 +351,14 @@ def _simulate(
         a = min(max(k_lo - 1, 0), n_steps)
         b = min(max(k_hi, a), n_steps)
         (loop, acc), k = init
-        iae_6_7, acc = acc.iae_6_7, acc._replace(iae_6_7=())
+        iae_6_7 = acc.iae_6_7
         for window, length in ((False, a), (True, b - a), (False, n_steps - b)):
-            if length == 0:
-                continue
-            if window:
-                acc = acc._replace(iae_6_7=iae_6_7)
-            carry = ((loop, acc), k)
-            ((loop, acc), k), _ = _scan_periods(
-                functools.partial(step, window), carry, length, config.checkpoint
-            )
-            if window:
-                iae_6_7, acc = acc.iae_6_7, acc._replace(iae_6_7=())
+            if length:
+                carry = ((loop, acc._replace(iae_6_7=iae_6_7 if window else ())), k)
+                ((loop, acc), k), _ = _scan_periods(
+                    functools.partial(step, window), carry, length, config.checkpoint
+                )
+                iae_6_7 = acc.iae_6_7 if window else iae_6_7
         acc, rec = acc._replace(iae_6_7=iae_6_7), None
     else:
         ((_, acc), _), rec = _scan_periods(
