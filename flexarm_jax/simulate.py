@@ -235,6 +235,24 @@ def _scan_periods(step, init, n_steps, checkpoint):
     return carry, jax.tree.map(lambda a, b: jnp.concatenate([a, b]), rec, rec_rest)
 
 
+def _scan_window_phases(step, init, n_steps, k_lo, k_hi, checkpoint):
+    """The final accumulators of `_simulate`'s periods run as three scans, before, in and after
+    the samples k_lo..k_hi of iae_6_7 (O14): ``step(window, carry, _)`` carries and sums
+    iae_6_7 only with ``window`` True (the same sums as one scan, which adds 0 outside it)."""
+    a = min(max(k_lo - 1, 0), n_steps)  # period k yields sample k + 1
+    b = min(max(k_hi, a), n_steps)
+    (loop, acc), k = init
+    iae_6_7 = acc.iae_6_7
+    for window, length in ((False, a), (True, b - a), (False, n_steps - b)):
+        if length:
+            carry = ((loop, acc._replace(iae_6_7=iae_6_7 if window else ())), k)
+            ((loop, acc), k), _ = _scan_periods(
+                functools.partial(step, window), carry, length, checkpoint
+            )
+            iae_6_7 = acc.iae_6_7 if window else iae_6_7
+    return acc._replace(iae_6_7=iae_6_7)
+
+
 def _simulate(
     controller,
     gains,
@@ -346,20 +364,7 @@ def _simulate(
 
     init = ((loop0, acc0), jnp.zeros((), jnp.int32))
     if window_scans and not trace:
-        # O14: three scans (before, in and after the 6-7 s window), so that iae_6_7 is carried
-        # and summed only inside the window (the same sums: outside it one scan adds 0)
-        a = min(max(k_lo - 1, 0), n_steps)
-        b = min(max(k_hi, a), n_steps)
-        (loop, acc), k = init
-        iae_6_7 = acc.iae_6_7
-        for window, length in ((False, a), (True, b - a), (False, n_steps - b)):
-            if length:
-                carry = ((loop, acc._replace(iae_6_7=iae_6_7 if window else ())), k)
-                ((loop, acc), k), _ = _scan_periods(
-                    functools.partial(step, window), carry, length, config.checkpoint
-                )
-                iae_6_7 = acc.iae_6_7 if window else iae_6_7
-        acc, rec = acc._replace(iae_6_7=iae_6_7), None
+        acc, rec = _scan_window_phases(step, init, n_steps, k_lo, k_hi, config.checkpoint), None
     else:
         ((_, acc), _), rec = _scan_periods(
             functools.partial(step, None), init, n_steps, config.checkpoint
