@@ -95,7 +95,7 @@ class SearchConfig:
 
     generations: int = _f(200, 0, 100000, kind="int", doc="at most (0: none)")
     runs: int = _f(
-        24000,
+        36000,
         0,
         10**9,
         kind="int",
