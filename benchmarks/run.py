@@ -500,12 +500,13 @@ def sweep_vs_numba(args):
 
 def recompile_check():
     core = __import__("flexarm_jax.simulate", fromlist=["_simulate_jit"])
+    batch = __import__("flexarm_jax.batch", fromlist=["_batch_mass"])
     s = make_scenario("tracking", 0.05)
-    before = (core._simulate_jit._cache_size(), core._batch_mass._cache_size())
+    before = (core._simulate_jit._cache_size(), batch._batch_mass._cache_size())
     for gains, mass in (({"wc": 5.0}, 1.0), ({"wc": 6.0, "eta": 4.0}, 0.5), (None, 3.0)):
         fj.simulate(CONTROLLER, gains, s, mass)
         fj.simulate_batch(CONTROLLER, gains, s, [mass, 2.0 * mass])
-    after = (core._simulate_jit._cache_size(), core._batch_mass._cache_size())
+    after = (core._simulate_jit._cache_size(), batch._batch_mass._cache_size())
     out = {"simulate_new_entries": after[0] - before[0], "batch_new_entries": after[1] - before[1]}
     log(f"recompilation check: {out}")
     return out

@@ -94,7 +94,7 @@ def iae_of(result) -> np.ndarray:
 
 def compiled_forward(controller, scenario, config, masses, constant_model=False):
     """The lowered and compiled shipped batch program (for compile times and the profile)."""
-    from flexarm_jax.simulate import Constant, _batch_mass, _constant_batch
+    from flexarm_jax.batch import Constant, _batch_mass, _constant_batch
 
     gains = jax.tree.map(lambda x: jnp.asarray(x, masses.dtype), controller.default_gains())
     if constant_model:
@@ -110,7 +110,7 @@ def gradient_function(variant, controller, scenario, config, masses):
 
     def loss(gains):
         if variant == NO_O11:  # simulate_batch's own path for shared gains, minus O11's copies
-            from flexarm_jax.simulate import _batch_mass
+            from flexarm_jax.batch import _batch_mass
 
             res = _batch_mass(controller, gains, scenario, masses, fj.PAPER_PLANT, config, False)
         else:

@@ -1,5 +1,6 @@
 """flexarm-jax: differentiable JAX simulator of a single-link flexible arm in closed loop."""
 
+from .batch import simulate_batch
 from .controllers import (
     ADRC,
     CONTROLLERS,
@@ -38,7 +39,6 @@ from .simulate import (
     Trace,
     metrics_to_dict,
     simulate,
-    simulate_batch,
 )
 
 __version__ = "0.1.0"

@@ -28,12 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import sharding
+from .batch import batched_runs
 from .controllers import CONTROLLERS, make_controller
 from .errors import ValidationError
 from .params import SimConfig
 from .realism import EFFECTS, RIG, Variant, realism_variants, realistic_plant, stack_plants
 from .scenarios import stack_scenarios
-from .simulate import batched_runs
 
 STRESS_CONTROLLERS = ("pid", "pid-dob", "adrc", "sm-adrc")
 DEFAULT_TUNED_DIR = os.path.join("results", "tune")

@@ -31,13 +31,14 @@ import jax
 import numpy as np
 
 from . import sharding
+from .batch import Constant, batched_runs
 from .controllers import CONTROLLERS, check_gain, make_controller
 from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
 from .progress import Progress as Progress  # re-exported
 from .progress import _make_progress
 from .scenarios import Scenario, make_scenario
-from .simulate import Constant, Metrics, _check_mass_ratio, batched_runs, metrics_to_dict
+from .simulate import Metrics, _check_mass_ratio, metrics_to_dict
 from .sweep_result import CASE_FIELDS as CASE_FIELDS  # re-exported
 from .sweep_result import MASS_AXIS, SweepResult
 
@@ -51,7 +52,7 @@ DEFAULT_CHUNK = 16384
 # (XLA's scalar remainder loops round differently in the last bits).
 PAD_MULTIPLE = 16
 # The sweep needs no traces and no derivatives: it compiles the plant and the scenario in as
-# constants (`simulate.Constant`, O4 in docs/performance.md) and runs with
+# constants (`batch.Constant`, O4 in docs/performance.md) and runs with
 # `SimConfig.forward_only` (O8; the same metrics).
 CONSTANT_MODEL = True
 # Gains that no grid axis sweeps are compiled in too (O12): XLA folds wc**2, wo**3, 1 / bhat
@@ -65,7 +66,7 @@ CONSTANT_GAINS = True
 # batches is not faster so. None: the config's.
 SUBSTEP_UNROLL: int | None = 1
 # The periods run as three scans split at the 6-7 s window of iae_6_7 (O14), so that metric
-# is summed only inside it (`simulate.batched_runs`'s ``window_scans``).
+# is summed only inside it (`batch.batched_runs`'s ``window_scans``).
 WINDOW_SCANS = True
 
 
@@ -275,7 +276,7 @@ def _evaluator(
     with ``model``, one constant (scenario, plant), or with ``gains_in_model`` one constant
     (scenario, plant, gains)): ``fn(shared, (gains, mass))``, or ``fn(shared, mass)`` when
     the model holds the gains; with ``metrics``, only those `Metrics` fields
-    (`simulate.batched_runs`)."""
+    (`batch.batched_runs`)."""
     # no gradients, no traces: the state need not be frozen after a divergence (O8); with the
     # plant and scenario compiled in, ``substep_unroll`` substeps per loop iteration (O13)
     config = dataclasses.replace(config, forward_only=True)

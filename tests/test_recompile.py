@@ -10,6 +10,7 @@ import flexarm_jax as fj
 from flexarm_jax.controllers import SMADRC
 
 core = importlib.import_module("flexarm_jax.simulate")
+batch = importlib.import_module("flexarm_jax.batch")
 SCENARIO = fj.make_scenario("tracking", 0.0517)  # a horizon no other test compiles
 
 
@@ -57,24 +58,24 @@ def test_simulate_cache_does_not_grow_with_python_float_gains_and_masses():
 
 def test_simulate_batch_cache_does_not_grow_with_new_gains_and_masses():
     fj.simulate_batch("sm-adrc", None, SCENARIO, [1.0, 2.0])
-    first = core._batch_mass._cache_size()
+    first = batch._batch_mass._cache_size()
     fj.simulate_batch("sm-adrc", {"wc": 7.0}, SCENARIO, np.array([0.3, 9.0]))
     fj.simulate_batch("sm-adrc", {"wo": 30.0, "bhat": 50.0}, SCENARIO, (4.0, 5.0))
-    assert core._batch_mass._cache_size() == first
+    assert batch._batch_mass._cache_size() == first
 
 
 def test_constant_model_does_not_recompile_for_new_gains_masses_or_equal_scenarios():
     """The constant model (used by the sweep) keys its program on the scenario's and plant's
     values: new gains, masses and an equal, newly built scenario reuse it."""
-    core._constant_batch.cache_clear()
+    batch._constant_batch.cache_clear()
     for scale in (1.0, 1.3, 0.7):
         sc = fj.make_scenario("tracking", 0.0517)
         gains = {"wc": 5.0 * scale, "wo": 40.0 * scale}
         fj.simulate_batch("sm-adrc", gains, sc, [scale, 2.0], constant_model=True)
-    info = core._constant_batch.cache_info()
+    info = batch._constant_batch.cache_info()
     assert info.currsize == 1 and info.hits == 2
-    f = core._constant_batch(
-        core.Constant((SCENARIO, fj.PAPER_PLANT)), fj.PAPER_CONFIG, False, False
+    f = batch._constant_batch(
+        batch.Constant((SCENARIO, fj.PAPER_PLANT)), fj.PAPER_CONFIG, False, False
     )
     assert f._cache_size() == 1
 

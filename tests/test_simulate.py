@@ -140,8 +140,9 @@ def test_vmap_over_gains_equals_loop():
 def test_batched_runs_equals_a_loop_of_simulate_with_and_without_a_mesh():
     """`batched_runs`, the one batched evaluation: run i assembled from (shared, row i); a
     constant the assembler closes over, a traced shared value and per-run rows."""
+    from flexarm_jax.batch import batched_runs
     from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.simulate import _resolve, batched_runs
+    from flexarm_jax.simulate import _resolve
 
     ctrl, base, _ = _resolve("pid", None, SHORT)
     kp = np.array([0.6, 1.0, 1.4, 2.0])
@@ -280,7 +281,7 @@ def test_bad_inputs_raise_clear_errors():
 def test_constant_model_gives_the_metrics_of_the_traced_model(name, scenario, config):
     import importlib
 
-    engine = importlib.import_module("flexarm_jax.simulate")
+    engine = importlib.import_module("flexarm_jax.batch")
     masses = np.geomspace(0.2, 18.0, 8)
     sc = fj.make_scenario(scenario, 1.5)
     ref = fj.simulate_batch(name, None, sc, masses, config=config).metrics

@@ -178,13 +178,13 @@ def make_multi_controller(members: Sequence[tuple], eps: float) -> MultiControll
 
 @functools.lru_cache(maxsize=32)
 def _batch_simulate(config, shared, varying: tuple, mesh=None):
-    """One jitted, vmapped simulation per model and scenario layout (`simulate.batched_runs`,
-    traced): ``shared`` (a `simulate.Constant` of what every run's scenario shares) is compiled
+    """One jitted, vmapped simulation per model and scenario layout (`batch.batched_runs`,
+    traced): ``shared`` (a `batch.Constant` of what every run's scenario shares) is compiled
     in as constants, the scenario leaves ``varying`` are per run (`scenarios.split_stacked`);
     with a ``mesh`` the batch is split over its devices. Called as ``run(controller, (gains,
     values, masses, plants))``, every leaf of the second argument with a leading batch axis."""
+    from ..batch import batched_runs
     from ..scenarios import join_stacked
-    from ..simulate import batched_runs
 
     template = shared.value()
 
@@ -213,9 +213,10 @@ def run_group(
     (`flexarm_jax.sharding`), each batch is split over them (results equal to rounding).
     """
     from .. import sharding
+    from ..batch import Constant
     from ..params import PlantParams, SimConfig
     from ..scenarios import split_stacked, stack_scenarios
-    from ..simulate import Constant, metrics_to_dict
+    from ..simulate import metrics_to_dict
 
     n_dev = sharding.mesh_size(mesh)
 

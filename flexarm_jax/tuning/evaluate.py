@@ -20,11 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
+from ..batch import batched_runs
 from ..params import PAPER_PLANT, PlantParams, SimConfig
 from ..plant import make_plant
 from ..scenarios import stack_scenarios
 from ..sharding import BATCH_AXIS, mesh_size, round_up
-from ..simulate import Metrics, batched_runs
+from ..simulate import Metrics
 from .targets import GainSpace, build_controller
 
 # Added to the worst IAE of a gain set with a diverged run: it ranks after every passing set.
@@ -233,7 +234,7 @@ def precision(x64: bool):
 
 
 # What the search stages and the judge read of a run (`worst_score`, `judge`): XLA drops the
-# other metrics' bookkeeping from the loop (`simulate.batched_runs`).
+# other metrics' bookkeeping from the loop (`batch.batched_runs`).
 SCORE_METRICS = ("iae", "diverged")
 CHUNK = 4096  # runs per jitted call at most (`evaluate`)
 # A float64 batch (the race's and the judge's S = 50 and S = 100) is padded to at least this
