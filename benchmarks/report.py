@@ -185,6 +185,18 @@ def effects(res):
                 f"runs/s; iae_6_7 max. abs. diff. {row['iae_6_7_max_abs_diff']:.2g} rad s)",
             )
         )
+    for row in res.get("check", []):
+        out.append(
+            (
+                "O15 the divergence test on the outputs (e, u, V, kappa) instead of also every "
+                "leaf of the loop state (forward-only runs)",
+                f"{row['variant']}, B = {row['batch']}, S = {row['substeps']}",
+                f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
+                f"{fmt(row['state_runs_per_s'])} -> {fmt(row['outputs_runs_per_s'])} runs/s; "
+                f"every metric's max. abs. diff. {row['max_abs_diff']:.2g}, "
+                f"{row['diverged']} diverged runs)",
+            )
+        )
     f64 = res.get("float64")
     row32 = next(
         (r for r in res.get("forward", []) if r["batch"] == (f64 or {}).get("batch")), None
@@ -541,6 +553,15 @@ def write_page(res, path, figure):
         "7.6e3 against 2.72e4-2.77e4 runs/s). Tabulating the reference over the periods",
         "before the loop (one dynamic slice a period instead of its ~7 scalar kernels) made no",
         "difference beyond the noise (2.56e4-2.64e4 against 2.51e4-2.59e4 runs/s).",
+        "O15 (session 21): SPEC 8 tests e for divergence; the engine tested every leaf of",
+        "the loop state as well, so that a run's frozen state stays finite. A forward-only",
+        "run never reads its state after a divergence, so its test now reads only what the",
+        "metrics read (e, u, V, kappa; a non-finite state reaches them within a period or",
+        "two); traces and gradients keep the state test (`SimConfig.divergence_check`). The",
+        "row above measures it; in a one-off in-process A/B of the sweep engine (B = 16384,",
+        "S = 1, best of 3) every metric of all 16384 runs, 1871 of them diverged, was equal",
+        "bit for bit, and at S = 50 (B = 4096) the two ran within noise (4.7e3 and 4.5e3",
+        "runs/s): the test runs once a period, not once a substep.",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

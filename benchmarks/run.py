@@ -314,6 +314,42 @@ def window_ablation(args, scenario):
     return [row]
 
 
+def check_ablation(args, scenario):
+    """O15: the sweep engine (all metrics and score metrics, S = 1) with its divergence test
+    on the outputs (`SimConfig.divergence_check = "auto"`, shipped: forward-only runs) against
+    the test of every leaf of the loop state as well ("state"), interleaved; the metrics of
+    both are compared field by field."""
+    m = masses_for(args.ablation_batch, np.float32)
+    rows = []
+    for variant in ("sweep engine", shipped.SCORED):
+        calls = {
+            c: shipped.forward_call(variant, CONTROLLER, scenario, SimConfig(divergence_check=c), m)
+            for c in ("state", "auto")
+        }
+        best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
+        (ws, cs, rs), (wo, co, ro) = best["state"], best["auto"]
+        diff = max(
+            float(np.max(np.abs(np.asarray(rs[k], float) - np.asarray(ro[k], float))))
+            for k in rs
+            if rs[k] is not None
+        )
+        rows.append(
+            {
+                "variant": variant,
+                "substeps": 1,
+                "batch": len(m),
+                "state_runs_per_s": len(m) / ws,
+                "outputs_runs_per_s": len(m) / wo,
+                "speedup": ws / wo,
+                "cpu_ratio": cs / co,
+                "max_abs_diff": diff,
+                "diverged": int(np.sum(np.asarray(ro["diverged"]))),
+            }
+        )
+        log(f"divergence-check ablation ({variant}): {rows[-1]['speedup']:.2f}x")
+    return rows
+
+
 def profile_and_compile(scenario, batch):
     """Compile times and ops/kernels per period of the shipped batch program (traced and
     constant model), float32."""
@@ -650,6 +686,7 @@ def main(argv=None):
     res["substeps"] = forward_vs_substeps(args, sc)
     res["unroll"] = unroll_ablation(args, sc)
     res["window"] = window_ablation(args, sc)
+    res["check"] = check_ablation(args, sc)
     res["gradients"] = gradients(args, sc)
     res["tuner_gradients"] = tuner_gradients(args)
     res["sweep"] = sweep_vs_numba(args)

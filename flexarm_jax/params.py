@@ -28,6 +28,7 @@ __all__ = [
 FRICTION_MODES = ("exact", "smooth", "off")
 INNER_LOOPS = ("pd", "ideal")
 SIGNAL_MODES = ("recurrence", "exact")
+DIVERGENCE_CHECKS = ("auto", "outputs", "state")
 
 
 def nominal_omega0(plant: PlantParams | None = None) -> float:
@@ -68,6 +69,14 @@ class SimConfig:
         the faster for the traced model of `simulate_batch` and the tuner's batches; the
         sweep engine, whose plant and scenario are compiled in, runs 1, which is faster there
         (docs/performance.md, O13).
+      divergence_check: what a sample's divergence test reads besides |e| > threshold:
+        "outputs" (e, u, V and kappa non-finite, or the total variation of u overflowing:
+        SPEC 8 tests e; the others keep every metric finite), "state" (also every leaf of the
+        loop state; the engine's test before O15) or "auto" (default: "outputs" for
+        ``forward_only`` runs, whose state after a divergence is unused, "state" for traces
+        and gradients, whose frozen state must be finite). Only runs that diverge can differ,
+        and only in the sample flagged: a non-finite state reaches the outputs within a
+        period or two (docs/performance.md, O15).
     """
 
     ts: float = 1e-3
@@ -81,6 +90,7 @@ class SimConfig:
     checkpoint: bool = False
     forward_only: bool = False
     substep_unroll: int = 5
+    divergence_check: str = "auto"
 
     def __post_init__(self):
         _check_positive("ts", self.ts, "a sample time in s, > 0")
@@ -104,6 +114,11 @@ class SimConfig:
         if self.signals not in SIGNAL_MODES:
             raise ValidationError(
                 f"signals must be one of {', '.join(SIGNAL_MODES)}; got {self.signals!r}"
+            )
+        if self.divergence_check not in DIVERGENCE_CHECKS:
+            raise ValidationError(
+                f"divergence_check must be one of {', '.join(DIVERGENCE_CHECKS)}; "
+                f"got {self.divergence_check!r}"
             )
         if self.vmax is not None:
             _check_positive("vmax", self.vmax, "a voltage limit in V, > 0, or None")

@@ -272,6 +272,10 @@ def _simulate(
     mass_ratio = jnp.asarray(mass_ratio, dtype)
     k_lo, k_hi = _window_bounds(ts, 6.0, 7.0)
     bound = config.error_bound
+    # O15: with "outputs" the loop state's finiteness is not tested (docs/performance.md)
+    check_state = config.divergence_check == "state" or (
+        config.divergence_check == "auto" and (trace or not config.forward_only)
+    )
     zero = jnp.zeros((), dtype)
     no_sat = () if config.vmax is None else zero  # nothing to accumulate without a limit
     acc0 = _Acc(
@@ -293,10 +297,14 @@ def _simulate(
             t1 = sample_time(k1, ts)
             r1 = scenario.reference(t1)[0]
             e = r1 - plant.tip_angle(new_loop.plant)
-            finite = all_finite(new_loop)
             # a finite but huge command (the plant held back by the voltage limit) would
-            # overflow the total variation: such a sample counts as the divergence
-            finite = finite & jnp.isfinite(tv_u + jnp.abs(out["u"] - u_prev))
+            # overflow the total variation: such a sample counts as the divergence; V and
+            # kappa: every metric stays finite (one NaN-propagating sum, as in `all_finite`)
+            finite = jnp.isfinite(
+                tv_u + jnp.abs(out["u"] - u_prev) + out["voltage"] * 0 + out["kappa"] * 0
+            )
+            if check_state:
+                finite = finite & all_finite(new_loop)
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
             good = ~diverged & ~bad
             e_safe = jnp.where(good, e, 0.0)

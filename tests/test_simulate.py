@@ -8,6 +8,7 @@ import pytest
 from reference_numpy import simulate_reference
 
 import flexarm_jax as fj
+from flexarm_jax.errors import ValidationError
 from flexarm_jax.scenarios import (
     FunctionReference,
     PulseDisturbance,
@@ -334,23 +335,34 @@ def test_constant_model_with_batched_gains_and_under_a_trace():
 
 
 def test_forward_only_gives_the_same_metrics_bitwise_also_after_a_divergence():
+    """forward_only (O8) and the divergence test on the outputs alone (O15: its default
+    there) give the metrics of the frozen, state-checked loop, bit for bit, diverged runs
+    (with and without a voltage limit) included."""
     import dataclasses
 
     masses = np.array([0.05, 0.08, 0.3, 1.0, 4.0])  # ADRC diverges at the smallest masses
     sc = fj.make_scenario("tracking", 3.0)
     for config in (fj.SimConfig(), fj.SimConfig(substeps=3, vmax=10.0)):
         ref = fj.simulate_batch("adrc", None, sc, masses, config=config).metrics
-        fast = dataclasses.replace(config, forward_only=True)
-        got = fj.simulate_batch("adrc", None, sc, masses, config=fast).metrics
         assert np.asarray(ref.diverged)[:2].all() and not np.asarray(ref.diverged)[2:].any()
-        for field in fj.Metrics._fields:
-            np.testing.assert_array_equal(
-                np.asarray(getattr(got, field)), np.asarray(getattr(ref, field)), err_msg=field
-            )
+        for check in ("auto", "outputs", "state"):
+            fast = dataclasses.replace(config, forward_only=True, divergence_check=check)
+            got = fj.simulate_batch("adrc", None, sc, masses, config=fast).metrics
+            for field in fj.Metrics._fields:
+                np.testing.assert_array_equal(
+                    np.asarray(getattr(got, field)),
+                    np.asarray(getattr(ref, field)),
+                    err_msg=f"{field}, divergence_check={check}",
+                )
     # traces always freeze the state after the divergence
     traced = fj.simulate("adrc", None, sc, 0.05, config=fast, trace=True).trace
     valid = np.asarray(traced.valid)
     assert not valid.all() and np.all(np.diff(np.asarray(traced.theta_t)[~valid]) == 0)
+
+
+def test_divergence_check_is_validated():
+    with pytest.raises(ValidationError, match="divergence_check must be one of auto, outputs"):
+        fj.SimConfig(divergence_check="none")
 
 
 def test_window_scans_give_the_metrics_of_one_scan():
