@@ -193,8 +193,9 @@ def effects(res):
                 f"{row['variant']}, B = {row['batch']}, S = {row['substeps']}",
                 f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
                 f"{fmt(row['state_runs_per_s'])} -> {fmt(row['outputs_runs_per_s'])} runs/s; "
-                f"every metric's max. abs. diff. {row['max_abs_diff']:.2g}, "
-                f"{row['diverged']} diverged runs)",
+                f"every metric's max. abs. diff. over the stable runs "
+                f"{row['stable_max_abs_diff']:.2g}; {row['diverged']} runs diverged, "
+                f"{row['diverged_flags_differ']} divergence flags differ)",
             )
         )
     f64 = res.get("float64")
@@ -258,7 +259,8 @@ def targets(res):
         out.append(
             (
                 "the same, only iae and diverged (the metrics the tuner reads; the tuner's own "
-                "batches trace their gains, so O12 is not theirs): >= 30 000 runs/s",
+                "batches trace their gains and test the state for divergence, so O12 and O15 "
+                "are not theirs): >= 30 000 runs/s",
                 fmt(best),
                 best >= 3e4,
             )
@@ -555,13 +557,18 @@ def write_page(res, path, figure):
         "difference beyond the noise (2.56e4-2.64e4 against 2.51e4-2.59e4 runs/s).",
         "O15 (session 21): SPEC 8 tests e for divergence; the engine tested every leaf of",
         "the loop state as well, so that a run's frozen state stays finite. A forward-only",
-        "run never reads its state after a divergence, so its test now reads only what the",
-        "metrics read (e, u, V, kappa; a non-finite state reaches them within a period or",
-        "two); traces and gradients keep the state test (`SimConfig.divergence_check`). The",
-        "row above measures it; in a one-off in-process A/B of the sweep engine (B = 16384,",
-        "S = 1, best of 3) every metric of all 16384 runs, 1871 of them diverged, was equal",
-        "bit for bit, and at S = 50 (B = 4096) the two ran within noise (4.7e3 and 4.5e3",
-        "runs/s): the test runs once a period, not once a substep.",
+        "run never reads its state after a divergence, so by default its test reads only",
+        "what the metrics read (e, u, V, kappa); traces and gradients keep the state test",
+        "(`SimConfig.divergence_check`). The rows above measure it on mass ratios 0.1-18,",
+        "whose smallest diverge. With all metrics XLA fused both versions alike (every",
+        "metric equal bit for bit in one-off in-process A/Bs: B = 16384, S = 1, 1871 runs",
+        "diverged, 2.73e4 -> 2.95e4 runs/s; B = 4096, S = 50, 4.8e3 -> 4.9e3: the test runs",
+        "once a period, not once a substep). With the score metrics it fuses them",
+        "differently: the same runs diverge, but the stable runs' IAE differs at float32",
+        "rounding and a diverged run's IAE before its divergence, which is chaotic, by more.",
+        "The tuner's searches amplify such rounding into other basins (docs/tuning.md), so",
+        "the tuner's batches keep the state test its documented results were measured with",
+        "(`tuning.evaluate.Model`); only the sweeps use O15.",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

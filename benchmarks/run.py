@@ -318,8 +318,10 @@ def check_ablation(args, scenario):
     """O15: the sweep engine (all metrics and score metrics, S = 1) with its divergence test
     on the outputs (`SimConfig.divergence_check = "auto"`, shipped: forward-only runs) against
     the test of every leaf of the loop state as well ("state"), interleaved; the metrics of
-    both are compared field by field."""
-    m = masses_for(args.ablation_batch, np.float32)
+    both are compared: every metric of the runs stable in both, and the divergence flags (a
+    diverged run's metrics before its divergence are chaotic: rounding moves them). Mass
+    ratios geomspace(0.1, 18, B): the smallest diverge (default gains)."""
+    m = np.geomspace(0.1, 18.0, args.ablation_batch).astype(np.float32)
     rows = []
     for variant in ("sweep engine", shipped.SCORED):
         calls = {
@@ -328,10 +330,12 @@ def check_ablation(args, scenario):
         }
         best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
         (ws, cs, rs), (wo, co, ro) = best["state"], best["auto"]
+        div_s, div_o = np.asarray(rs["diverged"]), np.asarray(ro["diverged"])
+        stable = ~div_s & ~div_o
         diff = max(
-            float(np.max(np.abs(np.asarray(rs[k], float) - np.asarray(ro[k], float))))
+            float(np.max(np.abs(np.asarray(rs[k], float) - np.asarray(ro[k], float))[stable]))
             for k in rs
-            if rs[k] is not None
+            if rs[k] is not None and k not in ("diverged", "t_diverged")
         )
         rows.append(
             {
@@ -342,8 +346,9 @@ def check_ablation(args, scenario):
                 "outputs_runs_per_s": len(m) / wo,
                 "speedup": ws / wo,
                 "cpu_ratio": cs / co,
-                "max_abs_diff": diff,
-                "diverged": int(np.sum(np.asarray(ro["diverged"]))),
+                "stable_max_abs_diff": diff,
+                "diverged": int(np.sum(div_o)),
+                "diverged_flags_differ": int(np.sum(div_s != div_o)),
             }
         )
         log(f"divergence-check ablation ({variant}): {rows[-1]['speedup']:.2f}x")

@@ -74,9 +74,9 @@ class SimConfig:
         SPEC 8 tests e; the others keep every metric finite), "state" (also every leaf of the
         loop state; the engine's test before O15) or "auto" (default: "outputs" for
         ``forward_only`` runs, whose state after a divergence is unused, "state" for traces
-        and gradients, whose frozen state must be finite). Only runs that diverge can differ,
-        and only in the sample flagged: a non-finite state reaches the outputs within a
-        period or two (docs/performance.md, O15).
+        and gradients, whose frozen state must be finite). The same runs diverge in the
+        benchmark; XLA may fuse the two differently, so metrics can differ at rounding
+        (docs/performance.md, O15). The tuner's score batches use "state".
     """
 
     ts: float = 1e-3

@@ -298,13 +298,12 @@ def _simulate(
             r1 = scenario.reference(t1)[0]
             e = r1 - plant.tip_angle(new_loop.plant)
             # a finite but huge command (the plant held back by the voltage limit) would
-            # overflow the total variation: such a sample counts as the divergence; V and
-            # kappa: every metric stays finite (one NaN-propagating sum, as in `all_finite`)
-            finite = jnp.isfinite(
-                tv_u + jnp.abs(out["u"] - u_prev) + out["voltage"] * 0 + out["kappa"] * 0
-            )
+            # overflow the total variation: such a sample counts as the divergence
+            tv = tv_u + jnp.abs(out["u"] - u_prev)
             if check_state:
-                finite = finite & all_finite(new_loop)
+                finite = all_finite(new_loop) & jnp.isfinite(tv)
+            else:  # V and kappa too, so that every metric stays finite (one NaN-propagating sum)
+                finite = jnp.isfinite(tv + out["voltage"] * 0 + out["kappa"] * 0)
             bad = ~finite | ~(jnp.abs(e) <= config.divergence_threshold)
             good = ~diverged & ~bad
             e_safe = jnp.where(good, e, 0.0)

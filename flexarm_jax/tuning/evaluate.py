@@ -159,8 +159,16 @@ class Model:
     signals: str = "recurrence"
 
     def sim_config(self) -> SimConfig:
+        # divergence_check "state", not the forward-only default "outputs" (O15): the same
+        # divergences, but XLA fuses the score batches differently, and the float32 rounding
+        # that changes moves the searches into other basins (docs/tuning.md): the tuner keeps
+        # the test its documented results were measured with
         return SimConfig(
-            friction=self.friction, vmax=self.vmax, substeps=self.substeps, signals=self.signals
+            friction=self.friction,
+            vmax=self.vmax,
+            substeps=self.substeps,
+            signals=self.signals,
+            divergence_check="state",
         )
 
     @property
