@@ -186,6 +186,7 @@ def effects(res):
             )
         )
     for row in res.get("check", []):
+        d = row["stable_iae_rel_diff"]
         out.append(
             (
                 "O15 the divergence test on the outputs (e, u, V, kappa) instead of also every "
@@ -193,8 +194,8 @@ def effects(res):
                 f"{row['variant']}, B = {row['batch']}, S = {row['substeps']}",
                 f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
                 f"{fmt(row['state_runs_per_s'])} -> {fmt(row['outputs_runs_per_s'])} runs/s; "
-                f"every metric's max. abs. diff. over the stable runs "
-                f"{row['stable_max_abs_diff']:.2g}; {row['diverged']} runs diverged, "
+                f"IAE rel. diff. of the stable runs median {d['median']:.2g}, 99 % "
+                f"{d['p99']:.2g}, max {d['max']:.2g}; {row['diverged']} runs diverged, "
                 f"{row['diverged_flags_differ']} divergence flags differ)",
             )
         )
@@ -564,8 +565,9 @@ def write_page(res, path, figure):
         "metric equal bit for bit in one-off in-process A/Bs: B = 16384, S = 1, 1871 runs",
         "diverged, 2.73e4 -> 2.95e4 runs/s; B = 4096, S = 50, 4.8e3 -> 4.9e3: the test runs",
         "once a period, not once a substep). With the score metrics it fuses them",
-        "differently: the same runs diverge, but the stable runs' IAE differs at float32",
-        "rounding and a diverged run's IAE before its divergence, which is chaotic, by more.",
+        "differently: the same runs diverge, but the IAE differs at float32 rounding, which",
+        "the exact sign law amplifies near the stability edge (m ~ 0.18 here) into",
+        "differences of order one.",
         "The tuner's searches amplify such rounding into other basins (docs/tuning.md), so",
         "the tuner's batches keep the state test its documented results were measured with",
         "(`tuning.evaluate.Model`); only the sweeps use O15.",

@@ -318,8 +318,9 @@ def check_ablation(args, scenario):
     """O15: the sweep engine (all metrics and score metrics, S = 1) with its divergence test
     on the outputs (`SimConfig.divergence_check = "auto"`, shipped: forward-only runs) against
     the test of every leaf of the loop state as well ("state"), interleaved; the metrics of
-    both are compared: every metric of the runs stable in both, and the divergence flags (a
-    diverged run's metrics before its divergence are chaotic: rounding moves them). Mass
+    both are compared: the IAE of the runs stable in both (median, 99th percentile and max of
+    the relative difference: rounding, which the exact sign law amplifies near the stability
+    edge) and the divergence flags. Mass
     ratios geomspace(0.1, 18, B): the smallest diverge (default gains)."""
     m = np.geomspace(0.1, 18.0, args.ablation_batch).astype(np.float32)
     rows = []
@@ -332,10 +333,13 @@ def check_ablation(args, scenario):
         (ws, cs, rs), (wo, co, ro) = best["state"], best["auto"]
         div_s, div_o = np.asarray(rs["diverged"]), np.asarray(ro["diverged"])
         stable = ~div_s & ~div_o
-        diff = max(
-            float(np.max(np.abs(np.asarray(rs[k], float) - np.asarray(ro[k], float))[stable]))
-            for k in rs
-            if rs[k] is not None and k not in ("diverged", "t_diverged")
+        rel = _rel(np.asarray(ro["iae"])[stable], np.asarray(rs["iae"])[stable])
+        rel["p99"] = float(
+            np.quantile(
+                np.abs(np.asarray(ro["iae"], float) - rs["iae"])[stable]
+                / np.abs(np.asarray(rs["iae"], float)[stable]),
+                0.99,
+            )
         )
         rows.append(
             {
@@ -346,7 +350,7 @@ def check_ablation(args, scenario):
                 "outputs_runs_per_s": len(m) / wo,
                 "speedup": ws / wo,
                 "cpu_ratio": cs / co,
-                "stable_max_abs_diff": diff,
+                "stable_iae_rel_diff": rel,
                 "diverged": int(np.sum(div_o)),
                 "diverged_flags_differ": int(np.sum(div_s != div_o)),
             }

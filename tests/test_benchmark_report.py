@@ -116,7 +116,7 @@ def _result(duration=15.0, sweep_s=2.0, reverse_s=2.0, per_run_s=1.04):
                 "outputs_runs_per_s": 2.9e4,
                 "speedup": 1.16,
                 "cpu_ratio": 1.15,
-                "stable_max_abs_diff": 0.0,
+                "stable_iae_rel_diff": {"median": 2e-5, "p99": 3e-3, "max": 4.5},
                 "diverged": 400,
                 "diverged_flags_differ": 0,
             }
@@ -186,7 +186,7 @@ def test_page_and_plot_are_written(tmp_path):
     o15 = next(r for r in report.effects(res) if r[0].startswith("O15"))
     assert o15[1] == "sweep engine, B = 4096, S = 1"
     assert o15[2].startswith("speed-up 1.16x") and "2.5e+04 -> 2.9e+04 runs/s" in o15[2]
-    assert "stable runs 0; 400 runs diverged, 0 divergence flags differ" in o15[2]
+    assert "median 2e-05, 99 % 0.003, max 4.5; 400 runs diverged, 0 divergence" in o15[2]
     o11 = next(r for r in report.effects(res) if r[0].startswith("O11"))
     assert o11[2] == "speed-up 0.75x (gradient / forward 3.00x -> 4.00x)"
     assert not any(r[0].startswith("gradient: " + report.NO_O11) for r in report.effects(res))
