@@ -86,7 +86,11 @@ def comma_ints(parser, text, default):
 def _rel(a, b):
     a, b = np.asarray(a, float), np.asarray(b, float)
     rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
-    return {"median": float(np.median(rel)), "max": float(np.max(rel))}
+    return {
+        "median": float(np.median(rel)),
+        "p99": float(np.quantile(rel, 0.99)),
+        "max": float(np.max(rel)),
+    }
 
 
 def _runs_per_s(batch, wall):
@@ -320,8 +324,8 @@ def check_ablation(args, scenario):
     the test of every leaf of the loop state as well ("state"), interleaved; the metrics of
     both are compared: the IAE of the runs stable in both (median, 99th percentile and max of
     the relative difference: rounding, which the exact sign law amplifies near the stability
-    edge) and the divergence flags. Mass
-    ratios geomspace(0.1, 18, B): the smallest diverge (default gains)."""
+    edge) and the divergence flags. Mass ratios geomspace(0.1, 18, B): the smallest diverge
+    (default gains)."""
     m = np.geomspace(0.1, 18.0, args.ablation_batch).astype(np.float32)
     rows = []
     for variant in ("sweep engine", shipped.SCORED):
@@ -334,13 +338,6 @@ def check_ablation(args, scenario):
         div_s, div_o = np.asarray(rs["diverged"]), np.asarray(ro["diverged"])
         stable = ~div_s & ~div_o
         rel = _rel(np.asarray(ro["iae"])[stable], np.asarray(rs["iae"])[stable])
-        rel["p99"] = float(
-            np.quantile(
-                np.abs(np.asarray(ro["iae"], float) - rs["iae"])[stable]
-                / np.abs(np.asarray(rs["iae"], float)[stable]),
-                0.99,
-            )
-        )
         rows.append(
             {
                 "variant": variant,
