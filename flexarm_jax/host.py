@@ -10,6 +10,10 @@
   kernel recomputing what they share. The engine then materialises nothing by hand
   (`simulate._region`). It is faster at few substeps and slower at many (docs/performance.md,
   O9, measures both);
+- XLA's copy insertion with region analysis (``xla_cpu_copy_insertion_use_region_analysis``):
+  fewer copies of the loop state inside the loop body (2 instead of 3 full-batch copies a
+  period in the sweep engine), the same arithmetic (metrics equal bit for bit; O16 in
+  docs/performance.md);
 - JAX's persistent compilation cache (`use_compile_cache`): compiled programs are kept on
   disk (``~/.cache/flexarm-jax/xla``, or ``$XDG_CACHE_HOME/flexarm-jax/xla``), so the second
   ``flexarm sweep`` (or tune, stress, reproduce) with the same model, batch and flags starts
@@ -21,7 +25,8 @@ Library users get the same by calling ``flexarm_jax.host.use_all_cores()`` befor
 JAX computation (or by setting the flags themselves); without them the engine falls back to
 its own regions (O3), with equal metrics to rounding.
 
-``FLEXARM_XLA_FUSION=0`` in the environment keeps the fusion off, ``FLEXARM_COMPILE_CACHE=0``
+``FLEXARM_XLA_FUSION=0`` in the environment keeps the fusion off (and the copy analysis with
+it: the two are the flags of one measured setting), ``FLEXARM_COMPILE_CACHE=0``
 the disk cache (a cache directory of your own, ``JAX_COMPILATION_CACHE_DIR`` or JAX's config,
 is kept as it is). XLA:CPU 0.10's multi-output fusion aborts the process ("Check failed:
 GetNumDims() == other.GetNumResults()") on a vmapped dynamic index into an array in the loop
@@ -39,6 +44,8 @@ DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 MULTI_OUTPUT_FUSION = "xla_cpu_use_multi_output_fusion"
 _EXTRA_OPTIONS_FLAG = "--xla_backend_extra_options"
 FUSION_FLAG = f"{_EXTRA_OPTIONS_FLAG}={MULTI_OUTPUT_FUSION}"
+_COPY_ANALYSIS = "--xla_cpu_copy_insertion_use_region_analysis"
+COPY_ANALYSIS_FLAG = f"{_COPY_ANALYSIS}=true"
 _ACCELERATOR_PLUGINS = ("jax_cuda12_plugin", "jax_cuda13_plugin", "jax_rocm60_plugin", "libtpu")
 
 
@@ -96,9 +103,9 @@ def use_compile_cache(path: str | None = None):
 def use_all_cores(n: int | None = None, *, fusion: bool = True, compile_cache: bool = True):
     """Set one XLA CPU device per core (or ``n``; ``n = 1``: a single device) and, with
     ``fusion`` (and no ``FLEXARM_XLA_FUSION=0``) and when JAX will run on the CPU, XLA:CPU's
-    multi-output fusion; with ``compile_cache``, `use_compile_cache`. Only before JAX's
-    backend starts (afterwards, e.g. on a second call in one process, nothing changes); flags
-    already in ``XLA_FLAGS`` are kept as they are."""
+    multi-output fusion and copy insertion with region analysis; with ``compile_cache``,
+    `use_compile_cache`. Only before JAX's backend starts (afterwards, e.g. on a second call in
+    one process, nothing changes); flags already in ``XLA_FLAGS`` are kept as they are."""
     if backend_started():
         return
     if compile_cache:
@@ -108,8 +115,11 @@ def use_all_cores(n: int | None = None, *, fusion: bool = True, compile_cache: b
         n = n or max(1, min(os.cpu_count() or 1, 8))
         flags.append(f"{DEVICE_COUNT_FLAG}={n}")
     fusion = fusion and os.environ.get("FLEXARM_XLA_FUSION", "1") != "0"
-    if fusion and _runs_on_cpu() and not any(f.startswith(_EXTRA_OPTIONS_FLAG) for f in flags):
-        flags.append(FUSION_FLAG)
+    if fusion and _runs_on_cpu():
+        if not any(f.startswith(_EXTRA_OPTIONS_FLAG) for f in flags):
+            flags.append(FUSION_FLAG)
+        if not any(f.startswith(_COPY_ANALYSIS) for f in flags):
+            flags.append(COPY_ANALYSIS_FLAG)
     os.environ["XLA_FLAGS"] = " ".join(flags)
 
 

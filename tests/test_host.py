@@ -14,7 +14,7 @@ from flexarm_jax import host
 
 PROGRAM = textwrap.dedent(
     """
-    import json, re
+    import json, os, re
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
@@ -22,7 +22,7 @@ PROGRAM = textwrap.dedent(
     from flexarm_jax import host
     from flexarm_jax.params import SimConfig
 
-    config = SimConfig(substeps=4)
+    config = SimConfig(substeps=4, forward_only=os.environ.get("FORWARD_ONLY") == "1")
     masses = np.geomspace(0.2, 18.0, 5)
     args = ("sm-adrc", None, fj.make_scenario("tracking", duration=2.0), masses)
     res = fj.simulate_batch(*args, config=config)
@@ -31,15 +31,16 @@ PROGRAM = textwrap.dedent(
     print("RESULT " + json.dumps({
         "fusion": host.multi_output_fusion(),
         "conditionals": len(re.findall(r" conditional\\(", hlo)),
+        "copies": len(re.findall(r" copy\\(", hlo)),
         "metrics": {k: np.asarray(v, float).tolist() for k, v in res.metrics._asdict().items()},
     }))
     """
 )
 
 
-def _run(flags):
+def _run(flags, forward_only=False):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(flags))
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(flags), FORWARD_ONLY=str(int(forward_only)))
     proc = subprocess.run(
         [sys.executable, "-c", PROGRAM], env=env, capture_output=True, text=True, timeout=240
     )
@@ -58,6 +59,16 @@ def test_engine_with_and_without_multi_output_fusion_gives_equal_metrics():
         np.testing.assert_allclose(a, regions["metrics"][key], rtol=1e-9, atol=1e-12, err_msg=key)
 
 
+def test_copy_insertion_with_region_analysis_removes_copies_and_changes_no_bit():
+    """O16: the flag `use_all_cores` adds next to the fusion leaves fewer copies in the
+    compiled program (a forward-only batch, as the sweeps run) and every metric bit for bit as
+    it was."""
+    fused = _run([host.FUSION_FLAG], forward_only=True)
+    analysed = _run([host.FUSION_FLAG, host.COPY_ANALYSIS_FLAG], forward_only=True)
+    assert analysed["copies"] < fused["copies"]
+    assert analysed["metrics"] == fused["metrics"]
+
+
 def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
     monkeypatch.setenv("FLEXARM_COMPILE_CACHE", "0")  # this test process keeps no disk cache
     monkeypatch.setattr(host, "backend_started", lambda: False)
@@ -65,7 +76,7 @@ def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "")
     host.use_all_cores(3)
     flags = os.environ["XLA_FLAGS"].split()
-    assert flags == [f"{host.DEVICE_COUNT_FLAG}=3", host.FUSION_FLAG]
+    assert flags == [f"{host.DEVICE_COUNT_FLAG}=3", host.FUSION_FLAG, host.COPY_ANALYSIS_FLAG]
     assert host.multi_output_fusion()
     host.use_all_cores(5)  # a second call changes nothing
     assert os.environ["XLA_FLAGS"].split() == flags
