@@ -159,8 +159,19 @@ def effects(res):
                 f"sweep engine, B = {row['batch']}, S = {row['substeps']}, "
                 f"{row['devices']} devices, own processes",
                 f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
-                f"{fmt(row['regions_runs_per_s'])} -> {fmt(row['fusion_runs_per_s'])} runs/s; "
+                f"{fmt(row['off_runs_per_s'])} -> {fmt(row['on_runs_per_s'])} runs/s; "
                 f"IAE rel. diff. median {row['iae_rel_diff']['median']:.2g})",
+            )
+        )
+    for row in res.get("copy_analysis", []):
+        out.append(
+            (
+                "O16 XLA's copy insertion with region analysis, on top of the fusion (O9)",
+                f"sweep engine, B = {row['batch']}, S = {row['substeps']}, "
+                f"{row['devices']} devices, own processes",
+                f"speed-up {row['speedup']:.2f}x (CPU time {row['cpu_ratio']:.2f}x; "
+                f"{fmt(row['off_runs_per_s'])} -> {fmt(row['on_runs_per_s'])} runs/s; "
+                f"IAE max. abs. diff. {row['iae_max_abs_diff']:.2g} rad s)",
             )
         )
     for row in res.get("unroll", []):
@@ -571,6 +582,24 @@ def write_page(res, path, figure):
         "The tuner's searches amplify such rounding into other basins (docs/tuning.md), so",
         "the tuner's batches keep the state test its documented results were measured with",
         "(`tuning.evaluate.Model`); only the sweeps use O15.",
+        "O16 (session 22): XLA's copy insertion with region analysis",
+        "(`--xla_cpu_copy_insertion_use_region_analysis`, set by `host.use_all_cores` next to",
+        "the fusion) leaves 3 instead of 5 copies in the sweep engine's loop body (2 instead of",
+        "3 of a whole batch array). It changes no arithmetic: in one-off A/Bs (own processes,",
+        "alternating, 2 rounds) the sweep engine at S = 1 and S = 50 and a tuner batch (256",
+        "SM-ADRC gain sets x the 6 SPEC 10 runs, S = 10) gave every metric bit for bit, at",
+        "2.54e4-2.73e4 -> 2.67e4-2.89e4 runs/s (S = 1, all metrics), 4.30e3-4.53e3 ->",
+        "4.26e3-4.72e3 (S = 50) and 2193-2213 -> 2000-2369 (the tuner batch, within noise).",
+        "A per-kernel profile (`jax.profiler`, 8192 runs a device) puts about a fifth of an",
+        "all-metrics period in the one kernel that updates six accumulators (the bounded",
+        "IAE's tanh among them) and the rest in ~30 kernels of 1-4 us each; the",
+        "score-metrics loop runs ~27. Not kept: XLA:CPU fast math honouring NaNs,",
+        "infinities, division and functions (per program, `jax.jit`'s `compiler_options`)",
+        "took the score metrics from 3.51e4 to 4.42e4 runs/s but all metrics not at all",
+        "(2.67e4 against 2.63e4; B = 16384, one process, best of 3), and under it XLA folds",
+        "x * 0 to 0, so the NaN-propagating finiteness tests (O14, O15) would pass an inf or",
+        "a NaN. Chunks of 2048-32768 runs (B = 65536): 16384, the default, was the fastest",
+        "(2.78e4 runs/s; 2.19e4 at 2048, 2.61e4 at 32768).",
         "",
         "## Agreement of the NumPy and numba loops with JAX (float64)",
         "",

@@ -118,7 +118,8 @@ def forward_vs_batch(args, scenario, loops=True):
         }
         if loops and b <= args.numba_max:
             calls["numba"] = functools.partial(numba_loop.simulate_numba, prob, m)
-        reps = 3 if b * n_steps <= 2e7 else 1
+        # at least 2 interleaved repeats, so that every row is a minimum (this VM is shared)
+        reps = 3 if b * n_steps <= 2e7 else 2
         for name, call in calls.items():  # compile (numba already is): not timed
             if name != "numba":
                 jax.block_until_ready(call())
@@ -176,19 +177,27 @@ print("RESULT " + json.dumps({{"wall_s": wall, "cpu_s": cpu, "fusion": host.mult
 """
 
 
-def fusion_ablation(args):
-    """O9: the sweep engine with XLA:CPU's multi-output fusion (what every command sets) and
-    without it (the engine's own regions, O3), each in its own process (XLA reads its flags
-    once), alternating, best of 2 each; S = 1 and the largest S of the substep section."""
+# the XLA flags of each process of `flag_ablation`: O9 adds the multi-output fusion to the
+# engine's own regions (O3), O16 the copy analysis to the fusion (what every command sets)
+FLAG_SETS = {
+    "regions": [],
+    "fusion": [host.FUSION_FLAG],
+    "fusion + copy analysis": [host.FUSION_FLAG, host.COPY_ANALYSIS_FLAG],
+}
+
+
+def flag_ablation(args):
+    """O9 and O16: the sweep engine under each of `FLAG_SETS`, each in its own process (XLA
+    reads its flags once), alternating, best of 2 each; S = 1 and the largest S of the
+    substep section. Returns (O9 rows, O16 rows)."""
     bench = os.path.dirname(os.path.abspath(__file__))
-    rows = []
+    o9, o16 = [], []
     for substeps in (1, max(args.substeps)):
         best = {}
         for _ in range(2):
-            for fusion in (True, False):
-                flags = [f"{host.DEVICE_COUNT_FLAG}={N_CORES}"] + ([host.FUSION_FLAG] * fusion)
+            for label, extra in FLAG_SETS.items():
                 env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64",)}
-                env["XLA_FLAGS"] = " ".join(flags)
+                env["XLA_FLAGS"] = " ".join([f"{host.DEVICE_COUNT_FLAG}={N_CORES}", *extra])
                 code = _FUSION_PROGRAM.format(
                     bench=bench,
                     batch=args.ablation_batch,
@@ -202,24 +211,31 @@ def fusion_ablation(args):
                     raise RuntimeError(proc.stderr[-2000:])
                 line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")][-1]
                 r = json.loads(line[len("RESULT ") :])
-                assert r["fusion"] == fusion
-                if fusion not in best or r["wall_s"] < best[fusion]["wall_s"]:
-                    best[fusion] = r
-        on, off = best[True], best[False]
-        rows.append(
-            {
-                "substeps": substeps,
-                "batch": args.ablation_batch,
-                "devices": on["devices"],
-                "fusion_runs_per_s": args.ablation_batch / on["wall_s"],
-                "regions_runs_per_s": args.ablation_batch / off["wall_s"],
-                "speedup": off["wall_s"] / on["wall_s"],
-                "cpu_ratio": off["cpu_s"] / on["cpu_s"],
-                "iae_rel_diff": _rel(on["iae"], off["iae"]),
-            }
-        )
-        log(f"fusion ablation S={substeps}: {rows[-1]['speedup']:.2f}x")
-    return rows
+                assert r["fusion"] == (host.FUSION_FLAG in extra)
+                if label not in best or r["wall_s"] < best[label]["wall_s"]:
+                    best[label] = r
+        for rows, (on, off) in (
+            (o9, (best["fusion"], best["regions"])),
+            (o16, (best["fusion + copy analysis"], best["fusion"])),
+        ):
+            rows.append(
+                {
+                    "substeps": substeps,
+                    "batch": args.ablation_batch,
+                    "devices": on["devices"],
+                    "on_runs_per_s": args.ablation_batch / on["wall_s"],
+                    "off_runs_per_s": args.ablation_batch / off["wall_s"],
+                    "speedup": off["wall_s"] / on["wall_s"],
+                    "cpu_ratio": off["cpu_s"] / on["cpu_s"],
+                    "iae_rel_diff": _rel(on["iae"], off["iae"]),
+                    "iae_max_abs_diff": float(
+                        np.max(np.abs(np.subtract(on["iae"], off["iae"])), initial=0.0)
+                    ),
+                }
+            )
+        speedups = f"O9 {o9[-1]['speedup']:.2f}x, O16 {o16[-1]['speedup']:.2f}x"
+        log(f"flag ablation S={substeps}: {speedups}")
+    return o9, o16
 
 
 def forward_vs_substeps(args, scenario):
@@ -234,7 +250,7 @@ def forward_vs_substeps(args, scenario):
             v: shipped.forward_call(v, CONTROLLER, scenario, config, m, chunk)
             for v in ("simulate_batch", "sweep engine", shipped.SCORED)
         }
-        reps = 2 if args.substep_batch * scenario.n_steps(config.ts) * s <= 5e7 else 1
+        reps = 3 if args.substep_batch * scenario.n_steps(config.ts) * s <= 5e7 else 2
         best = interleaved(calls, reps)
         row = {"substeps": s, "batch": args.substep_batch}
         for impl, (wall, cpu, _) in best.items():
@@ -688,7 +704,7 @@ def main(argv=None):
     res["profile"] = profile_and_compile(sc, 1024 if not args.quick else 64)
     res["forward"] = forward_vs_batch(args, sc)
     res["ablation"] = ablation(args, sc)
-    res["fusion"] = fusion_ablation(args)
+    res["fusion"], res["copy_analysis"] = flag_ablation(args)
     res["substeps"] = forward_vs_substeps(args, sc)
     res["unroll"] = unroll_ablation(args, sc)
     res["window"] = window_ablation(args, sc)
