@@ -158,7 +158,7 @@ def ablation(args, scenario):
     return rows
 
 
-_FUSION_PROGRAM = """
+_FLAG_PROGRAM = """
 import json, sys, time
 sys.path.insert(0, {bench!r})
 import jax, numpy as np
@@ -198,7 +198,7 @@ def flag_ablation(args):
             for label, extra in FLAG_SETS.items():
                 env = {k: v for k, v in os.environ.items() if k not in ("JAX_ENABLE_X64",)}
                 env["XLA_FLAGS"] = " ".join([f"{host.DEVICE_COUNT_FLAG}={N_CORES}", *extra])
-                code = _FUSION_PROGRAM.format(
+                code = _FLAG_PROGRAM.format(
                     bench=bench,
                     batch=args.ablation_batch,
                     duration=args.duration,

@@ -69,7 +69,7 @@ def test_copy_insertion_with_region_analysis_removes_copies_and_changes_no_bit()
     assert analysed["metrics"] == fused["metrics"]
 
 
-def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
+def test_use_all_cores_sets_its_flags_once_and_keeps_the_users(monkeypatch):
     monkeypatch.setenv("FLEXARM_COMPILE_CACHE", "0")  # this test process keeps no disk cache
     monkeypatch.setattr(host, "backend_started", lambda: False)
     monkeypatch.setattr(host, "_runs_on_cpu", lambda: True)
@@ -85,6 +85,11 @@ def test_use_all_cores_sets_both_flags_once_and_keeps_the_users(monkeypatch):
     host.use_all_cores()
     assert os.environ["XLA_FLAGS"].split()[0] == f"{host.DEVICE_COUNT_FLAG}=1"
     assert not host.multi_output_fusion()
+    # and so does their own copy-analysis setting
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_copy_insertion_use_region_analysis=false")
+    host.use_all_cores(2)
+    assert host.COPY_ANALYSIS_FLAG not in os.environ["XLA_FLAGS"].split()
+    assert "--xla_cpu_copy_insertion_use_region_analysis=false" in os.environ["XLA_FLAGS"]
     monkeypatch.setenv("XLA_FLAGS", "")
     host.use_all_cores(2, fusion=False)
     assert not host.multi_output_fusion()
