@@ -97,6 +97,20 @@ def _runs_per_s(batch, wall):
     return batch / wall if wall > 0 else None
 
 
+def _ab_row(batch, off, on, off_name, on_name, **extra):
+    """The row of an A/B ablation from the (wall s, CPU s) of the variant without (``off``)
+    and with (``on``) the optimisation: runs/s of each (``<name>_runs_per_s``), the speed-up
+    and the CPU-time ratio of ``on`` over ``off``, then ``extra``."""
+    return {
+        "batch": batch,
+        f"{off_name}_runs_per_s": batch / off[0],
+        f"{on_name}_runs_per_s": batch / on[0],
+        "speedup": off[0] / on[0],
+        "cpu_ratio": off[1] / on[1],
+        **extra,
+    }
+
+
 # ------------------------------------------------------------------ sections
 def forward_vs_batch(args, scenario, loops=True):
     """Every forward variant (+ numba, NumPy with ``loops``) on each batch size; float32,
@@ -218,20 +232,19 @@ def flag_ablation(args):
             (o9, (best["fusion"], best["regions"])),
             (o16, (best["fusion + copy analysis"], best["fusion"])),
         ):
+            diff = np.abs(np.subtract(on["iae"], off["iae"]))
             rows.append(
-                {
-                    "substeps": substeps,
-                    "batch": args.ablation_batch,
-                    "devices": on["devices"],
-                    "on_runs_per_s": args.ablation_batch / on["wall_s"],
-                    "off_runs_per_s": args.ablation_batch / off["wall_s"],
-                    "speedup": off["wall_s"] / on["wall_s"],
-                    "cpu_ratio": off["cpu_s"] / on["cpu_s"],
-                    "iae_rel_diff": _rel(on["iae"], off["iae"]),
-                    "iae_max_abs_diff": float(
-                        np.max(np.abs(np.subtract(on["iae"], off["iae"])), initial=0.0)
-                    ),
-                }
+                _ab_row(
+                    args.ablation_batch,
+                    (off["wall_s"], off["cpu_s"]),
+                    (on["wall_s"], on["cpu_s"]),
+                    "off",
+                    "on",
+                    substeps=substeps,
+                    devices=on["devices"],
+                    iae_rel_diff=_rel(on["iae"], off["iae"]),
+                    iae_max_abs_diff=float(np.max(diff, initial=0.0)),
+                )
             )
         speedups = f"O9 {o9[-1]['speedup']:.2f}x, O16 {o16[-1]['speedup']:.2f}x"
         log(f"flag ablation S={substeps}: {speedups}")
@@ -293,15 +306,15 @@ def unroll_ablation(args, scenario):
         best = interleaved(calls, reps)
         (w5, c5, r5), (w1, c1, r1) = best["unrolled"], best["not unrolled"]
         rows.append(
-            {
-                "substeps": s,
-                "batch": len(m),
-                "unrolled_runs_per_s": len(m) / w5,
-                "not_unrolled_runs_per_s": len(m) / w1,
-                "speedup": w5 / w1,
-                "cpu_ratio": c5 / c1,
-                "iae_rel_diff": _rel(shipped.iae_of(r1), shipped.iae_of(r5)),
-            }
+            _ab_row(
+                len(m),
+                (w5, c5),
+                (w1, c1),
+                "unrolled",
+                "not_unrolled",
+                substeps=s,
+                iae_rel_diff=_rel(shipped.iae_of(r1), shipped.iae_of(r5)),
+            )
         )
         log(f"unroll ablation S={s}: {rows[-1]['speedup']:.2f}x")
     return rows
@@ -321,15 +334,15 @@ def window_ablation(args, scenario):
     }
     best = interleaved(calls, 3 if len(m) * scenario.n_steps(PAPER_CONFIG.ts) <= 1e8 else 1)
     (w1, c1, r1), (w3, c3, r3) = best["one scan"], best["three scans"]
-    row = {
-        "substeps": 1,
-        "batch": len(m),
-        "one_scan_runs_per_s": len(m) / w1,
-        "three_scans_runs_per_s": len(m) / w3,
-        "speedup": w1 / w3,
-        "cpu_ratio": c1 / c3,
-        "iae_6_7_max_abs_diff": float(np.max(np.abs(r1["iae_6_7"] - r3["iae_6_7"]))),
-    }
+    row = _ab_row(
+        len(m),
+        (w1, c1),
+        (w3, c3),
+        "one_scan",
+        "three_scans",
+        substeps=1,
+        iae_6_7_max_abs_diff=float(np.max(np.abs(r1["iae_6_7"] - r3["iae_6_7"]))),
+    )
     log(f"window ablation: {row['speedup']:.2f}x")
     return [row]
 
@@ -355,18 +368,18 @@ def check_ablation(args, scenario):
         stable = ~div_s & ~div_o
         rel = _rel(np.asarray(ro["iae"])[stable], np.asarray(rs["iae"])[stable])
         rows.append(
-            {
-                "variant": variant,
-                "substeps": 1,
-                "batch": len(m),
-                "state_runs_per_s": len(m) / ws,
-                "outputs_runs_per_s": len(m) / wo,
-                "speedup": ws / wo,
-                "cpu_ratio": cs / co,
-                "stable_iae_rel_diff": rel,
-                "diverged": int(np.sum(div_o)),
-                "diverged_flags_differ": int(np.sum(div_s != div_o)),
-            }
+            _ab_row(
+                len(m),
+                (ws, cs),
+                (wo, co),
+                "state",
+                "outputs",
+                variant=variant,
+                substeps=1,
+                stable_iae_rel_diff=rel,
+                diverged=int(np.sum(div_o)),
+                diverged_flags_differ=int(np.sum(div_s != div_o)),
+            )
         )
         log(f"divergence-check ablation ({variant}): {rows[-1]['speedup']:.2f}x")
     return rows
