@@ -497,7 +497,8 @@ def test_diverged_gain_sets_rank_after_every_passing_one_with_finite_scores():
 
 @pytest.fixture(scope="module")
 def tiny_methods():
-    config = config_from_dict({**TINY, "targets": ["sm-adrc-bl"]})
+    # eps = []: the boundary-layer target runs the pipeline's stages on its own
+    config = config_from_dict({**TINY, "targets": ["sm-adrc-bl"], "continuation": {"eps": []}})
     grad = pipeline.run_method(config, "sm-adrc-bl", "gradient", seed=0, log=lambda s: None)
     others = {
         m: pipeline.run_method(
@@ -619,6 +620,90 @@ def test_resume_gives_the_same_result_as_an_uninterrupted_run(tiny_methods, tmp_
     lines = []
     again = run_tuning(config, str(tmp_path), resume=True, log=lines.append, write_report=False)
     assert again["sm-adrc-bl"] == saved and any("done (from" in s for s in lines)
+
+
+CONTINUED = {**TINY, "continuation": {"eps": [1e-3, 1e-2], "starts": 2}}
+
+
+@pytest.fixture(scope="module")
+def continued():
+    """sm-adrc's tiny pipeline, and sm-adrc-bl continuing it (given its result)."""
+    config = config_from_dict({**CONTINUED, "targets": ["sm-adrc", "sm-adrc-bl"]})
+    exact = pipeline.run_method(config, "sm-adrc", "gradient", seed=0, log=lambda s: None)
+    bl = pipeline.run_method(
+        config, "sm-adrc-bl", "gradient", seed=0, log=lambda s: None, exact=exact
+    )
+    return config, exact, bl
+
+
+def test_the_boundary_layer_target_continues_the_exact_sign_pipeline(continued):
+    """``[continuation]``: sm-adrc-bl's runs are sm-adrc's (stage by stage) plus the lift (the
+    exact pipeline's 2 best judged gain sets x 2 eps, margin-scored in full), the refine and
+    its own final pick; its candidates are those lifted sets and the refine's steps."""
+    config, exact, bl = continued
+    assert pipeline.continues_from(config, "sm-adrc-bl") == "sm-adrc"
+    assert pipeline.continues_from(config, "sm-adrc") is None
+    assert bl["continued_from"] == "sm-adrc" and exact["continued_from"] is None
+    runs = bl["budget"]["runs"]
+    for stage, n in exact["budget"]["runs"].items():
+        assert runs[f"sm-adrc {stage}"] == n
+    per_set = 3 * (1 + 1) + 3 * 2  # benchmark + 1 jittered copy at S=2; judge runs S=4, 8
+    assert runs["lift"] == 2 * 2 * per_set
+    own = {k: v for k, v in runs.items() if not k.startswith("sm-adrc ")}
+    assert set(own) == {"lift", "refine-gradient", "refine-line-search", "judge"}
+    assert bl["runs"] == exact["runs"] + sum(own.values()) == bl["budget"]["total_runs"]
+    assert bl["wall_s"] > exact["wall_s"]
+    assert "polish" not in runs and "screen" not in runs  # no pipeline of its own
+    # the lifted sets: the exact gains with eps from the ladder, then refined
+    pool = sorted(exact["pool"], key=lambda j: j["score"])[:2]
+    lifted = {(tuple(j["theta"]), e) for j in pool for e in (1e-3, 1e-2)}
+    space = config.gains["sm-adrc-bl"]
+    for j in bl["pool"]:
+        theta, eps = tuple(j["theta"][:-1]), j["gains"]["eps"]
+        near = min(
+            max(np.max(np.abs(np.subtract(theta, t))), abs(np.log(eps / e))) for t, e in lifted
+        )
+        assert near < 0.1  # the refine's steps are small (radius 0.02, then at most 1.5x)
+    assert set(bl["gains"]) == set(space.names)
+    assert bl["curve"][0]["label"].startswith("sm-adrc: ")  # the exact pipeline's curve first
+    with pytest.raises(ConfigError, match=r"\[continuation\] eps must lie in"):
+        config_from_dict({"continuation": {"eps": [5.0]}})
+    with pytest.raises(ConfigError, match=r"\[continuation\] eps needs eps free"):
+        config_from_dict({"gains": {"sm-adrc-bl": {"free": ["wc", "wo"]}}})
+
+
+def test_a_continued_target_alone_runs_the_exact_pipeline_first_and_resumes(continued, tmp_path):
+    """sm-adrc-bl tuned without sm-adrc runs sm-adrc's pipeline itself (its state inside the
+    checkpoint: a stop within it resumes) and gives the result of the continuation given
+    sm-adrc's result; run with sm-adrc (listed after it), it waits for and reuses it."""
+    _, exact, bl = continued
+    alone = config_from_dict({**CONTINUED, "targets": ["sm-adrc-bl"]})
+    calls = {"n": 0}
+
+    def stop_in_the_exact_pipeline():
+        calls["n"] += 1
+        return calls["n"] == 2
+
+    with pytest.raises(TuningInterrupted):
+        run_tuning(
+            alone,
+            str(tmp_path / "a"),
+            log=lambda s: None,
+            should_stop=stop_in_the_exact_pipeline,
+            write_report=False,
+        )
+    with open(tmp_path / "a" / checkpoint_name("sm-adrc-bl")) as f:
+        assert "exact" in json.load(f)["state"]  # stopped inside sm-adrc's pipeline
+    res = run_tuning(alone, str(tmp_path / "a"), resume=True, log=lambda s: None)["sm-adrc-bl"]
+    assert res["gains"] == bl["gains"] and res["budget"]["runs"] == bl["budget"]["runs"]
+    both = config_from_dict({**CONTINUED, "targets": ["sm-adrc-bl", "sm-adrc"]})
+    lines = []
+    res = run_tuning(both, str(tmp_path / "b"), log=lines.append, write_report=False)
+    assert list(res) == ["sm-adrc-bl", "sm-adrc"]
+    assert res["sm-adrc"]["gains"] == exact["gains"]
+    assert res["sm-adrc-bl"]["gains"] == bl["gains"] and res["sm-adrc-bl"]["runs"] == bl["runs"]
+    assert any("continues sm-adrc's finished pipeline" in s for s in lines)
+    assert not any("first the sm-adrc pipeline" in s for s in lines)
 
 
 @pytest.mark.slow  # 30-35 s (two spawned workers compile their programs): `pytest -m slow`

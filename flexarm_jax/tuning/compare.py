@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
-from .pipeline import METHODS, run_method
+from .pipeline import METHODS, continues_from, run_method
 from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_markdown
 from .run import provenance, result_name, reusable
 from .targets import target_label
@@ -34,7 +34,10 @@ _PER_SEED = ("targets", "seed")
 def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     made_by = provenance()  # the code as it is now, before any work
-    for target in config.targets:
+    # a target that continues another's pipeline comes after it (and reuses its results)
+    targets = sorted(config.targets, key=lambda t: continues_from(config, t) in config.targets)
+    for target in targets:
+        source = continues_from(config, target)
         for seed in seeds:
             grad = None
             for method in METHODS:
@@ -55,14 +58,35 @@ def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) 
                         r = None
                 if r is None:
                     log(f"== {target} seed {seed}: {METHOD_LABELS[method]}")
+                    exact = None
+                    if method == "gradient" and source:
+                        exact = _finished_compare(config, out_dir, source, seed)
                     r = run_method(
-                        config, target, method, seed=seed, mesh=mesh, log=log, total_runs=total
+                        config,
+                        target,
+                        method,
+                        seed=seed,
+                        mesh=mesh,
+                        log=log,
+                        total_runs=total,
+                        exact=exact,
                     )
                     r.update(settings=config.to_dict(), provenance=made_by, given_runs=total)
                     write_json_atomic(path, r)
                 if method == "gradient":
                     grad = r
     return load_results(out_dir, seeds, config)
+
+
+def _finished_compare(config, out_dir, target, seed):
+    """The gradient result of ``target`` and ``seed`` in ``out_dir`` made with these settings
+    by this code, or None."""
+    path = os.path.join(out_dir, result_name(target, "gradient", seed))
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        r = json.load(f)
+    return r if reusable(r, config, ignore=_PER_SEED) is None else None
 
 
 def load_results(out_dir: str, seeds=None, config=None) -> dict:

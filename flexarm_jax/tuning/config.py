@@ -15,7 +15,7 @@ from typing import Any
 from ..controllers import GAIN_RANGES
 from ..plant import PLANTS
 from ..realism import EFFECTS as REALISM_EFFECTS
-from .targets import GainSpace, default_targets, target_names
+from .targets import EPS, GainSpace, default_targets, split_target, target_names
 
 REALISM_CHOICES = (*REALISM_EFFECTS, "rig")
 
@@ -171,6 +171,23 @@ class RefineConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ContinuationConfig:
+    """A boundary-layer target tuned as a continuation of its exact-sign target: the exact-sign
+    pipeline (its runs counted), its judged pool lifted onto a ladder of layer widths eps
+    (margin-scored), then the [refine] with every gain and eps free under the tanh law."""
+
+    eps: tuple = _f(
+        (2e-4, 3e-4, 5e-4, 7e-4, 1e-3, 2e-3),
+        0.0,
+        10.0,
+        lo_open=True,
+        kind="floats",
+        doc="eps ladder, rad/s (empty: the boundary-layer target runs the pipeline on its own)",
+    )
+    starts: int = _f(8, 1, 4096, kind="int", doc="best judged exact-sign gain sets lifted")
+
+
+@dataclasses.dataclass(frozen=True)
 class BaselineConfig:
     """CMA-ES (pycma) on the margin score, at the gradient pipeline's runs."""
 
@@ -209,6 +226,7 @@ class TuneConfig:
     search: SearchConfig = dataclasses.field(default_factory=SearchConfig)
     polish: PolishConfig = dataclasses.field(default_factory=PolishConfig)
     refine: RefineConfig = dataclasses.field(default_factory=RefineConfig)
+    continuation: ContinuationConfig = dataclasses.field(default_factory=ContinuationConfig)
     baseline: BaselineConfig = dataclasses.field(default_factory=BaselineConfig)
     judge: JudgeConfig = dataclasses.field(default_factory=JudgeConfig)
     gains: dict = dataclasses.field(default_factory=dict)
@@ -232,6 +250,21 @@ class TuneConfig:
             raise ConfigError("[judge] substeps must list at least one substep count")
         full = {t: gain_space(t, self.gains.get(t)) for t in target_names()}
         object.__setattr__(self, "gains", full)
+        for t in self.targets if self.continuation.eps else ():
+            if not split_target(t)[1]:
+                continue
+            space = full[t]
+            if EPS not in space.free:
+                raise ConfigError(
+                    f"[continuation] eps needs {EPS} free in [gains.{t}] (or eps = [] to tune "
+                    f"{t} on its own)"
+                )
+            lo, hi = space.lower[space.free.index(EPS)], space.upper[space.free.index(EPS)]
+            bad = [e for e in self.continuation.eps if not lo <= e <= hi]
+            if bad:
+                raise ConfigError(
+                    f"[continuation] eps must lie in {t}'s eps box [{lo:g}, {hi:g}]; got {bad[0]:g}"
+                )
 
     def to_dict(self) -> dict:
         """Plain JSON-able settings (stored in results and checkpoints)."""
@@ -382,6 +415,7 @@ SECTIONS = {
     "search": SearchConfig,
     "polish": PolishConfig,
     "refine": RefineConfig,
+    "continuation": ContinuationConfig,
     "baseline": BaselineConfig,
     "judge": JudgeConfig,
 }

@@ -4,6 +4,9 @@
   from the best distinct gain sets, the polished best first, until its run budget;
   ``search.order`` can put it before the polish) -> final gradient
   polish (``[refine]``, small steps from the best gain sets so far) -> judge.
+  A boundary-layer target (with ``[continuation] eps``) continues its exact-sign target:
+  that target's whole pipeline (its runs counted) -> lift (its judged pool x an eps ladder,
+  margin-scored) -> ``[refine]`` under the tanh law, eps free -> judge.
 * ``random`` (baseline): screen (more candidates, same generator) -> margin -> judge.
 * ``cma`` (baseline): CMA-ES (pycma) on the margin score -> judge.
 
@@ -26,6 +29,7 @@ from .judge import gain_sensitivity, judge, judge_runs
 from .margin import MarginObjective
 from .polish import PolishState, init_polish, minimax_direction, polish_step, smoothed_gradients
 from .screen import hard_cases, screen, screen_runs, sobol_candidates
+from .targets import EPS, split_target
 
 METHODS = ("gradient", "random", "cma")
 
@@ -52,6 +56,7 @@ class Context:
         self.visited: list = []  # (margin score, theta) of every margin-scored gain set
         self.curve: list = []  # judged incumbent at run milestones
         self.t0 = time.perf_counter()
+        self.wall_before = 0.0  # wall time of work this run continues (s)
 
     def score(self, thetas, stage, threshold=None, top=None):
         s, complete = self.margin.scores(thetas, self.budget, stage, threshold, top)
@@ -184,6 +189,65 @@ def run_gradient(ctx: Context, state: dict, save):
         state["searched"], state["budget"] = True, ctx.budget.to_dict()
         state["visited"], state["curve"] = ctx.visited, ctx.curve
         save()
+    _refine(ctx, state, save)
+    if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
+        ctx.monitor("done")
+
+
+def continues_from(config, target: str) -> str | None:
+    """The exact-sign target whose pipeline a boundary-layer target continues (``[continuation]
+    eps`` not empty), or None."""
+    name, bl = split_target(target)
+    return name if bl and config.continuation.eps else None
+
+
+_EXACT_KEYS = ("target", "budget", "wall_s", "curve", "pool", "judge")
+
+
+def run_continuation(ctx: Context, state: dict, save, exact: dict | None = None):
+    """A boundary-layer target as a continuation of its exact-sign target: that target's
+    gradient pipeline (``exact``, its finished result, or run here with its state in
+    ``state["exact"]``; its runs and wall time count), then the lift: each of its
+    ``continuation.starts`` best judged gain sets with every eps of the ladder, margin-scored
+    under the tanh law; then ``[refine]`` from the best of them, eps free, and the final pick
+    (of the boundary-layer gain sets only)."""
+    cfg = ctx.config.continuation
+    exact_target = continues_from(ctx.config, ctx.target)
+    if "lifted" not in state:
+        exact = exact or state.get("exact_result")
+        if exact is None:
+            ctx.log(f"[{ctx.target}] first the {exact_target} pipeline (its runs count here)")
+            exact = run_method(
+                ctx.config,
+                exact_target,
+                "gradient",
+                seed=ctx.seed,
+                mesh=ctx.mesh,
+                log=ctx.log,
+                state=state.setdefault("exact", {}),
+                save=save,
+            )
+        ctx.t0 = time.perf_counter()  # this run's own wall time from here (plus the exact's)
+        state.pop("exact", None)
+        state["exact_result"] = {k: exact[k] for k in _EXACT_KEYS}
+        b = exact["budget"]
+        ctx.budget = Budget(
+            {f"{exact_target} {k}": v for k, v in b["runs"].items()},
+            {f"{exact_target} {k}": v for k, v in b["wall_s"].items()},
+        )
+        ctx.curve = [dict(c, label=f"{exact_target}: {c['label']}") for c in exact["curve"]]
+        pool = sorted(exact["pool"], key=lambda j: j["score"])[: cfg.starts]
+        thetas = np.array([ctx.space.encode({**j["gains"], EPS: e}) for j in pool for e in cfg.eps])
+        ctx.log(
+            f"[{ctx.target}] from {exact_target} (judged {fmt(exact['judge']['score'])}, "
+            f"{exact['budget']['total_runs']} runs): {len(pool)} gain sets x {len(cfg.eps)} eps"
+        )
+        ctx.score(thetas, "lift")
+        ctx.monitor("lift")
+        state["lifted"], state["budget"] = True, ctx.budget.to_dict()
+        state["visited"], state["curve"] = ctx.visited, ctx.curve
+        save()
+    ctx.wall_before = state["exact_result"]["wall_s"]
     _refine(ctx, state, save)
     if not ctx.curve or ctx.curve[-1]["runs"] != ctx.budget.total:
         ctx.monitor("done")
@@ -392,8 +456,11 @@ def run_method(
     total_runs=None,
     state=None,
     save=lambda: None,
+    exact=None,
 ) -> dict:
-    """Run one method on one target; returns the result (JSON-able)."""
+    """Run one method on one target; returns the result (JSON-able). ``exact``: for a
+    boundary-layer target that `continues_from` its exact-sign target, that target's finished
+    gradient result of the same settings and seed (None: it is run first)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
     if method != "gradient" and total_runs is None:
@@ -405,7 +472,10 @@ def run_method(
             ctx.budget = Budget(state["budget"]["runs"], state["budget"]["wall_s"])
             ctx.visited = [tuple(v) for v in state["visited"]]
             ctx.curve = list(state["curve"])
-        run_gradient(ctx, state, save)
+        if continues_from(config, target):
+            run_continuation(ctx, state, save, exact)
+        else:
+            run_gradient(ctx, state, save)
     elif method == "random":
         run_random(ctx, total_runs)
     else:
@@ -415,7 +485,7 @@ def run_method(
     ctx.curve.append(
         {"runs": ctx.budget.total, "label": "final pick", "judged": pick["score"], "margin": None}
     )
-    wall = time.perf_counter() - ctx.t0
+    wall = time.perf_counter() - ctx.t0 + ctx.wall_before
     log(
         f"[{target}] {method}: judged worst IAE {fmt(pick['score'])} "
         f"({'passed' if pick['passed'] else 'FAILED'}), {ctx.budget.total} runs, {wall:.0f} s"
@@ -450,4 +520,5 @@ def run_method(
         "curve": ctx.curve,
         "polish_history": (state.get("polish") or {}).get("history", []),
         "refine_history": (state.get("refine") or {}).get("history", []),
+        "continued_from": state.get("exact_result", {}).get("target"),
     }

@@ -31,7 +31,7 @@ from collections.abc import Callable
 from ..io import write_json_atomic
 from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
-from .pipeline import run_method
+from .pipeline import continues_from, run_method
 
 EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
 
@@ -208,6 +208,10 @@ def tune_target(
             raise TuningInterrupted(f"stopped; checkpoint {path}")
 
     log(f"[{target}] gradient pipeline: {', '.join(config.gains[target].free)} free")
+    source = continues_from(config, target)
+    exact = finished_result(config, out_dir, source) if source else None
+    if exact is not None:
+        log(f"[{target}] continues {source}'s finished pipeline ({result_name(source)})")
     result = run_method(
         config,
         target,
@@ -217,6 +221,7 @@ def tune_target(
         log=log,
         state=ckpt["state"],
         save=save,
+        exact=exact,
     )
     result["settings"], result["provenance"] = config.to_dict(), provenance()
     write_json_atomic(os.path.join(out_dir, result_name(target)), result)
@@ -257,6 +262,8 @@ def run_tuning(
             if resume:
                 _load_checkpoint(config, out_dir, target)  # a bad one fails here, before work
             todo.append(target)
+    # a target that continues another's pipeline runs after it (and then reuses its result)
+    todo.sort(key=lambda t, names=frozenset(todo): continues_from(config, t) in names)
     if jobs > 1 and len(todo) > 1:
         _run_processes(config, out_dir, todo, resume, should_stop, jobs, mesh_size(mesh), log)
         for target in todo:
@@ -364,9 +371,15 @@ def _run_processes(config, out_dir, targets, resume, should_stop, jobs, mesh_dev
     told = set()  # workers sent SIGTERM
     log(f"{len(targets)} targets, {min(jobs, len(targets))} at a time, {devices} device(s) each")
     try:
+
+        def startable():  # the first pending target not waiting for another's pipeline
+            waits = set(pending) | set(running)
+            return next((t for t in pending if continues_from(config, t) not in waits), None)
+
         while running or (pending and not (stop() or failed)):
-            while pending and len(running) < jobs and not (stop() or failed):
-                target = pending.pop(0)
+            while pending and len(running) < jobs and not (stop() or failed) and startable():
+                target = startable()
+                pending.remove(target)
                 ready = ctx.Event()
                 p = ctx.Process(
                     target=_worker,
