@@ -729,6 +729,21 @@ def test_targets_side_by_side_give_the_results_of_one_after_the_other(tiny_metho
     assert again["sm-adrc-bl"] == bl  # made in a run of two targets, kept for one
 
 
+@pytest.mark.slow  # 40-60 s (spawned workers compile their programs): `pytest -m slow`
+def test_side_by_side_a_continued_target_waits_for_the_one_it_continues(continued, tmp_path):
+    """``jobs`` = 2 with sm-adrc-bl listed first: its worker starts only once sm-adrc's has
+    finished, reuses its result and computes what the in-process continuation computes."""
+    _, exact, bl = continued
+    both = config_from_dict({**CONTINUED, "targets": ["sm-adrc-bl", "sm-adrc"]})
+    lines = []
+    res = run_tuning(both, str(tmp_path), log=lines.append, write_report=False, jobs=2)
+    assert res["sm-adrc"]["gains"] == exact["gains"]
+    assert res["sm-adrc-bl"]["gains"] == bl["gains"]
+    assert res["sm-adrc-bl"]["budget"]["runs"] == bl["budget"]["runs"]
+    with open(tmp_path / "tuned_sm-adrc-bl.json") as f:
+        assert json.load(f)["judge"]["worst_iae"] == bl["judge"]["worst_iae"]
+
+
 def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_work(tmp_path):
     """Workers that fail (here: a corrupt checkpoint state) end the run with `TuningFailed`
     naming each failed target, and the target still waiting never starts (3 targets, 2 at a
