@@ -712,7 +712,7 @@ def test_targets_side_by_side_give_the_results_of_one_after_the_other(tiny_metho
     mesh size) computes what the in-process run computes, to the bit; on resume the finished
     targets are kept, also with another list of targets."""
     config, grad, _ = tiny_methods
-    both = config_from_dict({**TINY, "targets": ["pid", "sm-adrc-bl"]})
+    both = config_from_dict({**TINY, "targets": ["pid", "sm-adrc-bl"], "continuation": {"eps": []}})
     lines = []
     res = run_tuning(both, str(tmp_path), log=lines.append, write_report=False, jobs=2)
     assert list(res) == ["pid", "sm-adrc-bl"]
