@@ -706,6 +706,30 @@ def test_a_continued_target_alone_runs_the_exact_pipeline_first_and_resumes(cont
     assert not any("first the sm-adrc pipeline" in s for s in lines)
 
 
+def test_compare_continues_from_the_exact_sign_result_of_the_same_seed(continued, tmp_path):
+    """`run_compare` with sm-adrc-bl listed first runs sm-adrc first and hands its gradient
+    result to sm-adrc-bl's (the continuation's numbers); the baselines get the total; a
+    rerun reuses every result."""
+    from flexarm_jax.tuning.compare import run_compare
+
+    _, exact, bl = continued
+    config = config_from_dict({**CONTINUED, "targets": ["sm-adrc-bl", "sm-adrc"]})
+    lines = []
+    res = run_compare(config, str(tmp_path), seeds=(0,), log=lines.append)
+    assert lines.index("== sm-adrc seed 0: gradient pipeline") < lines.index(
+        "== sm-adrc-bl seed 0: gradient pipeline"
+    )
+    assert not any("first the sm-adrc pipeline" in s for s in lines)
+    grad = res["sm-adrc-bl"]["gradient"][0]
+    assert grad["gains"] == bl["gains"] and grad["budget"]["runs"] == bl["budget"]["runs"]
+    assert res["sm-adrc"]["gradient"][0]["gains"] == exact["gains"]
+    for m in ("random", "cma"):
+        assert res["sm-adrc-bl"][m][0]["given_runs"] == bl["runs"]
+    again = []
+    run_compare(config, str(tmp_path), seeds=(0,), log=again.append)
+    assert not any(s.startswith("==") for s in again)
+
+
 @pytest.mark.slow  # 30-35 s (two spawned workers compile their programs): `pytest -m slow`
 def test_targets_side_by_side_give_the_results_of_one_after_the_other(tiny_methods, tmp_path):
     """``jobs`` = 2: each target in its own spawned process (JAX set up as here, the caller's

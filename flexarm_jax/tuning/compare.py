@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
-from .pipeline import METHODS, continues_from, run_method
+from .pipeline import METHODS, continues_from, in_dependency_order, run_method
 from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_markdown
 from .run import provenance, result_name, reusable
 from .targets import target_label
@@ -34,33 +34,23 @@ _PER_SEED = ("targets", "seed")
 def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     made_by = provenance()  # the code as it is now, before any work
-    # a target that continues another's pipeline comes after it (and reuses its results)
-    targets = sorted(config.targets, key=lambda t: continues_from(config, t) in config.targets)
-    for target in targets:
+    for target in in_dependency_order(config, config.targets):
         source = continues_from(config, target)
         for seed in seeds:
             grad = None
             for method in METHODS:
                 path = os.path.join(out_dir, result_name(target, method, seed))
                 total = None if grad is None else grad["runs"]
-                r = None
-                if os.path.exists(path):
-                    with open(path) as f:
-                        r = json.load(f)
-                    why = reusable(r, config, ignore=_PER_SEED)
-                    # a baseline gets the pipeline's runs: it is stale if that count changed
-                    if why is None and total is not None and r.get("given_runs") != total:
-                        why = (
-                            f"given {r.get('given_runs')} runs, the gradient pipeline used {total}"
-                        )
-                    if why is not None:
-                        log(f"== {target} seed {seed}: {METHOD_LABELS[method]}: {why}; redoing")
-                        r = None
+                r, why = _stored(config, path, total)
+                if why is not None:
+                    log(f"== {target} seed {seed}: {METHOD_LABELS[method]}: {why}; redoing")
                 if r is None:
                     log(f"== {target} seed {seed}: {METHOD_LABELS[method]}")
                     exact = None
                     if method == "gradient" and source:
-                        exact = _finished_compare(config, out_dir, source, seed)
+                        exact = _stored(
+                            config, os.path.join(out_dir, result_name(source, method, seed))
+                        )[0]
                     r = run_method(
                         config,
                         target,
@@ -78,15 +68,19 @@ def run_compare(config, out_dir: str, seeds=(0, 1, 2), *, mesh=None, log=print) 
     return load_results(out_dir, seeds, config)
 
 
-def _finished_compare(config, out_dir, target, seed):
-    """The gradient result of ``target`` and ``seed`` in ``out_dir`` made with these settings
-    by this code, or None."""
-    path = os.path.join(out_dir, result_name(target, "gradient", seed))
+def _stored(config, path, given_runs=None):
+    """(the result in ``path`` if it was made with these settings by this code and, for a
+    baseline (``given_runs``: the gradient pipeline's runs), given that many runs, else None;
+    why a result there is not reused, or None)."""
     if not os.path.exists(path):
-        return None
+        return None, None
     with open(path) as f:
         r = json.load(f)
-    return r if reusable(r, config, ignore=_PER_SEED) is None else None
+    why = reusable(r, config, ignore=_PER_SEED)
+    # a baseline gets the pipeline's runs: it is stale if that count changed
+    if why is None and given_runs is not None and r.get("given_runs") != given_runs:
+        why = f"given {r.get('given_runs')} runs, the gradient pipeline used {given_runs}"
+    return (r, None) if why is None else (None, why)
 
 
 def load_results(out_dir: str, seeds=None, config=None) -> dict:

@@ -201,6 +201,13 @@ def continues_from(config, target: str) -> str | None:
     return name if bl and config.continuation.eps else None
 
 
+def in_dependency_order(config, targets) -> list[str]:
+    """``targets`` with each one that `continues_from` another of them moved after the others
+    (it reuses their finished results); otherwise in the given order."""
+    names = frozenset(targets)
+    return sorted(targets, key=lambda t: continues_from(config, t) in names)
+
+
 _EXACT_KEYS = ("target", "budget", "wall_s", "curve", "pool", "judge")
 
 

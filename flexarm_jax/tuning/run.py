@@ -31,7 +31,7 @@ from collections.abc import Callable
 from ..io import write_json_atomic
 from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
-from .pipeline import continues_from, run_method
+from .pipeline import continues_from, in_dependency_order, run_method
 
 EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
 
@@ -262,8 +262,7 @@ def run_tuning(
             if resume:
                 _load_checkpoint(config, out_dir, target)  # a bad one fails here, before work
             todo.append(target)
-    # a target that continues another's pipeline runs after it (and then reuses its result)
-    todo.sort(key=lambda t, names=frozenset(todo): continues_from(config, t) in names)
+    todo = in_dependency_order(config, todo)
     if jobs > 1 and len(todo) > 1:
         _run_processes(config, out_dir, todo, resume, should_stop, jobs, mesh_size(mesh), log)
         for target in todo:
