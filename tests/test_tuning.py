@@ -711,6 +711,8 @@ def test_compare_continues_from_the_exact_sign_result_of_the_same_seed(continued
     result to sm-adrc-bl's (the continuation's numbers); the baselines get the total; a
     rerun reuses every result."""
     from flexarm_jax.tuning.compare import run_compare
+    from flexarm_jax.tuning.pipeline import METHODS
+    from flexarm_jax.tuning.report import METHOD_LABELS
 
     _, exact, bl = continued
     config = config_from_dict({**CONTINUED, "targets": ["sm-adrc-bl", "sm-adrc"]})
@@ -728,6 +730,43 @@ def test_compare_continues_from_the_exact_sign_result_of_the_same_seed(continued
     again = []
     run_compare(config, str(tmp_path), seeds=(0,), log=again.append)
     assert not any(s.startswith("==") for s in again)
+    # another ladder: sm-adrc's results are kept, sm-adrc-bl's pipeline (and so, at its new
+    # run count, its baselines) is redone
+    ladder = config_from_dict(
+        {**CONTINUED, "targets": config.targets, "continuation": {"eps": [1e-3], "starts": 2}}
+    )
+    third = []
+    res = run_compare(ladder, str(tmp_path), seeds=(0,), log=third.append)
+    redone = [s for s in third if s.startswith("==") and "redoing" not in s]
+    assert redone == [f"== sm-adrc-bl seed 0: {METHOD_LABELS[m]}" for m in METHODS]
+    assert res["sm-adrc"]["gradient"][0]["gains"] == exact["gains"]
+    assert res["sm-adrc-bl"]["gradient"][0]["budget"]["runs"]["lift"] == (
+        bl["budget"]["runs"]["lift"] // 2
+    )
+
+
+def test_a_target_s_result_depends_only_on_the_settings_it_reads():
+    """`settings_of`: [continuation] counts for a boundary-layer target only; of [gains] only
+    the target's own and, for a boundary-layer target, its exact-sign target's."""
+    from flexarm_jax.tuning.run import _same_settings, settings_of
+
+    base = config_from_dict({})
+    other = config_from_dict(
+        {"continuation": {"eps": [1e-3]}, "gains": {"pid": {"initial": {"kp": 2.0}}}}
+    )
+    saved = base.to_dict()
+    for target, same in [
+        ("pid", False),
+        ("pid-dob", True),
+        ("sm-adrc", True),
+        ("sm-adrc-bl", False),
+    ]:
+        assert _same_settings(saved, other, target=target) is same, target
+    assert not _same_settings(saved, other)  # without a target every setting counts
+    assert set(settings_of(saved, "sm-adrc-bl")["gains"]) == {"sm-adrc", "sm-adrc-bl"}
+    assert "continuation" not in settings_of(saved, "adrc")
+    exact_gains = config_from_dict({"gains": {"sm-adrc": {"initial": {"eta": 3.0}}}})
+    assert not _same_settings(saved, exact_gains, target="sm-adrc-bl")
 
 
 @pytest.mark.slow  # 30-35 s (two spawned workers compile their programs): `pytest -m slow`

@@ -177,7 +177,7 @@ class ContinuationConfig:
     (margin-scored), then the [refine] with every gain and eps free under the tanh law."""
 
     eps: tuple = _f(
-        (2e-4, 3e-4, 5e-4, 7e-4, 1e-3, 2e-3),
+        (1e-4, 1.4e-4, 2e-4, 3e-4, 5e-4, 7e-4, 1e-3, 2e-3),
         0.0,
         10.0,
         lo_open=True,

@@ -32,6 +32,7 @@ from ..io import write_json_atomic
 from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
 from .pipeline import continues_from, in_dependency_order, run_method
+from .targets import split_target
 
 EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
 
@@ -82,17 +83,33 @@ def checkpoint_name(target: str) -> str:
     return f"checkpoint_{target}.json"
 
 
-def _same_settings(saved: dict | None, config: TuneConfig, ignore=("targets",)) -> bool:
+def _same_settings(
+    saved: dict | None, config: TuneConfig, ignore=("targets",), target: str | None = None
+) -> bool:
     """Whether settings saved with a result or checkpoint are ``config``'s, apart from the
     keys in ``ignore``: the list of targets (one target's run does not depend on which others
-    run) and, for a compare result, the seed (each result file is of one seed)."""
+    run) and, for a compare result, the seed (each result file is of one seed). With
+    ``target``, only the settings that target's run reads count (`settings_of`)."""
     if not isinstance(saved, dict):
         return False
 
     def others(d):
+        d = d if target is None else settings_of(d, target)
         return {k: v for k, v in d.items() if k not in ignore}
 
     return others(saved) == others(config.to_dict())
+
+
+def settings_of(settings: dict, target: str) -> dict:
+    """The part of ``settings`` (a `TuneConfig.to_dict`) that a run of ``target`` reads: all
+    but ``[continuation]`` for an exact-law target, and of ``gains`` only the target's own and
+    those of the exact-sign target a boundary-layer target continues. So a change of
+    ``[continuation]`` leaves the other targets' results reusable."""
+    name, boundary_layer = split_target(target)
+    out = {k: v for k, v in settings.items() if boundary_layer or k != "continuation"}
+    if isinstance(settings.get("gains"), dict):
+        out["gains"] = {t: g for t, g in settings["gains"].items() if t in (target, name)}
+    return out
 
 
 _VERSIONED = ("jax", "jaxlib", "numpy", "cma")  # libraries whose version can change a result
@@ -139,7 +156,7 @@ def _provenance_change(saved) -> str | None:
 def reusable(saved: dict, config: TuneConfig, settings_key="settings", ignore=("targets",)):
     """None if a stored result (or checkpoint) was made with ``config``'s settings by this
     code, else why not (a short phrase for the log or an error)."""
-    if not _same_settings(saved.get(settings_key), config, ignore):
+    if not _same_settings(saved.get(settings_key), config, ignore, saved.get("target")):
         return "made with different settings"
     change = _provenance_change(saved.get("provenance"))
     return None if change is None else f"made by other code or libraries ({change})"
