@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         optimum_markdown,
         write_page,
     )
-    from flexarm_jax.tuning.run import provenance
+    from flexarm_jax.tuning.provenance import provenance
 
     over = {"targets": args.target} if args.target else {}
     if args.duration is not None:

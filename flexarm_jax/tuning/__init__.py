@@ -15,7 +15,8 @@ way (`config.TuneConfig` -> `pipeline.run_method`):
 * `pipeline._refine`: the final gradient polish (the `polish` steps, small) of its best.
 * `judge`: float64, exact laws, worse of S = 50 and 100, 64-ratio grid (SPEC 10).
 * `pipeline`: the methods (gradient, random, cma) at equal runs; `run`: `make tune`;
-  `compare`: `make tune-compare`; `report`: markdown and figures.
+  `compare`: `make tune-compare`; `report`: markdown and figures; `provenance`: which code
+  and libraries made a stored result (a result of other ones is not reused).
 * references, not tuning methods: `optimum` (CMA-ES on the judge itself, `make tune-optimum`)
   and `grid` (exhaustive grids and knife-edge checks, `make tune-grid`).
 """

@@ -23,8 +23,9 @@ import numpy as np
 
 from ..io import savefig_atomic, write_json_atomic, write_text_atomic
 from .pipeline import METHODS, continues_from, in_dependency_order, run_method
+from .provenance import provenance
 from .report import METHOD_LABELS, plot_judged_vs_runs, sensitivity_markdown
-from .run import provenance, result_name, reusable
+from .run import result_name, reusable
 from .targets import target_label
 
 # a compare result depends on the settings but the seed list, and on its own seed only

@@ -16,13 +16,9 @@ compiles, runs Python and runs the small float64 judge batches (latency, not ari
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import importlib.metadata
 import json
 import multiprocessing
 import os
-import pathlib
 import signal
 import sys
 import time
@@ -32,6 +28,7 @@ from ..io import write_json_atomic
 from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
 from .pipeline import continues_from, in_dependency_order, run_method
+from .provenance import provenance, provenance_change
 from .targets import split_target
 
 EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
@@ -112,53 +109,12 @@ def settings_of(settings: dict, target: str) -> dict:
     return out
 
 
-_VERSIONED = ("jax", "jaxlib", "numpy", "cma")  # libraries whose version can change a result
-
-
-def sources_hash(root: str) -> str:
-    """sha256 (16 hex digits) of the ``.py`` files under ``root``: their paths (relative,
-    with ``/``) and contents, in sorted order; nothing else (``__pycache__``, data) counts."""
-    digest = hashlib.sha256()
-    for dirpath, dirnames, files in os.walk(root):
-        dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
-        for name in sorted(f for f in files if f.endswith(".py")):
-            path = os.path.join(dirpath, name)
-            digest.update(pathlib.Path(os.path.relpath(path, root)).as_posix().encode() + b"\0")
-            with open(path, "rb") as f:
-                digest.update(f.read() + b"\0")
-    return digest.hexdigest()[:16]
-
-
-@functools.lru_cache(maxsize=1)
-def provenance() -> dict:
-    """What made a result besides its settings: a hash of this package's Python sources and
-    the versions of the libraries that compute it. A result or checkpoint saved with another
-    provenance (other code, a local edit, another JAX) is not reused: the same settings need
-    not give the same numbers then."""
-    out = {"sources": sources_hash(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))}
-    for lib in _VERSIONED:
-        try:
-            out[lib] = importlib.metadata.version(lib)
-        except importlib.metadata.PackageNotFoundError:
-            out[lib] = None
-    return out
-
-
-def _provenance_change(saved) -> str | None:
-    """None if ``saved`` (a stored provenance) is this process's, else what differs."""
-    now = provenance()
-    if not isinstance(saved, dict):
-        return "no provenance stored (made before results recorded theirs)"
-    diff = [f"{k} {saved.get(k)} -> {v}" for k, v in now.items() if saved.get(k) != v]
-    return ", ".join(diff) if diff else None
-
-
 def reusable(saved: dict, config: TuneConfig, settings_key="settings", ignore=("targets",)):
     """None if a stored result (or checkpoint) was made with ``config``'s settings by this
     code, else why not (a short phrase for the log or an error)."""
     if not _same_settings(saved.get(settings_key), config, ignore, saved.get("target")):
         return "made with different settings"
-    change = _provenance_change(saved.get("provenance"))
+    change = provenance_change(saved.get("provenance"))
     return None if change is None else f"made by other code or libraries ({change})"
 
 
