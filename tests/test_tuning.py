@@ -18,7 +18,7 @@ import pytest
 
 import flexarm_jax as fj
 from flexarm_jax.params import PlantParams, SimConfig
-from flexarm_jax.tuning import pipeline
+from flexarm_jax.tuning import cmaes, pipeline
 from flexarm_jax.tuning.config import ConfigError, config_from_dict, load_config
 from flexarm_jax.tuning.evaluate import (
     DIVERGED_PENALTY,
@@ -368,23 +368,23 @@ def test_parallel_cma_runs_side_by_side_and_halves_the_worse_searches():
     optimum = np.array([1.0, 0.5, -1.0])
     ctx = _QuadraticCtx({"starts": 4, "halve_every": 2, "generations": 10, "popsize": 6}, optimum)
     x0s = optimum + np.array([[0.05, 0, 0], [2.0, 2, 2], [0, 0.1, 0], [3.0, -3, 3]])
-    gens = pipeline.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
+    gens = cmaes.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
     # rounds of 4, 4, then the 2 best (the starts near the optimum) for the 2 generations left
     assert ctx.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
     assert sum(ctx.batches) == 10 * 6  # generations count one search's generations in all
     one = _QuadraticCtx({"starts": 1, "generations": 12, "popsize": 6}, optimum)
-    gens = pipeline.parallel_cma(one, x0s[1:2], one.config.search, "global-search")
+    gens = cmaes.parallel_cma(one, x0s[1:2], one.config.search, "global-search")
     assert gens == [12] and one.batches == [6] * 12
     first, last = min(v for v, _ in one.visited[:6]), min(v for v, _ in one.visited[-6:])
     assert last < 0.5 * first  # CMA-ES moves towards the optimum
     # one start: the same samples as the CMA-ES baseline's `cma_search` from the same seed
     ref = _QuadraticCtx({"starts": 1, "generations": 12, "popsize": 6}, optimum)
     g = ref.config.search
-    pipeline.cma_search(ref, x0s[1], g.sigma0, g.popsize, ref.seed, 10**12, "x", 12)
+    cmaes.cma_search(ref, x0s[1], g.sigma0, g.popsize, ref.seed, 10**12, "x", 12)
     assert ref.visited == one.visited
     # fewer generations left than searches: the last round runs the best ones so far
     trim = _QuadraticCtx({"starts": 4, "generations": 10, "popsize": 6}, optimum)
-    gens = pipeline.parallel_cma(trim, x0s, trim.config.search, "global-search")
+    gens = cmaes.parallel_cma(trim, x0s, trim.config.search, "global-search")
     assert trim.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
 
 
@@ -394,13 +394,13 @@ def test_parallel_cma_stops_after_the_round_that_reaches_its_run_budget():
     search = {"starts": 4, "halve_every": 2, "generations": 100, "popsize": 6, "runs": 50}
     ctx = _QuadraticCtx(search, optimum)
     ctx.budget.add("screen", 1000)  # runs of earlier stages do not count against the search
-    gens = pipeline.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
+    gens = cmaes.parallel_cma(ctx, x0s, ctx.config.search, "global-search")
     # rounds of 24 runs: 24 < 50, 48 < 50, 72 >= 50 (then 2 searches: halved after round 2)
     assert ctx.batches == [24, 24, 12] and gens == [3, 2, 3, 2]
     assert ctx.budget.runs["global-search"] == 60
     # without a run budget the generations alone bound it
     free = _QuadraticCtx({**search, "runs": 0, "generations": 8}, optimum)
-    pipeline.parallel_cma(free, x0s, free.config.search, "global-search")
+    cmaes.parallel_cma(free, x0s, free.config.search, "global-search")
     assert sum(free.batches) == 8 * 6
 
 
@@ -548,10 +548,10 @@ def test_global_search_injects_the_natural_gradient_step_at_the_mean():
         space = ctx.space
         width = space.log_upper - space.log_lower
         x0 = space.encode()
-        pipeline.cma_search(ctx, x0, 0.1, 4, 0, 10**9, "s", max_generations=1, gradient=gradient)
+        cmaes.cma_search(ctx, x0, 0.1, 4, 0, 10**9, "s", max_generations=1, gradient=gradient)
         first = (np.asarray(ctx.visited[0][1]) - x0) / width
         assert ("global-search-gradient" in ctx.budget.runs) == gradient
-        d = pipeline.gradient_direction(ctx, x0, 0) * width  # same (seed, step): same copies
+        d = cmaes.gradient_direction(ctx, x0, 0) * width  # same (seed, step): same copies
         cos[gradient] = first @ d / (np.linalg.norm(first) * np.linalg.norm(d))
     assert cos[True] > 0.999 and abs(cos[False]) < 0.99
 

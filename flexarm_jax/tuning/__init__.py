@@ -9,9 +9,9 @@ way (`config.TuneConfig` -> `pipeline.run_method`):
 * `screen`: scrambled Sobol candidates on the exact law (global stage).
 * `margin`: the robustness score (S = 10 and 50, jittered plant copies) every stage ranks by.
 * `polish`: smoothed forward-mode gradients, log-sum-exp minimax steps, exact line search.
-* `pipeline.parallel_cma`: the global search, CMA-ES searches side by side from the best
+* `cmaes.parallel_cma`: the global search, CMA-ES searches side by side from the best
   distinct gain sets
-  (`pipeline.cma_search`: the CMA-ES baseline).
+  (`cmaes.cma_search`: the CMA-ES baseline).
 * `pipeline._refine`: the final gradient polish (the `polish` steps, small) of its best.
 * `judge`: float64, exact laws, worse of S = 50 and 100, 64-ratio grid (SPEC 10).
 * `pipeline`: the methods (gradient, random, cma) at equal runs; `run`: `make tune`;
