@@ -59,7 +59,7 @@ class BenchmarkConfig:
 class ScreenConfig:
     """Global stage: scrambled Sobol candidates in the log box, exact law, two rounds."""
 
-    candidates: int = _f(30000, 1, 10**7, kind="int", doc="candidates screened (incl. initial)")
+    candidates: int = _f(10000, 1, 10**7, kind="int", doc="candidates screened (incl. initial)")
     substeps: int = _f(2, 1, 1000, kind="int", doc="plant substeps while screening")
     first_round: str = _f(
         "varying-mass",
@@ -67,7 +67,7 @@ class ScreenConfig:
         choices=("hard", "varying-mass"),
         doc="round 1's runs: tracking at the extreme ratios + varying-mass, or varying-mass alone",
     )
-    second_round: float = _f(0.033, 0.0, 1.0, lo_open=True, doc="fraction re-scored on all runs")
+    second_round: float = _f(0.1, 0.0, 1.0, lo_open=True, doc="fraction re-scored on all runs")
     keep: int = _f(128, 1, 100000, kind="int", doc="best distinct candidates passed on")
 
 
