@@ -161,6 +161,10 @@ class Controller(abc.ABC):
     # Tuning targets "<name>-<suffix>" that also tune a traced option of the controller:
     # suffix -> (option field, log-box bounds). E.g. PID's "df": its derivative filter.
     option_targets: ClassVar[dict] = {}
+    # Products of gains the tuner can search instead of a gain (``[gains.<target>] ratios``):
+    # gain -> (other gain, box of the product). E.g. SM-ADRC's lam as the dimensionless
+    # lam * wo (docs/tuning.md, "Tuned coordinates").
+    tuning_ratios: ClassVar[dict] = {}
     # Whether the controller has a discontinuous switching law with a tanh(s/eps) variant.
     has_switching_law: bool = False
 
@@ -390,6 +394,11 @@ class SMADRC(Controller):
         "kappa0": (1e-4, 100.0),
     }
     frozen_by_default = ("lam2", "kappa0")
+    # lam * wo: with the eq. 24 law the z2 update's error terms are (3 - lam wo sgn(s) sgn(e))
+    # wo^2 e (e = y - z1), so lam wo > 3 can reverse the observer's injection; the judged
+    # picks sit just below 3, an edge that is a diagonal in (log lam, log wo) and a plane of
+    # constant coordinate in (log(lam wo), log wo) (docs/tuning.md, "Tuned coordinates").
+    tuning_ratios: ClassVar[dict] = {"lam": ("wo", (1e-3, 30.0))}
     has_switching_law = True
     cli_options: ClassVar[tuple[str, ...]] = ("sign", "eps", "gain_law", "surface")
     eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s

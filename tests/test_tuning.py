@@ -78,6 +78,35 @@ def test_targets_include_a_boundary_layer_variant_with_eps_tuned():
     assert "eps" not in GainSpace.default("sm-adrc").names
 
 
+def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
+    """``ratios = {lam = "wo"}`` tunes SM-ADRC's lam as lam * wo (`Controller.tuning_ratios`):
+    theta holds log(lam wo), the declared box bounds the product, and every decoding (the
+    traced `full_vector`, `gains_dict`, `log_gains`) gives lam back; `from_log_gains` is
+    `log_gains`' inverse. The default is the log-gains themselves."""
+    cfg = config_from_dict({"gains": {"sm-adrc": {"ratios": {"lam": "wo"}}}})
+    sp = cfg.gains["sm-adrc"]
+    i = sp.free.index("lam")
+    assert sp.ratios == (("lam", "wo"),)
+    assert (sp.lower[i], sp.upper[i]) == fj.SMADRC.tuning_ratios["lam"][1]
+    g = {"wc": 2.4, "wo": 486.0, "bhat": 2467.0, "eta": 1.22, "lam": 0.006}
+    theta = sp.encode(g)
+    assert theta[i] == pytest.approx(np.log(0.006 * 486.0), rel=1e-12)
+    back = sp.gains_dict(theta)
+    assert all(back[k] == pytest.approx(v, rel=1e-12) for k, v in g.items())
+    full = np.asarray(sp.full_vector(theta))
+    assert full[sp.names.index("lam")] == pytest.approx(0.006, rel=1e-12)
+    np.testing.assert_allclose(sp.from_log_gains(sp.log_gains(theta)), theta, atol=1e-12)
+    raw = GainSpace.default("sm-adrc")  # the default: log(lam) itself, in lam's own box
+    assert raw.ratios == () and (raw.lower[i], raw.upper[i]) == (1e-5, 1.0)
+    np.testing.assert_allclose(sp.log_gains(theta), raw.encode(g), atol=1e-12)
+    np.testing.assert_array_equal(raw.log_gains(raw.encode(g)), raw.encode(g))
+    assert cfg.to_dict()["gains"]["sm-adrc"]["ratios"] == {"lam": "wo"}
+    assert config_from_dict(cfg.to_dict()).gains["sm-adrc"] == sp  # settings round-trip
+    # a product the controller declares no box for needs bounds (which then bound it)
+    own = GainSpace.default("sm-adrc", ratios={"bhat": "wo"}, bounds={"bhat": (0.1, 100.0)})
+    assert own.upper[own.free.index("bhat")] == 100.0
+
+
 def test_evaluate_equals_simulate_with_plant_scales_and_boundary_layer_law():
     """The tuner's batch path against the public `simulate` (an independent code path)."""
     space = GainSpace.default("sm-adrc-bl")
@@ -1014,6 +1043,13 @@ def test_a_worker_ignores_stop_signals_once_its_work_is_over(monkeypatch, tmp_pa
         ({"targets": ["pid", "lqr"]}, "targets: each must be one of"),
         ({"gains": {"sm-adrc": {"free": ["eps"]}}}, "unknown gain 'eps'"),
         ({"gains": {"pid": {"bounds": {"kp": [2.0, 1.0]}}}}, "bounds.kp must be [lo, hi]"),
+        ({"gains": {"sm-adrc": {"ratios": {"lam": "x"}}}}, "ratios: unknown gain 'x'"),
+        ({"gains": {"sm-adrc": {"ratios": {"lam": 2}}}}, 'ratios must be a table gain = "'),
+        (
+            {"gains": {"sm-adrc": {"ratios": {"lam": "wo", "wo": "wc"}}}},
+            "both gains must be free, and wo not itself a ratio",
+        ),
+        ({"gains": {"sm-adrc": {"ratios": {"bhat": "wo"}}}}, "no box for the product; give"),
         ({"verify": {}}, "unknown key 'verify'"),
         ({"benchmark": {"plant": "two-mode"}}, "[benchmark] plant must be one of flexible-link"),
     ],

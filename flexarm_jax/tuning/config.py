@@ -279,6 +279,7 @@ class TuneConfig:
                 "free": list(g.free),
                 "bounds": {n: [lo, hi] for n, lo, hi in zip(g.free, g.lower, g.upper, strict=True)},
                 "initial": dict(zip(g.names, g.initial, strict=True)),
+                "ratios": dict(g.ratios),
             }
             for t, g in self.gains.items()
         }
@@ -354,14 +355,16 @@ def _section(cls, data, where):
 
 
 def gain_space(target: str, data: dict | None = None) -> GainSpace:
-    """Validated per-target gain settings (``[gains.<target>]``: free, bounds, initial)."""
+    """Validated per-target gain settings (``[gains.<target>]``: free, bounds, initial,
+    ratios)."""
     where = f"[gains.{target}]"
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ConfigError(f"{where} must be a table; got {data!r}")
-    unknown = sorted(set(data) - {"free", "bounds", "initial"})
+    allowed = ("free", "bounds", "initial", "ratios")
+    unknown = sorted(set(data) - set(allowed))
     if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: free, bounds, initial")
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: {', '.join(allowed)}")
     names = GainSpace.default(target).names
 
     def check_names(key, items):
@@ -400,12 +403,24 @@ def gain_space(target: str, data: dict | None = None) -> GainSpace:
         lo, _ = GAIN_RANGES.get(n, (0.0, False))
         if b[0] < lo:
             raise ConfigError(f"{where} bounds.{n}: lower bound must be >= {lo:g}")
-    return GainSpace.default(
-        target,
-        free=free,
-        bounds={n: (float(b[0]), float(b[1])) for n, b in bounds.items()},
-        initial={n: float(v) for n, v in initial.items()},
-    )
+    ratios = data.get("ratios")
+    if ratios is not None:
+        if not isinstance(ratios, dict) or not all(isinstance(o, str) for o in ratios.values()):
+            raise ConfigError(
+                f'{where} ratios must be a table gain = "other gain" ({{}}: none); got {ratios!r}'
+            )
+        check_names("ratios", ratios)
+        check_names("ratios", ratios.values())
+    try:
+        return GainSpace.default(
+            target,
+            free=free,
+            bounds={n: (float(b[0]), float(b[1])) for n, b in bounds.items()},
+            initial={n: float(v) for n, v in initial.items()},
+            ratios=None if ratios is None else dict(ratios),
+        )
+    except ValueError as exc:
+        raise ConfigError(f"{where} ratios: {exc}") from None
 
 
 SECTIONS = {

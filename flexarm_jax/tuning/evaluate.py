@@ -374,7 +374,7 @@ def _start(space, thetas, cases, model, duration, mesh, chunk, smooth_eps, metri
         size = round_up(min(chunk, runs), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)
-        offsets = gain_offsets(cases, thetas.shape[1])
+        offsets = space.from_log_gains(gain_offsets(cases, thetas.shape[1]))  # (R, d) theta
         parts = []
         for start in range(0, n, size):
             idx = np.arange(start, min(start + size, n))

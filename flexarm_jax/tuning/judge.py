@@ -95,7 +95,8 @@ def gain_sensitivity(space, theta, cases, cfg, *, seed, vmax, duration, mesh, bu
     kw = {"vmax": vmax, "duration": duration, "mesh": mesh, "stage": "sensitivity"}
     out = []
     for size in cfg.sensitivity:
-        thetas = space.clip(np.asarray(theta, float) + size * rng.standard_normal((n, space.dim)))
+        errors = size * rng.standard_normal((n, space.dim))  # of the log-gains, not of theta
+        thetas = space.clip(np.asarray(theta, float) + space.from_log_gains(errors))
         judged = judge(space, thetas, cases, no_grid, budget=budget or Budget(), **kw)
         ok = np.array([j["worst_iae"] for j in judged if j["passed"]])
         q = np.quantile(ok, [0.1, 0.5, 0.9]).tolist() if ok.size else [None] * 3

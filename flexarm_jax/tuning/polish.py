@@ -109,7 +109,9 @@ def smoothed_gradients(
     jitter = rng.standard_normal((k, c, space.dim)) * cfg.sigma
     jitter[:, 0] = 0.0  # the first copy is the candidate itself
     theta = space.clip(thetas[:, None, :] + jitter).reshape(k * c, space.dim)
-    theta = np.repeat(theta, r, axis=0) + np.tile(gain_offsets(cases, space.dim), (k * c, 1))
+    theta = np.repeat(theta, r, axis=0) + np.tile(
+        space.from_log_gains(gain_offsets(cases, space.dim)), (k * c, 1)
+    )
     mass = 1.0 + cfg.mass_spread * rng.uniform(-1.0, 1.0, (k * c, r))
     mass[::c] = 1.0
     runs = [

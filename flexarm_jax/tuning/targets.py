@@ -77,7 +77,10 @@ class GainSpace:
 
     ``names``: every parameter of the target in order (the controller's gains, then ``eps``
     for a boundary-layer target); ``free`` the tuned ones, boxed to [lower, upper]; the others
-    stay at ``initial``.
+    stay at ``initial``. ``ratios``: pairs (gain, other) of free gains whose tuned coordinate
+    is log(gain * other), not log(gain); the box of such a gain bounds the product
+    (`Controller.tuning_ratios`). theta holds the tuned coordinates; `log_gains` maps it to
+    the log-gains (a linear map).
     """
 
     target: str
@@ -86,10 +89,17 @@ class GainSpace:
     initial: tuple
     lower: tuple
     upper: tuple
+    ratios: tuple = ()
+
+    def _other(self, name):
+        """The gain that ``name`` is tuned as a product with (None: log(name) itself)."""
+        return next((o for g, o in self.ratios if g == name), None)
 
     @classmethod
-    def default(cls, target: str, free=None, bounds=None, initial=None) -> GainSpace:
-        """The box of a target from its controller's declared bounds (overridable)."""
+    def default(cls, target: str, free=None, bounds=None, initial=None, ratios=None) -> GainSpace:
+        """The box of a target from its controller's declared bounds (overridable); ``ratios``
+        {gain: other}: those gains tuned as products (None: none), boxed by the controller's
+        `tuning_ratios` or by ``bounds`` (which then bound the product)."""
         name, bl, option = _parse(target)
         ctrl = make_controller(name)
         values = dict(ctrl.default_gains()._asdict())
@@ -110,10 +120,23 @@ class GainSpace:
                 "add it to the controller's default_bounds"
             )
         values.update(initial or {})
-        box.update(bounds or {})
         if free is None:
             free = [n for n in names if n not in ctrl.frozen_by_default]
         free = tuple(n for n in names if n in free)
+        ratios = dict(ratios or {})
+        for g, o in ratios.items():
+            if g not in free or o not in free or o in ratios or g == o:
+                raise ValueError(
+                    f"ratio {g} * {o}: both gains must be free, and {o} not itself a ratio"
+                )
+            declared = ctrl.tuning_ratios.get(g)
+            if declared and declared[0] == o:  # the controller's box of the product
+                box[g] = tuple(declared[1])
+            elif g not in (bounds or {}):
+                raise ValueError(
+                    f"ratio {g} * {o}: {name} declares no box for the product; give bounds.{g}"
+                )
+        box.update(bounds or {})
         return cls(
             target=target,
             names=tuple(names),
@@ -121,6 +144,7 @@ class GainSpace:
             initial=tuple(float(values[n]) for n in names),
             lower=tuple(float(box[n][0]) for n in free),
             upper=tuple(float(box[n][1]) for n in free),
+            ratios=tuple((g, o) for g in free for o in [ratios.get(g)] if o),
         )
 
     @property
@@ -152,7 +176,24 @@ class GainSpace:
         """theta (float64) of a gains mapping (default: the initial gains), clipped to the box."""
         values = dict(zip(self.names, self.initial, strict=True))
         values.update(gains or {})
-        return self.clip(np.log(np.array([float(values[n]) for n in self.free])))
+        logs = {n: np.log(float(values[n])) for n in self.names}
+        return self.clip(self.from_log_gains(np.array([logs[n] for n in self.free])))
+
+    def log_gains(self, theta) -> np.ndarray:
+        """The free gains' log-values (..., dim) of tuned coordinates ``theta`` (..., dim)."""
+        theta = np.asarray(theta, float)
+        out = theta.copy()
+        for g, o in self.ratios:
+            out[..., self.free.index(g)] -= theta[..., self.free.index(o)]
+        return out
+
+    def from_log_gains(self, logs) -> np.ndarray:
+        """`log_gains`' inverse (not clipped); also maps log-gain offsets to theta offsets."""
+        logs = np.asarray(logs, float)
+        out = logs.copy()
+        for g, o in self.ratios:
+            out[..., self.free.index(g)] += logs[..., self.free.index(o)]
+        return out
 
     def clip(self, theta) -> np.ndarray:
         return np.clip(np.asarray(theta, float), self.log_lower, self.log_upper)
@@ -163,7 +204,10 @@ class GainSpace:
         cols = []
         for i, n in enumerate(self.names):
             if n in self.free:
-                cols.append(jnp.exp(theta[..., self.free.index(n)]))
+                v = theta[..., self.free.index(n)]
+                if self._other(n):
+                    v = v - theta[..., self.free.index(self._other(n))]
+                cols.append(jnp.exp(v))
             else:
                 cols.append(jnp.full(theta.shape[:-1], self.initial[i], dtype=theta.dtype))
         return jnp.stack(cols, axis=-1)
@@ -171,8 +215,8 @@ class GainSpace:
     def gains_dict(self, theta) -> dict:
         """Plain-Python parameters of one theta vector."""
         values = dict(zip(self.names, self.initial, strict=True))
-        for i, n in enumerate(self.free):
-            values[n] = float(np.exp(float(np.asarray(theta)[i])))
+        for n, v in zip(self.free, self.log_gains(theta), strict=True):
+            values[n] = float(np.exp(v))
         return values
 
 
