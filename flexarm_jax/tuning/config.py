@@ -419,8 +419,8 @@ def gain_space(target: str, data: dict | None = None) -> GainSpace:
             initial={n: float(v) for n, v in initial.items()},
             ratios=None if ratios is None else dict(ratios),
         )
-    except ValueError as exc:
-        raise ConfigError(f"{where} ratios: {exc}") from None
+    except ValueError as exc:  # a ratio's gains (`GainSpace.default`)
+        raise ConfigError(f"{where} {exc}") from None
 
 
 SECTIONS = {
