@@ -107,6 +107,22 @@ def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
     assert own.upper[own.free.index("bhat")] == 100.0
 
 
+def test_a_gain_offset_is_an_error_of_the_gains_whatever_the_coordinates():
+    """A case's ``gain_offset`` is a log-gain error (the margin's `gain_spread` copies): with
+    lam tuned as lam * wo, offsetting wo must not move lam. The offset run equals the run of
+    the perturbed gains themselves, encoded."""
+    sp = config_from_dict({"gains": {"sm-adrc": {"ratios": {"lam": "wo"}}}}).gains["sm-adrc"]
+    g = {"wc": 4.0, "wo": 120.0, "lam": 0.01}
+    d = np.zeros(sp.dim)
+    d[sp.free.index("wo")] = 0.2
+    offset = (Case("tracking", 1.0, gain_offset=tuple(d)),)
+    moved = {**g, "wo": 120.0 * np.exp(0.2)}
+    model = Model(substeps=2)
+    a = evaluate(sp, sp.encode(g)[None], offset, model, duration=SHORT)
+    b = evaluate(sp, sp.encode(moved)[None], (Case("tracking", 1.0),), model, duration=SHORT)
+    np.testing.assert_allclose(a.iae, b.iae, rtol=1e-9)
+
+
 def test_evaluate_equals_simulate_with_plant_scales_and_boundary_layer_law():
     """The tuner's batch path against the public `simulate` (an independent code path)."""
     space = GainSpace.default("sm-adrc-bl")
