@@ -37,7 +37,7 @@ def main(argv=None):
     from flexarm_jax.tuning.targets import GainSpace
 
     mesh = resolve_mesh("auto")
-    space = GainSpace.default("sm-adrc")
+    space = GainSpace.default("sm-adrc", ratios={})  # log-gains, as measured
     rng = np.random.default_rng(0)
     thetas = space.encode()[None] + 0.05 * rng.standard_normal((args.sets, space.dim))
     cases = benchmark_cases()

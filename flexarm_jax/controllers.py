@@ -165,6 +165,9 @@ class Controller(abc.ABC):
     # gain -> (other gain, box of the product). E.g. SM-ADRC's lam as the dimensionless
     # lam * wo (docs/tuning.md, "Tuned coordinates").
     tuning_ratios: ClassVar[dict] = {}
+    # Of those, the gains tuned as their product unless ``[gains.<target>] ratios`` is given
+    # ({}: none), when both gains are free.
+    default_ratios: ClassVar[tuple] = ()
     # Whether the controller has a discontinuous switching law with a tanh(s/eps) variant.
     has_switching_law: bool = False
 
@@ -397,8 +400,12 @@ class SMADRC(Controller):
     # lam * wo: with the eq. 24 law the z2 update's error terms are (3 - lam wo sgn(s) sgn(e))
     # wo^2 e (e = y - z1), so lam wo > 3 can reverse the observer's injection; the judged
     # picks sit just below 3, an edge that is a diagonal in (log lam, log wo) and a plane of
-    # constant coordinate in (log(lam wo), log wo) (docs/tuning.md, "Tuned coordinates").
-    tuning_ratios: ClassVar[dict] = {"lam": ("wo", (1e-3, 30.0))}
+    # constant coordinate in (log(lam wo), log wo). Below lam wo ~ 0.3 the sliding term is a
+    # small part of the injection and the judge has a second basin, ADRC-like and about ten
+    # times worse, where searches in log(lam) got stuck; the default box leaves it out
+    # (docs/tuning.md, "Tuned coordinates").
+    tuning_ratios: ClassVar[dict] = {"lam": ("wo", (0.3, 30.0))}
+    default_ratios: ClassVar[tuple] = ("lam",)
     has_switching_law = True
     cli_options: ClassVar[tuple[str, ...]] = ("sign", "eps", "gain_law", "surface")
     eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s

@@ -82,7 +82,7 @@ def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
     """``ratios = {lam = "wo"}`` tunes SM-ADRC's lam as lam * wo (`Controller.tuning_ratios`):
     theta holds log(lam wo), the declared box bounds the product, and every decoding (the
     traced `full_vector`, `gains_dict`, `log_gains`) gives lam back; `from_log_gains` is
-    `log_gains`' inverse. The default is the log-gains themselves."""
+    `log_gains`' inverse; ``ratios = {}`` gives the log-gains themselves."""
     cfg = config_from_dict({"gains": {"sm-adrc": {"ratios": {"lam": "wo"}}}})
     sp = cfg.gains["sm-adrc"]
     i = sp.free.index("lam")
@@ -96,7 +96,7 @@ def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
     full = np.asarray(sp.full_vector(theta))
     assert full[sp.names.index("lam")] == pytest.approx(0.006, rel=1e-12)
     np.testing.assert_allclose(sp.from_log_gains(sp.log_gains(theta)), theta, atol=1e-12)
-    raw = GainSpace.default("sm-adrc")  # the default: log(lam) itself, in lam's own box
+    raw = GainSpace.default("sm-adrc", ratios={})  # none: log(lam) itself, in lam's own box
     assert raw.ratios == () and (raw.lower[i], raw.upper[i]) == (1e-5, 1.0)
     np.testing.assert_allclose(sp.log_gains(theta), raw.encode(g), atol=1e-12)
     np.testing.assert_array_equal(raw.log_gains(raw.encode(g)), raw.encode(g))
@@ -105,6 +105,26 @@ def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
     # a product the controller declares no box for needs bounds (which then bound it)
     own = GainSpace.default("sm-adrc", ratios={"bhat": "wo"}, bounds={"bhat": (0.1, 100.0)})
     assert own.upper[own.free.index("bhat")] == 100.0
+
+
+def test_sm_adrc_tunes_lam_times_wo_by_default_and_a_bare_lam_box_is_an_error():
+    """`Controller.default_ratios`: with no ``ratios`` given, SM-ADRC (both laws) tunes
+    log(lam wo) in the declared box [0.3, 30]; not when lam or wo is frozen. ``bounds.lam``
+    without ``ratios`` could mean either box, so it is an error naming both choices."""
+    for target in ("sm-adrc", "sm-adrc-bl"):
+        sp = config_from_dict({}).gains[target]
+        assert sp.ratios == (("lam", "wo"),)
+        i = sp.free.index("lam")
+        assert (sp.lower[i], sp.upper[i]) == (0.3, 30.0) == fj.SMADRC.tuning_ratios["lam"][1]
+    assert config_from_dict({}).gains["adrc"].ratios == ()
+    frozen_wo = {"gains": {"sm-adrc": {"free": ["wc", "bhat", "eta", "lam"]}}}
+    sp = config_from_dict(frozen_wo).gains["sm-adrc"]
+    assert sp.ratios == () and sp.upper[sp.free.index("lam")] == 1.0
+    with pytest.raises(ConfigError, match=r"\[gains.sm-adrc\] bounds.lam: .*ratios = \{\}"):
+        config_from_dict({"gains": {"sm-adrc": {"bounds": {"lam": [1e-4, 0.1]}}}})
+    own = {"gains": {"sm-adrc": {"bounds": {"lam": [1e-4, 0.1]}, "ratios": {}}}}
+    sp = config_from_dict(own).gains["sm-adrc"]
+    assert sp.ratios == () and sp.lower[sp.free.index("lam")] == 1e-4
 
 
 def test_a_gain_offset_is_an_error_of_the_gains_whatever_the_coordinates():

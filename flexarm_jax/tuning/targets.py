@@ -98,8 +98,9 @@ class GainSpace:
     @classmethod
     def default(cls, target: str, free=None, bounds=None, initial=None, ratios=None) -> GainSpace:
         """The box of a target from its controller's declared bounds (overridable); ``ratios``
-        {gain: other}: those gains tuned as products (None: none), boxed by the controller's
-        `tuning_ratios` or by ``bounds`` (which then bound the product)."""
+        {gain: other}: those gains tuned as products, boxed by the controller's
+        `tuning_ratios` or by ``bounds`` (which then bound the product); None: the
+        controller's `default_ratios` whose two gains are free ({}: none)."""
         name, bl, option = _parse(target)
         ctrl = make_controller(name)
         values = dict(ctrl.default_gains()._asdict())
@@ -123,7 +124,21 @@ class GainSpace:
         if free is None:
             free = [n for n in names if n not in ctrl.frozen_by_default]
         free = tuple(n for n in names if n in free)
-        ratios = dict(ratios or {})
+        if ratios is None:
+            ratios = {
+                g: ctrl.tuning_ratios[g][0]
+                for g in ctrl.default_ratios
+                if g in free and ctrl.tuning_ratios[g][0] in free
+            }
+            given = sorted(set(ratios) & set(bounds or {}))
+            if given:  # lam's own box or the product's? The config must say.
+                g = given[0]
+                raise ValueError(
+                    f"bounds.{g}: {name} tunes {g} as {g} * {ratios[g]} by default, so say "
+                    f'which box this is: ratios = {{ {g} = "{ratios[g]}" }} (it bounds the '
+                    f"product) or ratios = {{}} (it bounds {g})"
+                )
+        ratios = dict(ratios)
         for g, o in ratios.items():
             if g not in free or o not in free or o in ratios or g == o:
                 raise ValueError(
