@@ -51,7 +51,7 @@ tune-compare: $(STAMP)
 	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --seeds 6 --out results/tune-compare --doc docs/tuning_results.md
 
 tune-compare-full: $(STAMP)
-	$(PY) optimize/tune_gains.py --compare --seed 3 --seeds 3 --out results/tune-compare-full --doc docs/tuning_results_full.md
+	$(PY) optimize/tune_gains.py --compare --seed 3 --seeds 6 --out results/tune-compare-full --doc docs/tuning_results_full.md
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/judge_optimum.py
