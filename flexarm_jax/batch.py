@@ -19,21 +19,22 @@ from .plant import Plant
 from .simulate import (
     Metrics,
     SimResult,
-    _check_gain_shapes,
-    _check_mass_ratio,
-    _float_dtype,
-    _resolve,
-    _simulate,
+    check_gain_shapes,
+    check_mass_ratio,
+    float_dtype,
+    resolve_model,
+    run_closed_loop,
 )
 
 _batch_mass = jax.jit(
-    jax.vmap(_simulate, in_axes=(None, None, None, 0, None, None, None)), static_argnums=(5, 6)
+    jax.vmap(run_closed_loop, in_axes=(None, None, None, 0, None, None, None)),
+    static_argnums=(5, 6),
 )
 _batch_gains = jax.jit(
-    jax.vmap(_simulate, in_axes=(None, 0, None, 0, None, None, None)), static_argnums=(5, 6)
+    jax.vmap(run_closed_loop, in_axes=(None, 0, None, 0, None, None, None)), static_argnums=(5, 6)
 )
 _batch_plants = jax.jit(
-    jax.vmap(_simulate, in_axes=(None, 0, None, 0, 0, None, None)), static_argnums=(5, 6)
+    jax.vmap(run_closed_loop, in_axes=(None, 0, None, 0, 0, None, None)), static_argnums=(5, 6)
 )
 
 
@@ -50,7 +51,7 @@ class Constant:
 
     def __init__(self, tree):
         leaves, self.treedef = jax.tree.flatten(tree)
-        dtype = _float_dtype()
+        dtype = float_dtype()
         self.leaves = tuple(
             np.asarray(x, dtype) if np.issubdtype(np.asarray(x).dtype, np.floating) else x
             for x in (np.asarray(leaf) for leaf in leaves)
@@ -82,7 +83,7 @@ def _constant_batch(model: Constant, config: SimConfig, trace: bool, gains_batch
     scenario, plant = model.value()
 
     def run(controller, gains, mass_ratio):
-        return _simulate(controller, gains, scenario, mass_ratio, plant, config, trace)
+        return run_closed_loop(controller, gains, scenario, mass_ratio, plant, config, trace)
 
     return jax.jit(jax.vmap(run, in_axes=(None, 0 if gains_batched else None, 0)))
 
@@ -110,16 +111,16 @@ def simulate_batch(
     metrics to rounding; a plant or scenario of another value compiles a new program; ignored
     when they are being traced or batched). Gains and masses stay traced either way.
     """
-    controller, gains, scenario = _resolve(controller, gains, scenario)
+    controller, gains, scenario = resolve_model(controller, gains, scenario)
     controller.check_gains(gains, config.ts)
-    _check_mass_ratio(mass_ratios, "mass_ratios")
+    check_mass_ratio(mass_ratios, "mass_ratios")
     plant.check()
-    dtype = _float_dtype()
+    dtype = float_dtype()
     mass_ratios = jnp.atleast_1d(jnp.asarray(mass_ratios, dtype))
     if mass_ratios.ndim != 1:
         raise ValidationError(f"mass_ratios must be 1-D; got shape {mass_ratios.shape}")
     if not (gains_batched or plants_batched):
-        _check_gain_shapes(gains)
+        check_gain_shapes(gains)
         # Reverse mode (what `checkpoint` is for): the batched path below gives each run a copy
         # of the shared gains, so the backward pass accumulates their cotangents per run inside
         # the loop and sums over the batch once after it, not every period (O11, measured in
@@ -142,7 +143,7 @@ def simulate_batch(
             raise ValidationError(
                 f"mass_ratios has {mass_ratios.shape[0]} values but the batched gains {n}"
             )
-        gains = _check_gain_shapes(gains, n)
+        gains = check_gain_shapes(gains, n)
         if plants_batched:
             if any(np.shape(x)[0] != n for x in jax.tree.leaves(plant)):
                 raise ValidationError(f"the batched plant's leaves must have length {n}")
@@ -177,7 +178,7 @@ def batched_runs(
     as None, and XLA removes their bookkeeping from the loop (the tuner reads two of the
     eleven: ``benchmarks/run.py`` measures the effect). None: all of them.
     ``window_scans`` (static): when ``iae_6_7`` is returned, run the periods as three scans
-    split at its window (O14, `_simulate`); False: one scan."""
+    split at its window (O14, `run_closed_loop`); False: one scan."""
     from .sharding import batch_jit
 
     drop = {}
@@ -195,7 +196,7 @@ def batched_runs(
 
     def fn(shared, rows):
         def one(row):
-            result = _simulate(*assemble(shared, row), config, trace, window_scans)
+            result = run_closed_loop(*assemble(shared, row), config, trace, window_scans)
             if trace:
                 return result._replace(metrics=result.metrics._replace(**drop))
             return result.metrics._replace(**drop)

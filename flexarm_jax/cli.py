@@ -6,18 +6,30 @@ Every command prints JSON on stdout; bad input exits with status 2 and one line 
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib
 import json
-import math
 import sys
 
+from .cli_common import (
+    CONTROLLER_OPTIONS,
+    CLIError,
+    Parser,
+    add_devices_option,
+    add_mass_ratio_options,
+    add_model_options,
+    build_model,
+    build_plant,
+    controller_options,
+    gains_dict,
+    parse_gains,
+    positive_float,
+    positive_int,
+    sweep_mass_ratios,
+    write_trace_csv,
+)
 from .controllers import CONTROLLERS
 from .errors import ValidationError
-from .io import write_atomic
-from .params import FRICTION_MODES
 from .plant import PLANTS
-from .realism_cli import add_realism_options, wrap_plant
 from .scenarios import SCENARIOS
 
 # name -> module with `register(subparsers)`; each module adds its own subcommand.
@@ -25,180 +37,8 @@ SUBCOMMAND_MODULES = (
     "flexarm_jax.cli",
     "flexarm_jax.reproduce",
     "flexarm_jax.tune_cli",
-    "flexarm_jax.realism_cli",
+    "flexarm_jax.stress_cli",
 )
-
-TRACE_COLUMNS = ("t", "ref", "theta_t", "theta_m", "u", "voltage", "kappa")
-
-
-class CLIError(ValidationError):
-    """A user error: printed as one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise CLIError(message)
-
-
-# ------------------------------------------------------------------------------- parsing
-def positive_float(name):
-    def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number > 0; got {text!r}") from None
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be finite and > 0; got {text!r}")
-        return value
-
-    return parse
-
-
-def int_at_least(name, lowest):
-    """argparse type: an integer >= lowest, else an error naming the option and the range."""
-
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < lowest:
-            raise argparse.ArgumentTypeError(
-                f"{name} must be an integer >= {lowest}; got {text!r}"
-            ) from None
-        return value
-
-    return parse
-
-
-def positive_int(name):
-    return int_at_least(name, 1)
-
-
-def add_devices_option(p, what: str = "XLA CPU devices"):
-    """``--devices N`` (the commands that use every core by default; 1 turns sharding off)."""
-    p.add_argument(
-        "--devices",
-        type=int_at_least("--devices", 1),
-        default=None,
-        help=f"{what} (default: one per core; 1 turns it off)",
-    )
-
-
-def parse_gains(text: str) -> dict:
-    """'wc=5,wo=40' -> {'wc': 5.0, 'wo': 40.0}."""
-    gains = {}
-    for item in filter(None, (s.strip() for s in text.split(","))):
-        name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            raise CLIError(f"--gains: expected name=value[,name=value...]; got {item!r}")
-        try:
-            gains[name.strip()] = float(value)
-        except ValueError:
-            raise CLIError(
-                f"--gains: gain {name.strip()} must be a number; got {value!r}"
-            ) from None
-        if not math.isfinite(gains[name.strip()]):
-            raise CLIError(f"--gains: gain {name.strip()} must be finite; got {value!r}")
-    return gains
-
-
-def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
-    """The options shared by every command that simulates."""
-    p.add_argument("--controller", choices=tuple(CONTROLLERS), default="sm-adrc")
-    if scenario:
-        p.add_argument("--scenario", choices=SCENARIOS, default="tracking")
-    p.add_argument("--vmax", type=positive_float("--vmax"), default=None, help="voltage limit, V")
-    p.add_argument("--sign", choices=("exact", "smooth"), default="exact")
-    p.add_argument("--eps", type=positive_float("--eps"), default=0.01, help="tanh width")
-    p.add_argument("--gain-law", choices=("eq24", "eq31", "constant"), default="eq24")
-    p.add_argument(
-        "--surface", choices=("eta_e1_plus_e2", "e1_plus_eta_e2"), default="eta_e1_plus_e2"
-    )
-    p.add_argument(
-        "--derivative-filter",
-        type=float,
-        default=0.0,
-        metavar="WD",
-        help="PID / PID+DOB: low-pass bandwidth of the derivative, rad/s (0 = raw difference)",
-    )
-    p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
-    p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
-    p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
-    p.add_argument("--plant", choices=tuple(PLANTS), default="flexible-link")
-    p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
-    p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
-    p.add_argument("--x64", action="store_true", help="simulate in float64")
-    add_realism_options(p)
-
-
-def add_mass_ratio_options(p: argparse.ArgumentParser):
-    """--mass-ratio, --mass-ratios or --mass-ratio-range (read by `sweep_mass_ratios`)."""
-    p.add_argument(
-        "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
-    )
-    p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="log-spaced",
-    )
-
-
-def declared_options(cls, args) -> dict:
-    """The fields a controller or plant class declares in ``cli_options``, from ``args``."""
-    return {k: getattr(args, k) for k in cls.cli_options if hasattr(args, k)}
-
-
-def build_plant(args):
-    """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio), wrapped
-    in a `realism.RealisticPlant` when a realism option (SPEC 11) is not neutral."""
-    from .plant import make_plant
-
-    name = getattr(args, "plant", "flexible-link")
-    return wrap_plant(make_plant(name, **declared_options(PLANTS[name], args)), args)
-
-
-def build_model(args):
-    """(controller, gains, scenario, plant, config) from parsed model options."""
-    from .controllers import make_controller
-    from .params import SimConfig
-    from .scenarios import make_scenario
-
-    options = declared_options(CONTROLLERS[args.controller], args)
-    controller = make_controller(args.controller, **options)
-    gains = controller.make_gains(parse_gains(args.gains))
-    scenario = make_scenario(getattr(args, "scenario", "tracking"), duration=args.duration)
-    plant = build_plant(args)
-    config = SimConfig(substeps=args.substeps, friction=args.friction, vmax=args.vmax)
-    return controller, gains, scenario, plant, config
-
-
-def gains_dict(gains) -> dict:
-    return {k: float(v) for k, v in gains._asdict().items()}
-
-
-def write_json_atomic(path, obj):
-    """Write JSON (indent 2) to ``path`` atomically (`io.write_atomic`)."""
-
-    def write(f):
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-
-    write_atomic(path, write, mode="w")
-
-
-def write_trace_csv(path, trace):
-    import numpy as np
-
-    columns = [np.asarray(getattr(trace, c), dtype=float) for c in TRACE_COLUMNS]
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(TRACE_COLUMNS)
-        for row in zip(*columns, strict=True):
-            w.writerow([repr(float(x)) for x in row])
 
 
 # ------------------------------------------------------------------------------ commands
@@ -225,27 +65,6 @@ def cmd_simulate(args):
         **metrics_to_dict(res.metrics),
     }
     print(json.dumps(out))
-
-
-def sweep_mass_ratios(args):
-    import numpy as np
-
-    if args.mass_ratios and args.mass_ratio_range:
-        raise CLIError("give either --mass-ratios or --mass-ratio-range, not both")
-    if args.mass_ratio_range:
-        lo, hi, count = args.mass_ratio_range
-        lo, hi = (
-            positive_float("--mass-ratio-range LO")(lo),
-            positive_float("--mass-ratio-range HI")(hi),
-        )
-        count = positive_int("--mass-ratio-range COUNT")(count)
-        if hi < lo:
-            raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
-        return np.geomspace(lo, hi, count)
-    if args.mass_ratios:
-        parse = positive_float("--mass-ratios")
-        return np.array([parse(x) for x in args.mass_ratios.split(",") if x.strip()])
-    return np.array([1.0 if args.mass_ratio is None else args.mass_ratio])
 
 
 def _split_list(text, option, allowed):
@@ -301,7 +120,7 @@ def sweep_cases(args):
     )
     wd = getattr(args, "derivative_filter", 0.0)
     for i, case in enumerate(cases):  # the PID-family option of the listed controllers
-        if wd and "derivative_filter" in case.controller.cli_options:
+        if wd and "derivative_filter" in CONTROLLER_OPTIONS.get(case.controller.name, ()):
             ctrl = dataclasses.replace(case.controller, derivative_filter=wd)
             cases[i] = dataclasses.replace(case, controller=ctrl)
     return cases
@@ -413,7 +232,7 @@ def cmd_stability(args):
     rows, results = [], {}
     for name in names:
         # the linearisation smooths any switching law itself (`stability.linearization_model`)
-        controller = make_controller(name, **declared_options(CONTROLLERS[name], args))
+        controller = make_controller(name, **controller_options(name, args))
         gains = controller.make_gains(parse_gains(args.gains))
         res = linear_stability(controller, gains, ratios, plant=plant, config=config)
         results[name] = res
@@ -526,8 +345,8 @@ def register(sub):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="flexarm", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="flexarm", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser

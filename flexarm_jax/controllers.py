@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ValidationError
-from .params import nominal_omega0
+from .plant import nominal_omega0
 
 SIGN_LAWS = ("exact", "smooth", "surrogate")
 GAIN_LAWS = ("eq24", "eq31", "constant")
@@ -140,34 +140,18 @@ class Controller(abc.ABC):
     """Abstract outer-loop controller (the protocol in the module docstring).
 
     Subclasses are frozen dataclasses registered as pytrees (static fields: modes; other
-    fields: traced settings) and declare, as class attributes, their CLI ``name``, ``label``
-    and ``color`` (plots), ``gains_type`` (a NamedTuple with the paper defaults),
-    ``default_bounds`` (tuning box), ``cli_options`` (their fields set from the same-named
-    ``flexarm`` options) and whether they have a switching law (then also a traced ``eps``,
-    ``eps_bounds`` and the `smoothed` / `surrogate` variants). `register_controller` makes
-    one known to the CLI, sweeps and tuning.
+    fields: traced settings) and declare, as class attributes, their registry ``name``,
+    ``gains_type`` (a NamedTuple with the paper defaults), ``default_bounds`` (the range of
+    each gain a search may use) and whether they have a switching law (then also a traced
+    ``eps`` and the `smoothed` / `surrogate` variants). `register_controller` makes one known
+    to the CLI, sweeps and tuning; labels and colours (`style`), command-line options
+    (`cli_common`) and tuning settings (`tuning.targets`) have registries of their own.
     """
 
     name: str = ""
-    label: str = ""
-    color: str = "#7f7f7f"  # plotting colour
     gains_type: type = NamedTuple
-    # Fields set from the same-named command-line options (``--gain-law`` -> gain_law).
-    cli_options: ClassVar[tuple[str, ...]] = ()
-    # Default tuning box of each gain (absolute values; tuning works on log-gains).
+    # The range of each gain (absolute values) a search may use; tuning works on log-gains.
     default_bounds: ClassVar[dict] = {}
-    # Gains the tuner leaves at their initial values unless asked (unused by the default law).
-    frozen_by_default: tuple = ()
-    # Tuning targets "<name>-<suffix>" that also tune a traced option of the controller:
-    # suffix -> (option field, log-box bounds). E.g. PID's "df": its derivative filter.
-    option_targets: ClassVar[dict] = {}
-    # Products of gains the tuner can search instead of a gain (``[gains.<target>] ratios``):
-    # gain -> (other gain, box of the product). E.g. SM-ADRC's lam as the dimensionless
-    # lam * wo (docs/tuning.md, "Tuned coordinates").
-    tuning_ratios: ClassVar[dict] = {}
-    # Of those, the gains tuned as their product unless ``[gains.<target>] ratios`` is given
-    # ({}: none), when both gains are free.
-    default_ratios: ClassVar[tuple] = ()
     # Whether the controller has a discontinuous switching law with a tanh(s/eps) variant.
     has_switching_law: bool = False
 
@@ -272,12 +256,8 @@ class PID(Controller):
 
     derivative_filter: float = 0.0
     name = "pid"
-    label = "PID"
-    color = "#1f77b4"
     gains_type = PIDGains
-    cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {"kp": (0.01, 200.0), "ki": (0.01, 500.0), "kd": (1e-3, 10.0)}
-    option_targets: ClassVar[dict] = {"df": ("derivative_filter", (5.0, 5000.0))}
 
     def check_gains(self, gains, ts):
         _check_derivative_filter(self.derivative_filter)
@@ -302,12 +282,8 @@ class PIDDOB(Controller):
     omega0_nominal: float = dataclasses.field(default_factory=nominal_omega0)
     derivative_filter: float = 0.0
     name = "pid-dob"
-    label = "PID+DOB"
-    color = "#2ca02c"
     gains_type = PIDDOBGains
-    cli_options: ClassVar[tuple[str, ...]] = ("derivative_filter",)
     default_bounds: ClassVar[dict] = {**PID.default_bounds, "wq": (0.1, 400.0)}
-    option_targets: ClassVar[dict] = PID.option_targets
 
     def check_gains(self, gains, ts):
         """The forward-Euler Q filter has the double pole 1 - wq Ts: it is a low-pass filter
@@ -349,8 +325,6 @@ class ADRC(Controller):
     """Linear ADRC with the bandwidth-parameterised ESO (k1 = wc^2, k2 = 2 wc)."""
 
     name = "adrc"
-    label = "ADRC"
-    color = "#ff7f0e"
     gains_type = ADRCGains
     default_bounds: ClassVar[dict] = {
         "wc": (0.1, 60.0),
@@ -386,8 +360,6 @@ class SMADRC(Controller):
     gain_law: str = _static("eq24")
     surface: str = _static("eta_e1_plus_e2")
     name = "sm-adrc"
-    label = "SM-ADRC"
-    color = "#d62728"
     gains_type = SMADRCGains
     default_bounds: ClassVar[dict] = {
         **ADRC.default_bounds,
@@ -396,19 +368,7 @@ class SMADRC(Controller):
         "lam2": (1e-5, 1.0),
         "kappa0": (1e-4, 100.0),
     }
-    frozen_by_default = ("lam2", "kappa0")
-    # lam * wo: with the eq. 24 law the z2 update's error terms are (3 - lam wo sgn(s) sgn(e))
-    # wo^2 e (e = y - z1), so lam wo > 3 can reverse the observer's injection; the judged
-    # picks sit just below 3, an edge that is a diagonal in (log lam, log wo) and a plane of
-    # constant coordinate in (log(lam wo), log wo). Below lam wo ~ 0.3 the sliding term is a
-    # small part of the injection and the judge has a second basin, ADRC-like and about ten
-    # times worse, where searches in log(lam) got stuck; the default box leaves it out
-    # (docs/tuning.md, "Tuned coordinates").
-    tuning_ratios: ClassVar[dict] = {"lam": ("wo", (0.3, 30.0))}
-    default_ratios: ClassVar[tuple] = ("lam",)
     has_switching_law = True
-    cli_options: ClassVar[tuple[str, ...]] = ("sign", "eps", "gain_law", "surface")
-    eps_bounds = (1e-4, 1.0)  # tuning box of a boundary-layer width eps, rad/s
 
     def smoothed(self, eps):
         return dataclasses.replace(self, sign="smooth", eps=eps)
@@ -461,8 +421,6 @@ class SMADRC(Controller):
         u = (u0 - state.z3 - kappa * sgn) / gains.bhat
         return u, _eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
 
-
-_Base = Controller  # the former private name
 
 CONTROLLERS = {"pid": PID, "pid-dob": PIDDOB, "adrc": ADRC, "sm-adrc": SMADRC}
 

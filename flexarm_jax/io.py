@@ -49,8 +49,10 @@ def json_safe(obj):
     return obj
 
 
-def write_json_atomic(path: str, obj):
-    write_text_atomic(path, json.dumps(json_safe(obj), indent=1, allow_nan=False) + "\n")
+def write_json_atomic(path: str, obj, indent: int = 1):
+    """Strict JSON (`json_safe`: non-finite floats become null) of ``obj``, written atomically."""
+    text = json.dumps(json_safe(obj), indent=indent, allow_nan=False) + "\n"
+    write_text_atomic(path, text)
 
 
 def savefig_atomic(fig, path: str, **kwargs):

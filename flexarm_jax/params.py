@@ -1,8 +1,8 @@
-"""Physical parameters of the arm (SPEC 1) and static simulation settings.
+"""Static simulation settings (`SimConfig`) and the two presets.
 
-`PlantParams` (defined in `plant.py`, re-exported here) is a pytree of floats (it can be
-traced, vmapped and differentiated);
-`SimConfig` is static configuration (mode switches and sizes): changing it recompiles.
+`SimConfig` is static configuration (mode switches and sizes): changing it recompiles. The
+physical parameters (`PlantParams`, a pytree of floats that can be traced, vmapped and
+differentiated) are defined in `plant.py` and re-exported here with the paper plant.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import dataclasses
 import math
 
 from .errors import ValidationError
-from .plant import PlantParams
+from .plant import PAPER_PLANT, PlantParams, nominal_omega0
 
 __all__ = [
     "FRICTION_MODES",
@@ -29,12 +29,6 @@ FRICTION_MODES = ("exact", "smooth", "off")
 INNER_LOOPS = ("pd", "ideal")
 SIGNAL_MODES = ("recurrence", "exact")
 DIVERGENCE_CHECKS = ("auto", "outputs", "state")
-
-
-def nominal_omega0(plant: PlantParams | None = None) -> float:
-    """Nominal natural frequency sqrt(c / (m0 L^2)) in rad/s (7.546 for the paper preset)."""
-    p = plant or PlantParams()
-    return math.sqrt(p.link_stiffness / (p.nominal_tip_mass * p.link_length**2))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +129,5 @@ def _check_positive(name, value, what):
         raise ValidationError(f"{name} must be finite and > 0 ({what}); got {value!r}")
 
 
-PAPER_PLANT = PlantParams()
 PAPER_CONFIG = SimConfig()
 REALISTIC_CONFIG = SimConfig(vmax=10.0)

@@ -18,15 +18,13 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+import math
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from .errors import ValidationError
-
-if TYPE_CHECKING:
-    from .params import SimConfig
 
 
 def float_zero():
@@ -67,7 +65,7 @@ class Plant(abc.ABC):
         controller's measured output."""
 
     @abc.abstractmethod
-    def actuate(self, config: SimConfig, inner, meas, u, ts):
+    def actuate(self, config, inner, meas, u, ts):
         """The actuator at a sample for the outer command u (rad, gearbox angle).
 
         Returns (hold, voltage, voltage_raw, new inner state): ``hold`` is what `substep`
@@ -76,7 +74,7 @@ class Plant(abc.ABC):
         """
 
     @abc.abstractmethod
-    def substep(self, config: SimConfig, state, hold, mass_ratio, d, h):
+    def substep(self, config, state, hold, mass_ratio, d, h):
         """The state after one substep of length h (s) with the held input, the tip-mass ratio
         at that time (tip mass / nominal) and the disturbance d (rad) at that time."""
 
@@ -184,7 +182,14 @@ class PlantParams(Plant):
         return state.thm / self.gear_ratio
 
 
-FlexibleLink = PlantParams  # the descriptive name of the article's plant
+PAPER_PLANT = PlantParams()
+
+
+def nominal_omega0(plant: PlantParams | None = None) -> float:
+    """Nominal natural frequency sqrt(c / (m0 L^2)) in rad/s (7.546 for the paper preset)."""
+    p = plant or PAPER_PLANT
+    return math.sqrt(p.link_stiffness / (p.nominal_tip_mass * p.link_length**2))
+
 
 PLANTS: dict[str, type[Plant]] = {PlantParams.name: PlantParams}
 
@@ -232,7 +237,7 @@ def coulomb_step(wf, lam, mode: str):
     return wf
 
 
-def inner_loop_voltage(plant: PlantParams, config: SimConfig, inner: InnerLoopState, meas, u, ts):
+def inner_loop_voltage(plant: PlantParams, config, inner: InnerLoopState, meas, u, ts):
     """Inner PD loop with damping compensation and coupling decoupling (eqs. 7, 10).
 
     Returns (V applied in volts, V before the limit, new InnerLoopState).
@@ -248,7 +253,7 @@ def inner_loop_voltage(plant: PlantParams, config: SimConfig, inner: InnerLoopSt
     return v, v_raw, InnerLoopState(thr, jnp.ones_like(inner.started))
 
 
-def plant_substep(plant: PlantParams, config: SimConfig, state: PlantState, voltage, w0sq, d, h):
+def plant_substep(plant: PlantParams, config, state: PlantState, voltage, w0sq, d, h):
     """One semi-implicit substep of length h (SPEC 3) with held voltage V, omega0^2 and d."""
     n, J = plant.gear_ratio, plant.motor_inertia
     coup = coupling_torque(plant, state)

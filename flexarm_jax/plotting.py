@@ -1,4 +1,4 @@
-"""Shared plotting conventions (one colour and label per controller, headless backend) and the
+"""Shared plotting conventions (headless backend; colours and labels from `style`) and the
 figures of `flexarm reproduce`.
 
 Every figure function takes traces as mappings of NumPy arrays with the `Trace` field names
@@ -19,11 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .controllers import CONTROLLERS
-
-# One colour and label per controller, declared by the controller classes themselves.
-CONTROLLER_COLORS = {name: cls.color for name, cls in CONTROLLERS.items()}
-CONTROLLER_LABELS = {name: cls.label for name, cls in CONTROLLERS.items()}
+from .style import controller_color
 
 DPI = 100
 REFERENCE_STYLE = {"color": "black", "linestyle": ":", "linewidth": 1.2}
@@ -60,7 +56,7 @@ def _draw(ax, curve: Curve, key: str, scale=1.0, **kw):
     ax.plot(
         t,
         y,
-        color=CONTROLLER_COLORS[curve.controller],
+        color=controller_color(curve.controller),
         linestyle=curve.linestyle,
         linewidth=1.1,
         label=_legend_label(curve),
@@ -125,7 +121,7 @@ def _event_inset(ax, curves: Sequence[Curve], t_event: float, width: float = 1.0
         if not sel.any():
             continue
         e = np.asarray(c.trace["error"])[sel]
-        ins.plot(t[sel], e, color=CONTROLLER_COLORS[c.controller], linestyle=c.linestyle, lw=1.0)
+        ins.plot(t[sel], e, color=controller_color(c.controller), linestyle=c.linestyle, lw=1.0)
         if _good(c.trace).all():
             window = max(window or 0.0, float(np.max(np.abs(e))))
     if window:
@@ -183,7 +179,7 @@ def plot_kappa(panels: Sequence[tuple[str, Sequence[Curve]]], path, title: str, 
             ax.semilogy(
                 np.asarray(c.trace["t"])[good],
                 k,
-                color=CONTROLLER_COLORS[c.controller],
+                color=controller_color(c.controller),
                 linestyle=c.linestyle,
                 linewidth=1.0,
                 label=_legend_label(c),
@@ -216,7 +212,7 @@ def plot_actuation(
         az.plot(
             t[sel],
             np.asarray(c.trace["voltage"])[sel],
-            color=CONTROLLER_COLORS[c.controller],
+            color=controller_color(c.controller),
             linestyle=c.linestyle,
             marker=".",
             markersize=2,

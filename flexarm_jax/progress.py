@@ -76,7 +76,7 @@ def _hms(seconds) -> str:
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
-def _make_progress(progress, total, label="sweep"):
+def make_progress(progress, total, label="sweep"):
     if progress is None or progress is False:
         return None
     if progress is True:

@@ -39,9 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ValidationError
-from .plant import Measurement, Plant, PlantParams, float_zero
+from .plant import PAPER_PLANT, Measurement, Plant, PlantParams, float_zero
 
-NOMINAL_PLANT = PlantParams()
 MAX_DELAY = 100  # samples: the largest delay_samples accepted (buffer length per run)
 SEED_LIMIT = 2**32
 
@@ -171,7 +170,7 @@ class RealisticPlant(Plant):
       max_delay: static length - 1 of the delay buffer (0: no buffer at all).
     """
 
-    base: PlantParams = NOMINAL_PLANT
+    base: PlantParams = PAPER_PLANT
     encoder_counts: Any = 0
     gauge_noise: Any = 0.0
     delay_samples: Any = 0

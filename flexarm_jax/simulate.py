@@ -108,7 +108,7 @@ class SimResult(NamedTuple):
     trace: Trace | None
 
 
-def _float_dtype():
+def float_dtype():
     return jax.dtypes.canonicalize_dtype(jnp.float64)
 
 
@@ -120,7 +120,7 @@ def initial_loop_state(controller, gains, plant: Plant = PAPER_PLANT) -> LoopSta
 def sample_time(k, ts, substeps=1, j=0):
     """t = (k S + j) h computed from integers (correctly rounded division, no accumulation)."""
     steps_per_second = substeps / ts
-    return (k * substeps + j).astype(_float_dtype()) / steps_per_second
+    return (k * substeps + j).astype(float_dtype()) / steps_per_second
 
 
 def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, config, loop, k):
@@ -178,7 +178,7 @@ def all_finite(tree) -> jax.Array:
     isfinite, instead of an isfinite and an AND per leaf; huge finite values cannot overflow it.
     """
     return jnp.isfinite(
-        sum(jnp.sum(jnp.asarray(x, _float_dtype()) * 0) for x in jax.tree.leaves(tree))
+        sum(jnp.sum(jnp.asarray(x, float_dtype()) * 0) for x in jax.tree.leaves(tree))
     )
 
 
@@ -236,8 +236,8 @@ def _scan_periods(step, init, n_steps, checkpoint):
 
 
 def _scan_window_phases(step, init, n_steps, k_lo, k_hi, checkpoint):
-    """The final accumulators of `_simulate`'s periods run as three scans, before, in and after
-    the samples k_lo..k_hi of iae_6_7 (O14): ``step(window, carry, _)`` carries and sums
+    """The final accumulators of `run_closed_loop`'s periods run as three scans, before, in and
+    after the samples k_lo..k_hi of iae_6_7 (O14): ``step(window, carry, _)`` carries and sums
     iae_6_7 only with ``window`` True (the same sums as one scan, which adds 0 outside it)."""
     a = min(max(k_lo - 1, 0), n_steps)  # period k yields sample k + 1
     b = min(max(k_hi, a), n_steps)
@@ -253,7 +253,7 @@ def _scan_window_phases(step, init, n_steps, k_lo, k_hi, checkpoint):
     return acc._replace(iae_6_7=iae_6_7)
 
 
-def _simulate(
+def run_closed_loop(
     controller,
     gains,
     scenario,
@@ -268,7 +268,7 @@ def _simulate(
     read; three copies of the loop to compile)."""
     ts = config.ts
     n_steps = scenario.n_steps(ts)
-    dtype = _float_dtype()
+    dtype = float_dtype()
     mass_ratio = jnp.asarray(mass_ratio, dtype)
     k_lo, k_hi = _window_bounds(ts, 6.0, 7.0)
     bound = config.error_bound
@@ -395,10 +395,10 @@ def _simulate(
 
 
 _STATIC = ("config", "trace", "window_scans")
-_simulate_jit = jax.jit(_simulate, static_argnames=_STATIC)
+_simulate_jit = jax.jit(run_closed_loop, static_argnames=_STATIC)
 
 
-def _check_gain_shapes(gains, n=None):
+def check_gain_shapes(gains, n=None):
     """Scalar gains (n None), or for a batch of n runs scalars / shape (n,) broadcast to (n,)."""
     out = {}
     for name, value in gains._asdict().items():
@@ -420,19 +420,19 @@ def _check_gain_shapes(gains, n=None):
     return type(gains)(**out)
 
 
-def _resolve(controller, gains, scenario):
+def resolve_model(controller, gains, scenario):
     if isinstance(controller, str):
         controller = make_controller(controller)
     gains = controller.default_gains() if gains is None else controller.make_gains(gains)
     # One dtype and weak type for every gain, whatever the caller passed (Python float, NumPy
     # or JAX scalar): otherwise each kind of scalar compiles its own jit entry.
-    gains = jax.tree.map(lambda g: jnp.asarray(g, _float_dtype()), gains)
+    gains = jax.tree.map(lambda g: jnp.asarray(g, float_dtype()), gains)
     if isinstance(scenario, str):
         scenario = make_scenario(scenario)
     return controller, gains, scenario
 
 
-def _check_mass_ratio(mass_ratio, name="mass_ratio"):
+def check_mass_ratio(mass_ratio, name="mass_ratio"):
     if isinstance(mass_ratio, jax.core.Tracer):
         return
     arr = np.asarray(mass_ratio, dtype=float)
@@ -463,15 +463,15 @@ def simulate(
         (friction, substeps, vmax, ...).
       trace: also return the sampled signals.
     """
-    controller, gains, scenario = _resolve(controller, gains, scenario)
-    _check_gain_shapes(gains)
+    controller, gains, scenario = resolve_model(controller, gains, scenario)
+    check_gain_shapes(gains)
     controller.check_gains(gains, config.ts)
-    _check_mass_ratio(mass_ratio)
+    check_mass_ratio(mass_ratio)
     if np.shape(mass_ratio) != ():
         raise ValidationError(
             f"mass_ratio must be a scalar; got shape {np.shape(mass_ratio)} (use simulate_batch)"
         )
-    mass_ratio = jnp.asarray(mass_ratio, _float_dtype())
+    mass_ratio = jnp.asarray(mass_ratio, float_dtype())
     plant.check()
     return _simulate_jit(controller, gains, scenario, mass_ratio, plant, config=config, trace=trace)
 

@@ -33,7 +33,7 @@ from .controllers import CONTROLLERS, make_controller
 from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, PlantParams, SimConfig
 from .scenarios import ConstantSignal, Scenario, make_scenario
-from .simulate import _check_mass_ratio, initial_loop_state, one_period
+from .simulate import check_mass_ratio, initial_loop_state, one_period
 
 
 @jax.tree_util.register_dataclass
@@ -110,7 +110,7 @@ def step_map(
     ``unravel(x)`` gives the LoopState back (plant, controller, inner-loop fields).
     """
     controller, gains = _resolve(controller, gains)
-    _check_mass_ratio(mass_ratio)
+    check_mass_ratio(mass_ratio)
     controller, config = linearization_model(controller, config)
     x_rest, step, unravel = _rest_and_map(controller, gains, mass_ratio, plant, config)
     return jax.jit(step), x_rest, unravel
@@ -143,7 +143,7 @@ def closed_loop_jacobian(
     Returns (J, x) with J of shape (n, n) and x the linearisation point.
     """
     controller, gains = _resolve(controller, gains)
-    _check_mass_ratio(mass_ratio)
+    check_mass_ratio(mass_ratio)
     controller, config = linearization_model(controller, config)
     if state is None:
         jac, x_rest, _ = _jacobian_at_rest(controller, gains, mass_ratio, plant, config)
@@ -192,7 +192,7 @@ def linear_stability(
     ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
     if ratios.ndim != 1:
         raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
-    _check_mass_ratio(ratios, "mass_ratios")
+    check_mass_ratio(ratios, "mass_ratios")
     controller, config = linearization_model(controller, config)
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
     jac, x_rest, fx = _jacobian_batch(controller, gains, jnp.asarray(ratios, dtype), plant, config)
@@ -298,7 +298,7 @@ def compare_with_simulation(
     """
     ratios = np.geomspace(0.05, 25.0, 128) if mass_ratios is None else np.asarray(mass_ratios)
     ratios = np.atleast_1d(ratios.astype(float))
-    _check_mass_ratio(ratios, "mass_ratios")
+    check_mass_ratio(ratios, "mass_ratios")
     for label, value in (("duration", duration), ("long_duration", long_duration)):
         if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
             raise ValidationError(f"{label} must be a time in s, > 0; got {value!r}")
@@ -373,7 +373,8 @@ def _switching_options(name: str, options) -> dict:
     cls = CONTROLLERS[name]
     if not cls.has_switching_law:
         return {}
-    return {k: v for k, v in (options or {}).items() if k in cls.cli_options}
+    fields = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in (options or {}).items() if k in fields}
 
 
 def _reason(cat, d, growth_rate, config, long_duration) -> str:

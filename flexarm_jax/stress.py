@@ -15,6 +15,7 @@ controller and gain set (common random numbers); with ``seeds`` > 1 the worst se
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -34,6 +35,8 @@ from .errors import ValidationError
 from .params import SimConfig
 from .realism import EFFECTS, RIG, Variant, realism_variants, realistic_plant, stack_plants
 from .scenarios import stack_scenarios
+from .style import controller_label
+from .tuning.targets import tuning_spec
 
 STRESS_CONTROLLERS = ("pid", "pid-dob", "adrc", "sm-adrc")
 DEFAULT_TUNED_DIR = os.path.join("results", "tune")
@@ -94,7 +97,8 @@ def with_derivative_filter(sets: Sequence[GainSet], wd: float) -> list[GainSet]:
     out = list(sets)
     for gs in sets:
         tuned_filter = "derivative_filter" in dict(gs.options)
-        if "derivative_filter" in CONTROLLERS[gs.controller].cli_options and not tuned_filter:
+        fields = {f.name for f in dataclasses.fields(CONTROLLERS[gs.controller])}
+        if "derivative_filter" in fields and not tuned_filter:
             label = f"{gs.label}+Df{wd:g}"
             out.append(gs._replace(label=label, options=(("derivative_filter", float(wd)),)))
     return out
@@ -120,7 +124,7 @@ def load_gain_sets(controllers: Sequence[str], tuned_dir) -> list[GainSet]:
         # gains and the derivative filter tuned together)
         files = [(f"tuned_{name}.json", "", None)] + [
             (f"tuned_{name}-{suffix}.json", f"+{suffix}", field)
-            for suffix, (field, _) in type(ctrl).option_targets.items()
+            for suffix, (field, _) in tuning_spec(name).option_targets.items()
         ]
         for i, d in enumerate(dirs):
             for file, tag, field in files:
@@ -327,10 +331,6 @@ def _rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s):
 
 
 # ------------------------------------------------------------------------------ reporting
-def controller_label(name: str) -> str:
-    return CONTROLLERS[name].label or name
-
-
 def _cell(row) -> str:
     if row is None:
         return "-"
@@ -481,15 +481,3 @@ def breaking_table(result) -> str:
 
 def finite(x) -> bool:
     return x is not None and math.isfinite(x)
-
-
-def plot_stress(result, path):
-    from .stress_report import plot_stress as _plot
-
-    return _plot(result, path)
-
-
-def write_doc(result, path, plot, command):
-    from .stress_report import write_doc as _write
-
-    return _write(result, path, plot, command)

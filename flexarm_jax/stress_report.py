@@ -12,10 +12,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .controllers import CONTROLLERS
 from .io import savefig_atomic, write_text_atomic
 from .realism import EFFECTS
-from .stress import DOC_MARKERS, breaking_table, controller_label, stress_table, survival_text
+from .stress import DOC_MARKERS, breaking_table, stress_table, survival_text
+from .style import controller_color, controller_label
 
 BEGIN, END = DOC_MARKERS
 LOG_X = {"encoder_counts", "gauge_noise"}
@@ -59,7 +59,7 @@ def plot_stress(result, path):
             rows, x = _panel_rows(by_effect, effect)
             if not rows:
                 continue
-            color = CONTROLLERS[c].color
+            color = controller_color(c)
             style = {"paper": "-", "tuned": "--"}.get(g, ":" if g.startswith("paper") else "-.")
             label = f"{controller_label(c)} {g}"
             div = np.array([r["diverged"] for r in rows])

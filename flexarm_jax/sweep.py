@@ -36,9 +36,9 @@ from .controllers import CONTROLLERS, check_gain, make_controller
 from .errors import ValidationError
 from .params import PAPER_CONFIG, PAPER_PLANT, REALISTIC_CONFIG, PlantParams, SimConfig
 from .progress import Progress as Progress  # re-exported
-from .progress import _make_progress
+from .progress import make_progress
 from .scenarios import Scenario, make_scenario
-from .simulate import Metrics, _check_mass_ratio, metrics_to_dict
+from .simulate import Metrics, check_mass_ratio, metrics_to_dict
 from .sweep_result import CASE_FIELDS as CASE_FIELDS  # re-exported
 from .sweep_result import MASS_AXIS, SweepResult
 
@@ -70,7 +70,7 @@ SUBSTEP_UNROLL: int | None = 1
 WINDOW_SCANS = True
 
 
-def _float_dtype():
+def float_dtype():
     return np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
 
 
@@ -239,7 +239,8 @@ def make_cases(
         options = [{}]
         cls = CONTROLLERS.get(name)
         if cls is not None and cls.has_switching_law:
-            declared = {k: v for k, v in (sm_options or {}).items() if k in cls.cli_options}
+            fields = {f.name for f in dataclasses.fields(cls)}
+            declared = {k: v for k, v in (sm_options or {}).items() if k in fields}
             options = [dict(declared, sign=s) for s in signs]
         for opts in options:
             ctrl = make_controller(name, **opts)
@@ -386,7 +387,7 @@ def _evaluate_case(
 
 
 def _broadcast_gains(gains, n, overrides: Mapping[str, np.ndarray] | None = None):
-    dtype = _float_dtype()
+    dtype = float_dtype()
     overrides = overrides or {}
     return type(gains)(
         **{
@@ -422,7 +423,7 @@ def _timing_info(timer: _Timer, mesh, chunk_size) -> dict:
         "chunk_size": chunk_size,
         "chunks": timer.chunks,
         "devices": sharding.describe(mesh),
-        "dtype": str(_float_dtype()),
+        "dtype": str(float_dtype()),
     }
 
 
@@ -467,7 +468,7 @@ def run_sweep(
         ratios = np.atleast_1d(np.asarray(1.0 if mass_ratios is None else mass_ratios, float))
     if ratios.ndim != 1:
         raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
-    _check_mass_ratio(ratios, "mass_ratios")
+    check_mass_ratio(ratios, "mass_ratios")
     for case in cases:
         for axis in gain_axes:
             _check_grid_gain(case, axis)
@@ -475,10 +476,10 @@ def run_sweep(
     shape = tuple(len(v) for v in all_axes.values())
     n_points = int(np.prod(shape))
     mesh = sharding.resolve_mesh(mesh)
-    bar = _make_progress(progress, n_points * len(cases))
+    bar = make_progress(progress, n_points * len(cases))
     timer = _Timer()
     per_case = []
-    dtype = _float_dtype()
+    dtype = float_dtype()
     for c, case in enumerate(cases):
 
         def point_fn(idx, case=case):
@@ -551,7 +552,7 @@ def evaluate_points(
     ratios = np.atleast_1d(np.asarray(mass_ratios, dtype=float))
     if ratios.ndim != 1:
         raise ValidationError(f"mass_ratios must be 1-D; got shape {ratios.shape}")
-    _check_mass_ratio(ratios, "mass_ratios")
+    check_mass_ratio(ratios, "mass_ratios")
     n = ratios.size
     if gains_batched:
         if isinstance(gains, Mapping):
@@ -564,13 +565,13 @@ def evaluate_points(
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValidationError(f"chunk_size must be an integer >= 1; got {chunk_size!r}")
     mesh = sharding.resolve_mesh(mesh)
-    dtype = _float_dtype()
+    dtype = float_dtype()
 
     def point_fn(idx):
         over = {k: v[idx] for k, v in table.items()} if gains_batched else None
         return _broadcast_gains(case.gains, idx.size, over), ratios[idx].astype(dtype)
 
-    bar = _make_progress(progress, n)
+    bar = make_progress(progress, n)
     timer = _Timer()
     out = _evaluate_case(
         case,

@@ -20,8 +20,9 @@ import time
 
 import numpy as np
 
+from . import plotting  # noqa: F401  (selects the Agg backend)
 from .errors import ValidationError
-from .plotting import CONTROLLER_COLORS, CONTROLLER_LABELS  # also selects the Agg backend
+from .style import CONTROLLER_COLORS, CONTROLLER_LABELS
 
 MASS_AXIS = "mass_ratio"
 

@@ -16,7 +16,7 @@ from .host import use_all_cores
 
 
 def add_arguments(p: argparse.ArgumentParser):
-    from .cli import add_devices_option, int_at_least
+    from .cli_common import add_devices_option, int_at_least
     from .tuning.targets import target_names
 
     p.add_argument("--out", default=None, help="output folder (default results/tune)")

@@ -49,7 +49,8 @@ from IPython.display import Image, Markdown, display
 
 import flexarm_jax as fj
 from flexarm_jax import reproduce
-from flexarm_jax.plotting import CONTROLLER_COLORS, CONTROLLER_LABELS, REFERENCE_STYLE
+from flexarm_jax.plotting import REFERENCE_STYLE
+from flexarm_jax.style import CONTROLLER_COLORS, CONTROLLER_LABELS
 
 # %matplotlib inline
 

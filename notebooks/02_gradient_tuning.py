@@ -43,7 +43,7 @@ from IPython.display import Markdown, display
 
 import flexarm_jax as fj
 from flexarm_jax import tuning
-from flexarm_jax.plotting import CONTROLLER_COLORS
+from flexarm_jax.style import CONTROLLER_COLORS
 
 # %matplotlib inline
 

@@ -49,7 +49,7 @@ import numpy as np
 from IPython.display import Markdown, display
 
 from flexarm_jax import sharding, stability, sweep, sweep_plots
-from flexarm_jax.plotting import CONTROLLER_LABELS
+from flexarm_jax.style import CONTROLLER_LABELS
 
 # %matplotlib inline
 

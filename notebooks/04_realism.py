@@ -38,14 +38,15 @@ import numpy as np
 
 import flexarm_jax as fj
 from flexarm_jax.realism import EFFECTS, realistic_plant, stack_plants
+from flexarm_jax.style import controller_color, controller_label
 
 FAST = os.environ.get("FLEXARM_FAST", "") not in ("", "0")
 DURATION = 3.0 if FAST else 15.0
 SCENARIO = fj.make_scenario("tracking", duration=DURATION)
 CONFIG = fj.SimConfig(vmax=10.0)
 NAMES = ["pid", "pid-dob", "adrc", "sm-adrc"]
-LABELS = {n: fj.make_controller(n).label for n in NAMES}
-COLORS = {n: fj.make_controller(n).color for n in NAMES}
+LABELS = {n: controller_label(n) for n in NAMES}
+COLORS = {n: controller_color(n) for n in NAMES}
 print("duration", DURATION, "s; FAST =", FAST)
 
 # %% [markdown]

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from flexarm_jax.cli import TRACE_COLUMNS, main
+from flexarm_jax.cli import main
+from flexarm_jax.cli_common import TRACE_COLUMNS
 from flexarm_jax.simulate import METRIC_NAMES
 
 FLEXARM = [sys.executable, "-m", "flexarm_jax.cli"]

@@ -26,7 +26,7 @@ def test_counted_traces_of_the_scan():
         traces.append(1)
         run = jax.vmap(
             lambda m: (
-                core._simulate(
+                core.run_closed_loop(
                     controller, gains, SCENARIO, m, fj.PAPER_PLANT, fj.PAPER_CONFIG, False
                 ).metrics.iae
             )

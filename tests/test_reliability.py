@@ -17,7 +17,7 @@ import pytest
 import flexarm_jax as fj
 from flexarm_jax.errors import ValidationError
 from flexarm_jax.scenarios import ConstantSignal, PulseDisturbance, QuinticReference
-from flexarm_jax.simulate import _simulate
+from flexarm_jax.simulate import run_closed_loop
 
 TS = fj.PAPER_CONFIG.ts
 # a fast move (0.5 rad in 0.1 s, out and back), a disturbance pulse and 0.4 s of horizon
@@ -79,7 +79,7 @@ def test_the_issue_dob_case_has_finite_metrics_when_gains_are_traced():
     issue's run overflowed tv_u to inf while the state stayed finite (the 10 V limit holds the
     plant back); the overflowing command now counts as the divergence."""
     ctrl = fj.PIDDOB()
-    run = jax.jit(_simulate, static_argnums=(5, 6))
+    run = jax.jit(run_closed_loop, static_argnums=(5, 6))
     with jax.enable_x64(False):
         gains = jax.tree.map(lambda g: jnp.asarray(g, jnp.float32), ctrl.make_gains(ISSUE_DOB))
         scen = fj.make_scenario("tracking")

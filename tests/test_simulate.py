@@ -143,9 +143,9 @@ def test_batched_runs_equals_a_loop_of_simulate_with_and_without_a_mesh():
     constant the assembler closes over, a traced shared value and per-run rows."""
     from flexarm_jax.batch import batched_runs
     from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.simulate import _resolve
+    from flexarm_jax.simulate import resolve_model
 
-    ctrl, base, _ = _resolve("pid", None, SHORT)
+    ctrl, base, _ = resolve_model("pid", None, SHORT)
     kp = np.array([0.6, 1.0, 1.4, 2.0])
     ratios = np.array([0.3, 1.0, 4.0, 18.0])
     cfg = fj.SimConfig(substeps=2, vmax=10.0)
@@ -371,9 +371,9 @@ def test_window_scans_give_the_metrics_of_one_scan():
     (ADRC at mass ratio 0.05) included, with and without a forward-only loop."""
     import dataclasses
 
-    from flexarm_jax.simulate import _simulate
+    from flexarm_jax.simulate import run_closed_loop
 
-    run = jax.jit(_simulate, static_argnums=(5, 6, 7))
+    run = jax.jit(run_closed_loop, static_argnums=(5, 6, 7))
     ctrl = fj.make_controller("adrc")
     gains = ctrl.default_gains()
     for duration, window in ((3.0, 0.0), (6.5, 0.5), (8.0, 1.0)):

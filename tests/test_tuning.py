@@ -49,7 +49,7 @@ from flexarm_jax.tuning.run import (
     run_tuning,
 )
 from flexarm_jax.tuning.screen import hard_cases, screen, screen_runs, sobol_candidates
-from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names
+from flexarm_jax.tuning.targets import GainSpace, default_targets, target_names, tuning_spec
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHORT = 2.5  # s: covers the start of the move (1 s) and the first mass change (2 s)
@@ -87,7 +87,7 @@ def test_a_ratio_gain_is_tuned_as_the_product_and_decoded_back():
     sp = cfg.gains["sm-adrc"]
     i = sp.free.index("lam")
     assert sp.ratios == (("lam", "wo"),)
-    assert (sp.lower[i], sp.upper[i]) == fj.SMADRC.tuning_ratios["lam"][1]
+    assert (sp.lower[i], sp.upper[i]) == tuning_spec("sm-adrc").ratios["lam"][1]
     g = {"wc": 2.4, "wo": 486.0, "bhat": 2467.0, "eta": 1.22, "lam": 0.006}
     theta = sp.encode(g)
     assert theta[i] == pytest.approx(np.log(0.006 * 486.0), rel=1e-12)
@@ -115,7 +115,7 @@ def test_sm_adrc_tunes_lam_times_wo_by_default_and_a_bare_lam_box_is_an_error():
         sp = config_from_dict({}).gains[target]
         assert sp.ratios == (("lam", "wo"),)
         i = sp.free.index("lam")
-        assert (sp.lower[i], sp.upper[i]) == (0.3, 30.0) == fj.SMADRC.tuning_ratios["lam"][1]
+        assert (sp.lower[i], sp.upper[i]) == (0.3, 30.0) == tuning_spec("sm-adrc").ratios["lam"][1]
     assert config_from_dict({}).gains["adrc"].ratios == ()
     frozen_wo = {"gains": {"sm-adrc": {"free": ["wc", "bhat", "eta", "lam"]}}}
     sp = config_from_dict(frozen_wo).gains["sm-adrc"]

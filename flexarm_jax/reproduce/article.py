@@ -24,12 +24,12 @@ def article_ratios(metric: str) -> dict[str, float]:
     return {c: row[c] / row["sm-adrc"] for c in CONTROLLER_ORDER}
 
 
-def _ranking(values: Mapping[str, float]) -> tuple[str, ...]:
+def ranking(values: Mapping[str, float]) -> tuple[str, ...]:
     return tuple(sorted(values, key=lambda c: values[c]))
 
 
-ARTICLE_IAE_RANKING = _ranking(ARTICLE_TABLE3["iae"])
-ARTICLE_SINE_RANKING = _ranking(ARTICLE_SINE_MAX_ERROR)
+ARTICLE_IAE_RANKING = ranking(ARTICLE_TABLE3["iae"])
+ARTICLE_SINE_RANKING = ranking(ARTICLE_SINE_MAX_ERROR)
 
 REPRODUCED, PARTLY, NOT_REPRODUCED = "reproduced", "partly", "not reproduced"
 VERDICT_CODES = {REPRODUCED: "R", PARTLY: "P", NOT_REPRODUCED: "N"}

@@ -16,8 +16,8 @@ from .article import (
     OTHERS,
     PARTLY,
     REPRODUCED,
-    _ranking,
     article_ratios,
+    ranking,
 )
 
 
@@ -80,7 +80,7 @@ def _diverged(m) -> bool:
     return bool(m.get("diverged", False))
 
 
-def _score(m, key) -> float:
+def ranking_score(m, key) -> float:
     """A metric for ranking: +inf for a diverged run or a missing/non-finite value."""
     value = m.get(key)
     if _diverged(m) or value is None or not math.isfinite(float(value)):
@@ -88,7 +88,7 @@ def _score(m, key) -> float:
     return float(value)
 
 
-def _fmt(x, digits=4) -> str:
+def fmt(x, digits=4) -> str:
     if x is None:
         return "n/a"
     if isinstance(x, bool):
@@ -103,11 +103,11 @@ def _fmt(x, digits=4) -> str:
     return f"{x:.{digits}g}"
 
 
-def _val(m, key, unit="") -> str:
+def val(m, key, unit="") -> str:
     if _diverged(m):
         t = m.get("t_diverged")
-        return f"diverged (t = {_fmt(t, 3)} s)" if t is not None else "diverged"
-    return _fmt(m.get(key)) + (f" {unit}" if unit else "")
+        return f"diverged (t = {fmt(t, 3)} s)" if t is not None else "diverged"
+    return fmt(m.get(key)) + (f" {unit}" if unit else "")
 
 
 def _check(name, passed, detail=""):
@@ -130,16 +130,16 @@ def _lowest(values: Mapping[str, float], who="sm-adrc") -> bool:
 
 def _claim1(table, cr: Criteria):
     runs = {c: _run(table, "tracking", "1", c) for c in CONTROLLER_ORDER}
-    iae = {c: _score(runs[c], "iae") for c in CONTROLLER_ORDER}
-    iae67 = {c: _score(runs[c], "iae_6_7") for c in CONTROLLER_ORDER}
+    iae = {c: ranking_score(runs[c], "iae") for c in CONTROLLER_ORDER}
+    iae67 = {c: ranking_score(runs[c], "iae_6_7") for c in CONTROLLER_ORDER}
     art = article_ratios("iae")
     ratios = {c: iae[c] / iae["sm-adrc"] if iae["sm-adrc"] > 0 else math.inf for c in OTHERS}
     ratio_ok = all(
         math.isfinite(ratios[c]) and abs(ratios[c] / art[c] - 1.0) <= cr.ratio_tolerance
         for c in OTHERS
     )
-    ranking = _ranking(iae) if all(math.isfinite(v) for v in iae.values()) else ()
-    rank_text = " < ".join(NAMES[c] for c in ranking) if ranking else "n/a (a run diverged)"
+    order = ranking(iae) if all(math.isfinite(v) for v in iae.values()) else ()
+    rank_text = " < ".join(NAMES[c] for c in order) if order else "n/a (a run diverged)"
     checks = [
         _check(
             "SM-ADRC has the lowest IAE over 0-15 s",
@@ -155,54 +155,54 @@ def _claim1(table, cr: Criteria):
             "IAE ranking over 0-15 s as in the article ("
             + " < ".join(NAMES[c] for c in ARTICLE_IAE_RANKING)
             + ")",
-            ranking == ARTICLE_IAE_RANKING,
+            order == ARTICLE_IAE_RANKING,
             rank_text,
         ),
         _check(
             f"IAE ratios to SM-ADRC within +-{cr.ratio_tolerance:.0%} of the article's",
             ratio_ok,
-            ", ".join(f"{NAMES[c]} {_fmt(ratios[c], 3)} (article {art[c]:.2f})" for c in OTHERS),
+            ", ".join(f"{NAMES[c]} {fmt(ratios[c], 3)} (article {art[c]:.2f})" for c in OTHERS),
         ),
     ]
     measured = (
         "IAE 0-15 s: "
-        + ", ".join(f"{NAMES[c]} {_val(runs[c], 'iae')}" for c in CONTROLLER_ORDER)
+        + ", ".join(f"{NAMES[c]} {val(runs[c], 'iae')}" for c in CONTROLLER_ORDER)
         + " rad s; ratios "
-        + "/".join(_fmt(ratios[c], 3) for c in OTHERS)
+        + "/".join(fmt(ratios[c], 3) for c in OTHERS)
         + "; IAE 6-7 s: "
-        + ", ".join(f"{NAMES[c]} {_val(runs[c], 'iae_6_7')}" for c in CONTROLLER_ORDER)
+        + ", ".join(f"{NAMES[c]} {val(runs[c], 'iae_6_7')}" for c in CONTROLLER_ORDER)
     )
     return measured, checks
 
 
 def _claim2(table, cr: Criteria):
     runs = {c: _run(table, "sine", "1", c) for c in CONTROLLER_ORDER}
-    emax = {c: _score(runs[c], "max_abs_error") for c in CONTROLLER_ORDER}
+    emax = {c: ranking_score(runs[c], "max_abs_error") for c in CONTROLLER_ORDER}
     sm = emax["sm-adrc"]
     factors = {c: emax[c] / sm if sm > 0 else math.inf for c in OTHERS}
-    ranking = _ranking(emax) if all(math.isfinite(v) for v in emax.values()) else ()
+    order = ranking(emax) if all(math.isfinite(v) for v in emax.values()) else ()
     checks = [
         _check(
             "SM-ADRC has the lowest max |e|",
             _lowest(emax),
-            ", ".join(f"{NAMES[c]} {_fmt(emax[c], 3)}" for c in CONTROLLER_ORDER),
+            ", ".join(f"{NAMES[c]} {fmt(emax[c], 3)}" for c in CONTROLLER_ORDER),
         ),
         _check(
             f"every other controller's max |e| >= {cr.rejection_factor:g}x SM-ADRC's",
             math.isfinite(sm) and all(factors[c] >= cr.rejection_factor for c in OTHERS),
-            ", ".join(f"{NAMES[c]} {_fmt(factors[c], 3)}x" for c in OTHERS),
+            ", ".join(f"{NAMES[c]} {fmt(factors[c], 3)}x" for c in OTHERS),
         ),
         _check(
             "max |e| ranking as in the article ("
             + " < ".join(NAMES[c] for c in ARTICLE_SINE_RANKING)
             + ")",
-            ranking == ARTICLE_SINE_RANKING,
-            " < ".join(NAMES[c] for c in ranking) if ranking else "n/a (a run diverged)",
+            order == ARTICLE_SINE_RANKING,
+            " < ".join(NAMES[c] for c in order) if order else "n/a (a run diverged)",
         ),
     ]
     measured = (
         "max |e|: "
-        + ", ".join(f"{NAMES[c]} {_val(runs[c], 'max_abs_error')}" for c in CONTROLLER_ORDER)
+        + ", ".join(f"{NAMES[c]} {val(runs[c], 'max_abs_error')}" for c in CONTROLLER_ORDER)
         + " rad"
     )
     return measured, checks
@@ -222,28 +222,36 @@ def _claim3(table, cr: Criteria):
     sm = {m: _run(table, "tracking", m, "sm-adrc") for m in ("0.1", "4")}
     lim = f"{cr.unchanged_deviation:g} rad"
     checks = [
-        _check("ADRC unstable at 0.1 m0", _diverged(adrc01), _val(adrc01, "max_abs_error", "rad")),
-        _check("SM-ADRC stable at 0.1 m0", _stable(sm["0.1"]), _val(sm["0.1"], "iae", "rad s IAE")),
-        _check("SM-ADRC stable at 4 m0", _stable(sm["4"]), _val(sm["4"], "iae", "rad s IAE")),
+        _check(
+            "ADRC unstable at 0.1 m0",
+            _diverged(adrc01),
+            val(adrc01, "max_abs_error", "rad"),
+        ),
+        _check(
+            "SM-ADRC stable at 0.1 m0",
+            _stable(sm["0.1"]),
+            val(sm["0.1"], "iae", "rad s IAE"),
+        ),
+        _check("SM-ADRC stable at 4 m0", _stable(sm["4"]), val(sm["4"], "iae", "rad s IAE")),
         _check(
             f"SM-ADRC nearly unchanged at 0.1 m0 (tip within {lim} of the nominal-mass run)",
             _unchanged(sm["0.1"], cr),
-            _val(sm["0.1"], "max_dev_from_nominal", "rad"),
+            val(sm["0.1"], "max_dev_from_nominal", "rad"),
         ),
         _check(
             f"SM-ADRC nearly unchanged at 4 m0 (tip within {lim} of the nominal-mass run)",
             _unchanged(sm["4"], cr),
-            _val(sm["4"], "max_dev_from_nominal", "rad"),
+            val(sm["4"], "max_dev_from_nominal", "rad"),
         ),
     ]
     measured = (
-        f"ADRC at 0.1 m0: {_val(adrc01, 'max_abs_error', 'rad max |e|')}; SM-ADRC at 0.1 m0: "
-        f"{_val(sm['0.1'], 'max_dev_from_nominal', 'rad from nominal')}, at 4 m0: "
-        f"{_val(sm['4'], 'max_dev_from_nominal', 'rad from nominal')}; IAE at 0.1/1/4 m0: "
+        f"ADRC at 0.1 m0: {val(adrc01, 'max_abs_error', 'rad max |e|')}; SM-ADRC at 0.1 m0: "
+        f"{val(sm['0.1'], 'max_dev_from_nominal', 'rad from nominal')}, at 4 m0: "
+        f"{val(sm['4'], 'max_dev_from_nominal', 'rad from nominal')}; IAE at 0.1/1/4 m0: "
         + ", ".join(
             NAMES[c]
             + " "
-            + "/".join(_val(_run(table, "tracking", m, c), "iae") for m in ("0.1", "1", "4"))
+            + "/".join(val(_run(table, "tracking", m, c), "iae") for m in ("0.1", "1", "4"))
             for c in CONTROLLER_ORDER
         )
     )
@@ -258,17 +266,19 @@ def _claim4(table, cr: Criteria):
         float(tv) / float(tv_nom) if tv is not None and tv_nom is not None and tv_nom > 0 else None
     )
     oscillates = _diverged(adrc) or (osc_ratio is not None and osc_ratio >= cr.oscillation_factor)
-    iae = {c: _score(runs[c], "iae") for c in CONTROLLER_ORDER}
+    iae = {c: ranking_score(runs[c], "iae") for c in CONTROLLER_ORDER}
     checks = [
         _check(
             f"ADRC oscillates (diverges, or TV of e >= {cr.oscillation_factor:g}x its nominal run)",
             oscillates,
-            _val(adrc, "max_abs_error", "rad max |e|")
+            val(adrc, "max_abs_error", "rad max |e|")
             if _diverged(adrc)
-            else f"TV ratio {_fmt(osc_ratio, 3)}",
+            else f"TV ratio {fmt(osc_ratio, 3)}",
         ),
         _check(
-            "SM-ADRC stable", _stable(runs["sm-adrc"]), _val(runs["sm-adrc"], "iae", "rad s IAE")
+            "SM-ADRC stable",
+            _stable(runs["sm-adrc"]),
+            val(runs["sm-adrc"], "iae", "rad s IAE"),
         ),
         _check(
             "SM-ADRC has the lowest IAE",
@@ -280,7 +290,7 @@ def _claim4(table, cr: Criteria):
     ]
     measured = (
         "IAE: "
-        + ", ".join(f"{NAMES[c]} {_val(runs[c], 'iae')}" for c in CONTROLLER_ORDER)
+        + ", ".join(f"{NAMES[c]} {val(runs[c], 'iae')}" for c in CONTROLLER_ORDER)
         + " rad s"
     )
     return measured, checks
@@ -302,8 +312,8 @@ def _chatters(m, cr: Criteria) -> bool:
 
 def _kappa_text(m) -> str:
     if _diverged(m):
-        return _val(m, "kappa_steady")
-    return f"{_fmt(m.get('kappa_steady'), 3)} of peak {_fmt(m.get('kappa_max'), 3)}"
+        return val(m, "kappa_steady")
+    return f"{fmt(m.get('kappa_steady'), 3)} of peak {fmt(m.get('kappa_max'), 3)}"
 
 
 def _claim5(table, cr: Criteria):
@@ -330,17 +340,17 @@ def _claim5(table, cr: Criteria):
         _check(
             "no chattering of u at steady state, nominal mass",
             not chatter,
-            f"u above 20 Hz: {_fmt(nominal.get('u_hf_rms_steady'), 3)} rad RMS (limit "
+            f"u above 20 Hz: {fmt(nominal.get('u_hf_rms_steady'), 3)} rad RMS (limit "
             f"{cr.chatter_rms:g}); V above 20 Hz: "
-            f"{_fmt(nominal.get('voltage_hf_rms_steady'), 3)} V RMS",
+            f"{fmt(nominal.get('voltage_hf_rms_steady'), 3)} V RMS",
         ),
     ]
     measured = (
         f"steady-state kappa, nominal: {_kappa_text(nominal)}; "
         + "; ".join(f"{k}: {_kappa_text(m)}" for k, m in robust.items())
-        + f"; at steady state u above 20 Hz {_fmt(nominal.get('u_hf_rms_steady'), 3)} rad RMS, "
-        f"V above 20 Hz {_fmt(nominal.get('voltage_hf_rms_steady'), 3)} V RMS; max |V| over "
-        f"the run {_val(nominal, 'max_abs_voltage', 'V')}"
+        + f"; at steady state u above 20 Hz {fmt(nominal.get('u_hf_rms_steady'), 3)} rad RMS, "
+        f"V above 20 Hz {fmt(nominal.get('voltage_hf_rms_steady'), 3)} V RMS; max |V| over "
+        f"the run {val(nominal, 'max_abs_voltage', 'V')}"
     )
     return measured, checks
 

@@ -68,7 +68,7 @@ def reproduce(
     (`flexarm_jax.sharding.resolve_mesh`); each batch of runs is split over its devices.
     """
     from .. import sharding
-    from ..cli import write_json_atomic
+    from ..io import write_json_atomic
 
     mesh = sharding.resolve_mesh(mesh)
 
@@ -128,7 +128,7 @@ def reproduce(
     report = render_report(results)
     results_path = os.path.join(out_dir, "results.json")
     report_path = os.path.join(out_dir, report_name)
-    write_json_atomic(results_path, results)
+    write_json_atomic(results_path, results, indent=2)
     tmp = f"{report_path}.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         f.write(report)
@@ -205,7 +205,7 @@ def cmd_reproduce(args):
 
 
 def register(sub):
-    from ..cli import add_devices_option, positive_float
+    from ..cli_common import add_devices_option, positive_float
 
     p = sub.add_parser(
         "reproduce",

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 from .article import ARTICLE_SINE_MAX_ERROR, CONTROLLER_ORDER, NAMES, VERDICT_CODES
-from .claims import CLAIM_TEXT, _fmt, _score, _val, judge_claims
+from .claims import CLAIM_TEXT, fmt, judge_claims, ranking_score, val
 from .figures import PRESET_TEXT, SIGN_LABEL
 from .runs import (
     CASES,
@@ -108,11 +108,11 @@ def render_table3(results: Mapping, preset: str, sign: str) -> str:
         rows.append(
             [
                 name,
-                _fmt(r["iae"]),
-                _fmt(r["iae_ratio"], 3),
+                fmt(r["iae"]),
+                fmt(r["iae_ratio"], 3),
                 f"{r['iae_article_ratio']:.2f} ({r['iae_article']:.2f})",
-                _fmt(r["iae_6_7"]),
-                _fmt(r["iae_6_7_ratio"], 3),
+                fmt(r["iae_6_7"]),
+                fmt(r["iae_6_7_ratio"], 3),
                 f"{r['iae_6_7_article_ratio']:.2f} ({r['iae_6_7_article']:.4f})",
             ]
         )
@@ -137,13 +137,13 @@ def render_actuation(results: Mapping) -> str:
                 [
                     p,
                     NAMES[c] + SIGN_LABEL[s],
-                    _val(m, "max_abs_voltage"),
-                    _fmt(m["rms_voltage"]),
-                    _fmt(m["time_saturated"], 3),
-                    _fmt(m["tv_u"]),
-                    _fmt(m.get("u_hf_rms_steady"), 3),
-                    _fmt(m.get("voltage_hf_rms_steady"), 3),
-                    _fmt(m.get("kappa_steady"), 3),
+                    val(m, "max_abs_voltage"),
+                    fmt(m["rms_voltage"]),
+                    fmt(m["time_saturated"], 3),
+                    fmt(m["tv_u"]),
+                    fmt(m.get("u_hf_rms_steady"), 3),
+                    fmt(m.get("voltage_hf_rms_steady"), 3),
+                    fmt(m.get("kappa_steady"), 3),
                 ]
             )
     header = [
@@ -171,12 +171,12 @@ def render_runs(results: Mapping, preset: str) -> str:
                     scen,
                     mk,
                     NAMES[c] + SIGN_LABEL[s],
-                    _fmt(m["iae"]),
-                    _fmt(m["iae_6_7"]),
-                    _fmt(m["max_abs_error"]),
-                    _fmt(m["max_abs_voltage"]),
-                    _fmt(m["tv_u"]),
-                    "-" if not m["diverged"] else _fmt(m["t_diverged"], 4),
+                    fmt(m["iae"]),
+                    fmt(m["iae_6_7"]),
+                    fmt(m["max_abs_error"]),
+                    fmt(m["max_abs_voltage"]),
+                    fmt(m["tv_u"]),
+                    "-" if not m["diverged"] else fmt(m["t_diverged"], 4),
                 ]
             )
     header = [
@@ -300,16 +300,16 @@ def _mechanism_notes(results: Mapping) -> list[str]:
         text = (
             f"Voltage: with the exact sign the SM term kappa sgn(s)/b_hat switches u each time s "
             f"changes sign; the PD inner loop (a_m = 300 rad/s) turns these steps of n u into "
-            f"voltage peaks of {_fmt(ex['max_abs_voltage'])} V at nominal mass ({p0} preset; "
-            f"tanh: {_fmt(sm['max_abs_voltage'])} V, TV of u {_fmt(ex['tv_u'])} vs "
-            f"{_fmt(sm['tv_u'])} rad)."
+            f"voltage peaks of {fmt(ex['max_abs_voltage'])} V at nominal mass ({p0} preset; "
+            f"tanh: {fmt(sm['max_abs_voltage'])} V, TV of u {fmt(ex['tv_u'])} vs "
+            f"{fmt(sm['tv_u'])} rad)."
         )
         if "realistic" in presets:
             rex = _m(results, "realistic", "tracking", "1", "sm-adrc", "exact")
             text += (
                 f" Under the 10 V limit the exact-sign run sits at the limit for "
-                f"{_fmt(rex['time_saturated'], 3)} s and its IAE is {_fmt(rex['iae'])} rad s "
-                f"(no limit: {_fmt(ex['iae'])})."
+                f"{fmt(rex['time_saturated'], 3)} s and its IAE is {fmt(rex['iae'])} rad s "
+                f"(no limit: {fmt(ex['iae'])})."
             )
         notes.append(text)
     ideal = _sens_run(results, "ideal-inner", p0, "tracking", "1", "sm-adrc", "exact")
@@ -321,10 +321,10 @@ def _mechanism_notes(results: Mapping) -> list[str]:
     ):
         notes.append(
             f"Inner loop: kappa does not settle to zero with the PD inner loop and the exact "
-            f"sign (mean of the last 2 s {_fmt(ex['kappa_steady'], 3)}, u above 20 Hz "
-            f"{_fmt(ex.get('u_hf_rms_steady'), 3)} rad RMS); with the ideal inner loop it falls "
-            f"to {_fmt(ideal['kappa_steady'], 3)} (u above 20 Hz "
-            f"{_fmt(ideal.get('u_hf_rms_steady'), 3)} rad). The residual switching comes from "
+            f"sign (mean of the last 2 s {fmt(ex['kappa_steady'], 3)}, u above 20 Hz "
+            f"{fmt(ex.get('u_hf_rms_steady'), 3)} rad RMS); with the ideal inner loop it falls "
+            f"to {fmt(ideal['kappa_steady'], 3)} (u above 20 Hz "
+            f"{fmt(ideal.get('u_hf_rms_steady'), 3)} rad). The residual switching comes from "
             f"what the ideal loop removes (PD motor loop, motor inertia, Coulomb friction)."
         )
     sine = {
@@ -351,16 +351,16 @@ def _mechanism_notes(results: Mapping) -> list[str]:
         if vm_ideal is not None and vm_pd["diverged"] and not vm_ideal["diverged"]:
             notes.append(
                 f"Inner loop (claim 4): with the ideal inner loop SM-ADRC{SIGN_LABEL[sign]} "
-                f"survives the varying mass (IAE {_fmt(vm_ideal['iae'])} rad s); with the PD "
-                f"inner loop it diverges at t = {_fmt(vm_pd['t_diverged'], 3)} s. The motor "
+                f"survives the varying mass (IAE {fmt(vm_ideal['iae'])} rad s); with the PD "
+                f"inner loop it diverges at t = {fmt(vm_pd['t_diverged'], 3)} s. The motor "
                 f"loop, not the outer-loop law alone, decides this claim."
             )
     text = _sens_run(results, "surface-text", p0, "tracking", "1", "sm-adrc", "exact")
     pid = _m(results, p0, "tracking", "1", "pid", "none")
-    if text is not None and _score(text, "iae") > pid["iae"]:
+    if text is not None and ranking_score(text, "iae") > pid["iae"]:
         notes.append(
             f"Sliding surface: with the text's s = e1 + eta e2, SM-ADRC (sign) tracks worse than "
-            f"PID at nominal mass (IAE {_val(text, 'iae')} vs {_fmt(pid['iae'])} rad s). The "
+            f"PID at nominal mass (IAE {val(text, 'iae')} vs {fmt(pid['iae'])} rad s). The "
             f"article's eqs. 24 and 27 only hold for s = eta e1 + e2 (SPEC 6), and only that "
             f"form gives SM-ADRC the lead the article reports."
         )
@@ -379,9 +379,9 @@ def _mechanism_notes(results: Mapping) -> list[str]:
         notes.append(
             "Stability at 0.1 m0: the link's control gain is b = c/(m L^2) = 10 b_hat there. "
             + (
-                f"ADRC diverges (at t = {_fmt(adrc['t_diverged'], 3)} s) as the article says, "
+                f"ADRC diverges (at t = {fmt(adrc['t_diverged'], 3)} s) as the article says, "
                 if adrc["diverged"]
-                else f"ADRC stays stable (IAE {_fmt(adrc['iae'])} rad s), unlike the article; "
+                else f"ADRC stays stable (IAE {fmt(adrc['iae'])} rad s), unlike the article; "
             )
             + "but SM-ADRC with the paper gains diverges too, under every preset and sign law "
             + (

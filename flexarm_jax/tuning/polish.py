@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..sharding import batch_jit, mesh_size, round_up
-from ..simulate import _simulate
+from ..simulate import run_closed_loop
 from .config import POLISH_MODES
 from .evaluate import Budget, Model, as_float, bucket, case_arrays, gain_offsets
 from .targets import GainSpace, build_controller
@@ -67,7 +67,7 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward
 
     def run_loss(th, sc, m, pl, eps):
         ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, eps)
-        return _simulate(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
+        return run_closed_loop(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
 
     def flat(shared, batched):
         (eps,) = shared

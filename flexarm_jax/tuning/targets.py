@@ -11,14 +11,63 @@ controller's `option_targets` add ``<name>-<suffix>`` targets that also tune a t
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
 from ..controllers import CONTROLLERS, make_controller
+from ..errors import ValidationError
+from ..style import controller_label
 
 BL_SUFFIX = "-bl"
 EPS = "eps"
+
+
+class TuningSpec(NamedTuple):
+    """How a controller is tuned by default.
+
+    frozen: gains left at their initial values unless ``[gains.<target>] free`` names them
+    (e.g. gains the default law does not use). option_targets: suffix -> (controller field,
+    its box): targets ``<name>-<suffix>`` that also tune that traced option. ratios: gain ->
+    (other gain, box of the product) that may be searched as log(gain x other) instead of
+    log(gain) (``[gains.<target>] ratios``); default_ratios: those searched so by default.
+    eps_box: the box of a boundary-layer width eps (rad/s), for a switching law.
+    """
+
+    frozen: tuple = ()
+    option_targets: dict = {}  # noqa: RUF012 (a NamedTuple default, never mutated)
+    ratios: dict = {}  # noqa: RUF012
+    default_ratios: tuple = ()
+    eps_box: tuple = (1e-4, 1.0)
+
+
+# With SM-ADRC's eq. 24 law the observer's z2 update has the error terms
+# (3 - lam wo sgn(s) sgn(e)) wo^2 e (e = y - z1): lam wo > 3 can reverse the injection. The
+# judged optima sit just below 3, an edge that is a diagonal in (log lam, log wo) and a plane of
+# constant coordinate in (log(lam wo), log wo); below lam wo ~ 0.3 lies an ADRC-like basin
+# about ten times worse, which the default box leaves out (docs/tuning.md).
+_PID_FILTER = {"df": ("derivative_filter", (5.0, 5000.0))}
+TUNING: dict[str, TuningSpec] = {
+    "pid": TuningSpec(option_targets=_PID_FILTER),
+    "pid-dob": TuningSpec(option_targets=_PID_FILTER),
+    "adrc": TuningSpec(),
+    "sm-adrc": TuningSpec(
+        frozen=("lam2", "kappa0"), ratios={"lam": ("wo", (0.3, 30.0))}, default_ratios=("lam",)
+    ),
+}
+
+
+def register_tuning(name: str, spec: TuningSpec) -> None:
+    """The tuning settings of a registered controller (by default: every gain free, no option
+    targets, no ratios)."""
+    if name not in CONTROLLERS:
+        raise ValidationError(f"controller must be one of {', '.join(CONTROLLERS)}; got {name!r}")
+    TUNING[name] = spec
+
+
+def tuning_spec(name: str) -> TuningSpec:
+    return TUNING.get(name, TuningSpec())
 
 
 def target_names() -> tuple[str, ...]:
@@ -29,7 +78,7 @@ def target_names() -> tuple[str, ...]:
         names.append(name)
         if cls.has_switching_law:
             names.append(name + BL_SUFFIX)
-        names.extend(f"{name}-{suffix}" for suffix in cls.option_targets)
+        names.extend(f"{name}-{suffix}" for suffix in tuning_spec(name).option_targets)
     return tuple(names)
 
 
@@ -46,8 +95,8 @@ def _parse(target: str):
         return target, False, None
     if target.endswith(BL_SUFFIX) and target[: -len(BL_SUFFIX)] in CONTROLLERS:
         return target[: -len(BL_SUFFIX)], True, None
-    for name, cls in CONTROLLERS.items():
-        for suffix, option in cls.option_targets.items():
+    for name in CONTROLLERS:
+        for suffix, option in tuning_spec(name).option_targets.items():
             if target == f"{name}-{suffix}":
                 return name, False, option
     raise AssertionError(target)
@@ -63,12 +112,12 @@ def target_label(target: str) -> str:
     """ "SM-ADRC (exact sign)", "SM-ADRC (boundary layer)", "PID", "PID (derivative filter
     tuned)", ..."""
     name, bl, option = _parse(target)
-    cls = CONTROLLERS[name]
+    label = controller_label(name)
     if bl:
-        return f"{cls.label} (boundary layer)"
+        return f"{label} (boundary layer)"
     if option:
-        return f"{cls.label} ({option[0].replace('_', ' ')} tuned)"
-    return f"{cls.label} (exact sign)" if cls.has_switching_law else cls.label
+        return f"{label} ({option[0].replace('_', ' ')} tuned)"
+    return f"{label} (exact sign)" if CONTROLLERS[name].has_switching_law else label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,13 +151,13 @@ class GainSpace:
         `tuning_ratios` or by ``bounds`` (which then bound the product); None: the
         controller's `default_ratios` whose two gains are free ({}: none)."""
         name, bl, option = _parse(target)
-        ctrl = make_controller(name)
+        ctrl, spec = make_controller(name), tuning_spec(name)
         values = dict(ctrl.default_gains()._asdict())
         box = dict(ctrl.default_bounds)
         names = list(ctrl.gain_names)
         if bl:
             values[EPS] = float(ctrl.eps)
-            box[EPS] = tuple(ctrl.eps_bounds)
+            box[EPS] = tuple(spec.eps_box)
             names.append(EPS)
         if option:  # starts at the box's top (e.g. the widest filter: nearly the raw law)
             field, box_of_option = option
@@ -122,13 +171,13 @@ class GainSpace:
             )
         values.update(initial or {})
         if free is None:
-            free = [n for n in names if n not in ctrl.frozen_by_default]
+            free = [n for n in names if n not in spec.frozen]
         free = tuple(n for n in names if n in free)
         if ratios is None:
             ratios = {
-                g: ctrl.tuning_ratios[g][0]
-                for g in ctrl.default_ratios
-                if g in free and ctrl.tuning_ratios[g][0] in free
+                g: spec.ratios[g][0]
+                for g in spec.default_ratios
+                if g in free and spec.ratios[g][0] in free
             }
             given = sorted(set(ratios) & set(bounds or {}))
             if given:  # lam's own box or the product's? The config must say.
@@ -144,7 +193,7 @@ class GainSpace:
                 raise ValueError(
                     f"ratio {g} * {o}: both gains must be free, and {o} not itself a ratio"
                 )
-            declared = ctrl.tuning_ratios.get(g)
+            declared = spec.ratios.get(g)
             if declared and declared[0] == o:  # the controller's box of the product
                 box[g] = tuple(declared[1])
             elif g not in (bounds or {}):

@@ -1,96 +1,18 @@
-"""Command-line side of the realism options (SPEC 11): the shared options of `simulate`,
-`sweep` and `grad`, and the `flexarm stress` subcommand (computation in `stress.py`)."""
+"""`flexarm stress`: the command line of the stress test (computation in `stress.py`, its
+tables, figure and page in `stress_report.py`)."""
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import sys
 
+from .cli_common import SEED_HELP, add_devices_option, int_at_least, parse_number, positive_float
 from .errors import ValidationError
-from .realism import EFFECTS, MAX_DELAY, check_realism, is_neutral, realistic_plant
-
-SEED_HELP = "noise seed (0 .. 2**32 - 1); equal seeds give equal noise"
-
-
-def _number(field: str, integer: bool):
-    option = EFFECTS[field].option if field in EFFECTS else f"--{field}"
-
-    def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{option} must be a number; got {text!r}") from None
-        if integer:
-            if not (math.isfinite(value) and value == int(value)):
-                raise argparse.ArgumentTypeError(f"{option} must be an integer; got {text!r}")
-            value = int(value)
-        try:
-            check_realism(**{field: value})
-        except ValidationError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-        return value
-
-    return parse
+from .io import write_json_atomic
+from .realism import EFFECTS
 
 
-def add_realism_options(p: argparse.ArgumentParser):
-    """--encoder-counts, --gauge-noise, --delay-samples, --stiffness-scale, --inertia-scale,
-    --friction-scale and --seed (all neutral by default: the article's model)."""
-    g = p.add_argument_group("realism (SPEC 11; defaults: the article's ideal model)")
-    g.add_argument(
-        "--encoder-counts",
-        type=_number("encoder_counts", True),
-        default=0,
-        help="motor encoder counts per motor revolution (0 = ideal)",
-    )
-    g.add_argument(
-        "--gauge-noise",
-        type=_number("gauge_noise", False),
-        default=0.0,
-        help="strain-gauge noise standard deviation, N m (white, per sample)",
-    )
-    g.add_argument(
-        "--delay-samples",
-        type=_number("delay_samples", True),
-        default=0,
-        help=f"computation delay, control samples (0 .. {MAX_DELAY})",
-    )
-    for field in ("stiffness_scale", "inertia_scale", "friction_scale"):
-        e = EFFECTS[field]
-        g.add_argument(
-            e.option,
-            type=_number(field, False),
-            default=1.0,
-            help=f"true / nominal ({e.label}); the controllers keep the nominal value",
-        )
-    g.add_argument("--seed", type=_number("seed", True), default=0, help=SEED_HELP)
-
-
-def realism_options(args) -> dict:
-    """The realism options given on the command line (every field, neutral when absent)."""
-    return {f: getattr(args, f, e.neutral) for f, e in EFFECTS.items()}
-
-
-def wrap_plant(plant, args):
-    """``plant`` itself when every realism option is neutral (the article's model), else a
-    `RealisticPlant` around it (which must then be the article's `PlantParams`)."""
-    from .plant import PlantParams
-
-    options = realism_options(args)
-    if is_neutral(**options):
-        return plant
-    if not isinstance(plant, PlantParams):
-        raise ValidationError(
-            f"the realism options ({', '.join(e.option for e in EFFECTS.values())}) need "
-            f"--plant flexible-link; got --plant {plant.name}"
-        )
-    return realistic_plant(plant, seed=getattr(args, "seed", 0), **options)
-
-
-# ------------------------------------------------------------------------------- stress
 def cmd_stress(args):
     from .host import use_all_cores
 
@@ -121,20 +43,20 @@ def cmd_stress(args):
         log=log,
         tuned_dir=tuned_dir,
     )
-    from .cli import write_json_atomic
+    from . import stress_report
 
     for path in (args.out, args.plot, args.doc):
         if path:
             os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    write_json_atomic(args.out, result)
+    write_json_atomic(args.out, result, indent=2)
     plot = args.plot or os.path.splitext(args.out)[0] + ".png"
-    stress.plot_stress(result, plot)
+    stress_report.plot_stress(result, plot)
     table = stress.stress_table(result)
     print(table)
     print()
     print(stress.survival_text(result))
     if args.doc:
-        stress.write_doc(
+        stress_report.write_doc(
             result,
             args.doc,
             plot,
@@ -144,7 +66,6 @@ def cmd_stress(args):
 
 
 def register(sub):
-    from .cli import add_devices_option, int_at_least, positive_float
     from .controllers import CONTROLLERS
     from .stress import DEFAULT_TUNED_DIR, STRESS_CONTROLLERS
 
@@ -189,7 +110,7 @@ def register(sub):
         help="also run every PID / PID+DOB gain set with its derivative low-pass filtered at "
         "WD rad/s (the remedy; label +DfWD)",
     )
-    p.add_argument("--seed", type=_number("seed", True), default=0, help=SEED_HELP)
+    p.add_argument("--seed", type=parse_number("seed", True), default=0, help=SEED_HELP)
     p.add_argument(
         "--seeds",
         type=int_at_least("--seeds", 1),
