@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEV_STAMP := $(VENV)/.installed-dev
 
-.PHONY: venv test lint format tune tune-compare tune-compare-full tune-optimum tune-grid tune-rig reproduce bench clean
+.PHONY: venv test lint format tune tune-compare tune-optimum tune-grid tune-rig reproduce bench clean
 
 # The package and its runtime dependencies (what `make tune` needs); the test and dev tools on
 # top for `make test`, the notebooks and the benchmarks. --no-compile: pip would byte-compile
@@ -48,16 +48,13 @@ tune: $(STAMP)
 	$(PY) optimize/tune_gains.py
 
 tune-compare: $(STAMP)
-	$(PY) optimize/tune_gains.py --compare --config optimize/compare.toml --seeds 6 --out results/tune-compare --doc docs/tuning_results.md
-
-tune-compare-full: $(STAMP)
-	$(PY) optimize/tune_gains.py --compare --seed 3 --seeds 6 --out results/tune-compare-full --doc docs/tuning_results_full.md
+	$(PY) optimize/studies/compare.py --seed 3 --seeds 3 --out results/tune-compare --doc docs/tuning_results.md
 
 tune-optimum: $(STAMP)
-	$(PY) optimize/judge_optimum.py
+	$(PY) optimize/studies/judge_optimum.py
 
 tune-grid: $(STAMP)
-	$(PY) optimize/judge_grid.py --points 21 --half-width 1.0 --box 41 --basin-points 21 --below 0.039
+	$(PY) optimize/studies/judge_grid.py --points 21 --half-width 1.0 --box 41 --basin-points 21 --below 0.039
 
 tune-rig: $(STAMP)
 	$(PY) optimize/tune_gains.py --config optimize/rig.toml --out results/tune-rig

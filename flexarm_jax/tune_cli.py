@@ -1,5 +1,4 @@
-"""Command line of the tuner: ``flexarm tune``, ``optimize/tune_gains.py`` (``make tune``) and
-``--compare`` (``make tune-compare``).
+"""Command line of the tuner: ``flexarm tune`` and ``optimize/tune_gains.py`` (``make tune``).
 
 The host-device flag (one XLA CPU device per core, so the batch is split over the cores) is
 set before JAX starts its backend; ``--devices 1`` turns it off.
@@ -8,7 +7,6 @@ set before JAX starts its backend; ``--devices 1`` turns it off.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
@@ -57,18 +55,6 @@ def add_arguments(p: argparse.ArgumentParser):
         help="targets tuned side by side, each in its own process on every device "
         "(default: all of them; 1: one after the other in this process); same results",
     )
-    p.add_argument(
-        "--compare",
-        action="store_true",
-        help="gradient vs random search vs CMA-ES at equal runs, on --seeds seeds",
-    )
-    p.add_argument(
-        "--seeds",
-        type=int_at_least("--seeds", 1),
-        default=3,
-        help="--compare: seeds seed, seed + 1, ... (seed: --seed or the config's, default 0)",
-    )
-    p.add_argument("--doc", default="docs/tuning_results.md", help="--compare: markdown out")
 
 
 def overrides_from_args(args) -> dict:
@@ -106,22 +92,6 @@ def run(args, prog="flexarm tune") -> int:
     def log(s):
         print(s, flush=True)
 
-    if args.compare:
-        from .tuning.compare import run_compare, write_compare_docs
-
-        out = args.out or "results/tune-compare"
-        log(f"comparing on {jax.device_count()} XLA device(s); results in {out}")
-        seeds = tuple(range(config.seed, config.seed + args.seeds))  # `seed`: the first
-        results = run_compare(config, out, seeds, mesh=mesh, log=log)
-        cmd = f"{prog} --compare" + (f" --config {args.config}" if args.config else "")
-        cmd += f" --seed {args.seed}" if args.seed is not None else ""
-        cmd += f" --seeds {args.seeds}"
-        files = write_compare_docs(
-            results, args.doc, os.path.join(os.path.dirname(args.doc) or ".", "figures"), cmd
-        )
-        log(f"wrote {', '.join(files)} ({time.perf_counter() - t0:.0f} s)")
-        return 0
-
     from .tuning.report import tune_table
     from .tuning.run import StopFlag, TuningFailed, TuningInterrupted, run_tuning
 
@@ -149,14 +119,14 @@ def run(args, prog="flexarm tune") -> int:
     except TuningFailed as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
-    print("\njudged (SPEC 10: float64, exact laws, worse of S = 50 and 100, 64-ratio grid):")
+    print("\njudged (float64, exact laws, worse of S = 50 and 100, 64-ratio grid):")
     print(tune_table(results))
     print(f"\nwrote {out}/report.md, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 
 def main(argv=None, prog="tune_gains.py") -> int:
-    p = argparse.ArgumentParser(prog=prog, description="Robust gain tuning (SPEC 10 judge).")
+    p = argparse.ArgumentParser(prog=prog, description="Robust gain tuning (docs/tuning.md).")
     add_arguments(p)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     return run(args, prog)
@@ -164,7 +134,7 @@ def main(argv=None, prog="tune_gains.py") -> int:
 
 def register(sub):
     """``flexarm tune`` (same options as optimize/tune_gains.py)."""
-    p = sub.add_parser("tune", help="robust gain tuning (gradient pipeline; --compare)")
+    p = sub.add_parser("tune", help="robust gain tuning (the gradient pipeline, docs/tuning.md)")
     add_arguments(p)
 
     def func(args):

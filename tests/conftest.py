@@ -10,9 +10,16 @@ from flexarm_jax import host  # imports JAX; its backend starts below
 if host.MULTI_OUTPUT_FUSION not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {host.FUSION_FLAG}".strip()
 
+import tempfile
+
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# A compilation cache of this test session's own (empty at its start, shared by its workers):
+# the processes the tests spawn (the tuner's workers take the parent's JAX settings) load the
+# programs this process has compiled instead of compiling them again.
+run = os.environ.get("PYTEST_XDIST_TESTRUNUID", str(os.getpid()))
+host.use_compile_cache(os.path.join(tempfile.gettempdir(), f"flexarm-tests-{run}"))
 # Start the backend now, with the devices of the environment: in-process CLI calls (which set
 # one XLA CPU device per core only before the backend starts) then cannot change the device
 # count of the tests that follow them in this worker.

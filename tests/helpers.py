@@ -47,3 +47,21 @@ def continuous_poles(jacobian, ts):
     z = np.linalg.eigvals(jacobian).astype(complex)
     keep = (np.abs(z) > 1e-9) & (np.abs(z - 1.0) > 1e-12)
     return np.log(z[keep]) / ts
+
+
+# XLA compilations in this process so far (JAX's monitoring event of every backend compile):
+# a block of work that compiles nothing adds none.
+_COMPILES = [0]
+
+
+def _count_compile(event: str, duration: float, **kwargs):
+    if event == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
+def compilations() -> int:
+    """How many XLA programs this process has compiled so far."""
+    return _COMPILES[0]

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import compilations
 from reference_numpy import simulate_reference
 
 import flexarm_jax as fj
@@ -280,19 +281,16 @@ def test_bad_inputs_raise_clear_errors():
     ],
 )
 def test_constant_model_gives_the_metrics_of_the_traced_model(name, scenario, config):
-    import importlib
-
-    engine = importlib.import_module("flexarm_jax.batch")
     masses = np.geomspace(0.2, 18.0, 8)
     sc = fj.make_scenario(scenario, 1.5)
     ref = fj.simulate_batch(name, None, sc, masses, config=config).metrics
-    engine._constant_batch.cache_clear()
     got = fj.simulate_batch(name, None, sc, masses, config=config, constant_model=True).metrics
     # a new but equal scenario reuses the compiled program
+    compiled = compilations()
     again = fj.simulate_batch(
         name, None, fj.make_scenario(scenario, 1.5), masses, config=config, constant_model=True
     ).metrics
-    assert engine._constant_batch.cache_info().currsize == 1
+    assert compilations() == compiled
     for field in fj.Metrics._fields:
         a, b, c = (np.asarray(getattr(m, field)) for m in (got, ref, again))
         np.testing.assert_array_equal(a, c, err_msg=field)
@@ -310,7 +308,7 @@ def test_constant_model_gives_the_metrics_of_the_traced_model(name, scenario, co
         constant_model=True,
         plant=fj.PlantParams(gear_ratio=60.0),
     ).metrics
-    assert engine._constant_batch.cache_info().currsize == 2
+    assert compilations() > compiled
     assert not np.allclose(np.asarray(other.iae), np.asarray(ref.iae), rtol=1e-6)
 
 

@@ -35,12 +35,13 @@ DIVERGED_PENALTY = 100.0
 class Case(NamedTuple):
     """One run: a scenario at a tip-mass ratio, on a plant whose stiffness c, motor inertia J
     and Coulomb friction are scaled (1 = nominal; the inner loop sees the same plant), with
-    optional SPEC 11 realism: ``realism`` is a sorted tuple of (option, value) pairs of
+    optional realism: ``realism`` is a sorted tuple of (option, value) pairs of
     `realism.realistic_plant` (sensors, delay, mismatch of the true plant, noise seed and
-    stream); empty = ideal sensors, no delay, the plant the controllers know. ``plant`` names
-    a registered plant (`plant.PLANTS`) at its default parameters; a scale of a parameter the
-    plant does not have (a rigid link has no stiffness) is ignored. ``gain_offset``: added to
-    the free log-gains of every gain set run on this case (a gain error; empty = none)."""
+    stream; docs/benchmark.md#realism-options); empty = ideal sensors, no delay, the plant the
+    controllers know. ``plant`` names a registered plant (`plant.PLANTS`) at its default
+    parameters; a scale of a parameter the plant does not have is ignored. ``gain_offset``:
+    added to the free log-gains of every gain set run on this case (a gain error; empty =
+    none)."""
 
     scenario: str
     mass_ratio: float = 1.0
@@ -75,37 +76,25 @@ class Case(NamedTuple):
 def benchmark_cases(
     mass_ratios=(0.1, 0.3, 1.0, 4.0, 18.0), varying_mass=True, plant=PlantParams.name
 ):
-    """SPEC 10: `tracking` at each mass ratio, then `varying-mass` (on ``plant``)."""
+    """The benchmark (docs/benchmark.md#the-robust-benchmark): `tracking` at each mass ratio,
+    then `varying-mass` (on ``plant``)."""
     cases = [Case("tracking", float(m), plant=plant) for m in mass_ratios]
     if varying_mass:
         cases.append(Case("varying-mass", plant=plant))
     return tuple(cases)
 
 
-def jittered_cases(cases, copies: int, spread: float, seed: int, gain_spread=0.0, dim=0):
+def jittered_cases(cases, copies: int, spread: float, rng: np.random.Generator):
     """``copies`` jittered copies of each case: mass ratio, c, J and Coulomb friction each
-    scaled by an independent factor uniform in [1 - spread, 1 + spread] (fixed by the seed, so
-    every gain set meets the same copies: common random numbers); realism is kept. With
-    ``gain_spread`` > 0 each copy also offsets the ``dim`` free log-gains by N(0, gain_spread^2)
-    each (its own stream: the plant jitter is the same with and without)."""
-    if gain_spread > 0 and dim < 1:
-        raise ValueError(f"gain_spread > 0 needs the number of free gains dim >= 1; got {dim}")
-    rng = np.random.default_rng(seed)
-    gain_rng = np.random.default_rng([seed, 1])
+    scaled by an independent factor uniform in [1 - spread, 1 + spread], drawn once from
+    ``rng`` (every gain set meets the same copies: common random numbers); realism is kept."""
     out = []
     for _ in range(copies):
         for c in cases:
             f = 1.0 + spread * rng.uniform(-1.0, 1.0, 4)
-            offset = ()
-            if gain_spread > 0:
-                offset = tuple(float(x) for x in gain_spread * gain_rng.standard_normal(dim))
             out.append(
                 c._replace(
-                    mass_ratio=c.mass_ratio * f[0],
-                    stiffness=f[1],
-                    inertia=f[2],
-                    friction=f[3],
-                    gain_offset=offset,
+                    mass_ratio=c.mass_ratio * f[0], stiffness=f[1], inertia=f[2], friction=f[3]
                 )
             )
     return tuple(out)
@@ -121,7 +110,7 @@ def gain_offsets(cases, dim: int) -> np.ndarray:
 
 
 def realism_cases(cases, effects, seeds: int):
-    """The SPEC 11 realism scenarios of ``effects`` (`realism.EFFECTS` names, each at every
+    """The realism scenarios of ``effects`` (`realism.EFFECTS` names, each at every
     stress level, or "rig": the combined realistic rig) for each benchmark case and each of
     ``seeds`` noise seeds: case r of seed s draws noise stream r of seed s, the same for every
     gain set (common random numbers)."""
@@ -159,10 +148,9 @@ class Model:
     signals: str = "recurrence"
 
     def sim_config(self) -> SimConfig:
-        # divergence_check "state", not the forward-only default "outputs" (O15): the same
-        # divergences, but XLA fuses the score batches differently, and the float32 rounding
-        # that changes moves the searches into other basins (docs/tuning.md): the tuner keeps
-        # the test its documented results were measured with
+        # divergence_check "state": the same divergences as the forward-only default
+        # "outputs", but XLA fuses the two differently, and the searches follow float32
+        # rounding into other basins: the tuner's results are defined with "state"
         return SimConfig(
             friction=self.friction,
             vmax=self.vmax,
@@ -246,9 +234,8 @@ def precision(x64: bool):
 SCORE_METRICS = ("iae", "diverged")
 CHUNK = 4096  # runs per jitted call at most (`evaluate`)
 # A float64 batch (the race's and the judge's S = 50 and S = 100) is padded to at least this
-# many runs: such small batches are bound by the period loop's latency (S = 100, one device,
-# SM-ADRC: 8 runs 0.59 s, 16 runs 0.65 s, 32 runs 0.84 s, 64 runs 0.85 s), so 8, 16 and 32
-# would only add three programs per substep count to compile (docs/tuning.md, Wall time).
+# many runs: such small batches are bound by the period loop's latency, not by arithmetic,
+# so smaller sizes would only add programs to compile.
 X64_MIN_RUNS = 64
 SMOOTH_EPS = 0.01  # tanh width of a "smooth" law model when none is given, rad/s
 
@@ -305,9 +292,9 @@ def evaluate(
     return out
 
 
-# `evaluate_models`: at most this many runs per model run side by side (measured on 2 cores,
-# float64, S = 50 with S = 100: 6 runs 0.67 -> 0.50 s, 48 runs 1.27 -> 0.68 s, 192 runs
-# 2.80 -> 2.31 s; a small batch is bound by the period loop's latency, not by arithmetic)
+# `evaluate_models`: at most this many runs per model run side by side (a small batch is bound
+# by the period loop's latency, not by arithmetic, so two models on their own devices each
+# take about the time of one)
 SIDE_BY_SIDE_RUNS = 256
 
 

@@ -1,4 +1,4 @@
-"""The SPEC 10 judge: what every reported score comes from.
+"""The judge (docs/benchmark.md#the-judge): what every reported score comes from.
 
 float64, exact sign (or the boundary-layer target's own tanh law) and exact stick/slip
 friction; the score of a gain set is the worse of its worst benchmark IAE at S = 50 and at
@@ -25,10 +25,15 @@ from .evaluate import (
     grid_cases,
 )
 
+SENSITIVITY_SAMPLES = 32  # perturbed copies of the picked gains per error size
 
-def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, stage="judge"):
+
+def judge(
+    space, thetas, cases, cfg, *, grid_range, vmax, duration, mesh, budget: Budget, stage="judge"
+):
     """Per gain set a dict: worst IAE per substep count, per-run IAE and divergence, grid
-    divergence, ``passed`` and ``score`` (worst IAE; + DIVERGED_PENALTY when failed)."""
+    divergence (``cfg.grid_points`` log-spaced ratios over ``grid_range`` at the first substep
+    count), ``passed`` and ``score`` (worst IAE; + DIVERGED_PENALTY when failed)."""
     thetas = np.atleast_2d(thetas)
     kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": stage}
     kw |= {"metrics": SCORE_METRICS}
@@ -38,11 +43,11 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
     )
     grid = ()
     if cfg.grid_points:  # on the benchmark's plant
-        grid = grid_cases(cfg.grid_min, cfg.grid_max, cfg.grid_points, cases[0].plant)
+        grid = grid_cases(*grid_range, cfg.grid_points, cases[0].plant)
     g = None
     if grid:
         g = evaluate(
-            space, thetas, grid, Model(substeps=cfg.grid_substeps, x64=True, vmax=vmax), **kw
+            space, thetas, grid, Model(substeps=cfg.substeps[0], x64=True, vmax=vmax), **kw
         )
     out = []
     for i in range(thetas.shape[0]):
@@ -78,21 +83,21 @@ def judge(space, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, st
 
 
 def judge_runs(n_sets: int, cfg, n_cases: int) -> int:
+    """Runs `judge` simulates for ``n_sets`` gain sets on ``n_cases`` benchmark runs."""
     return n_sets * (n_cases * len(cfg.substeps) + cfg.grid_points)
 
 
-def gain_sensitivity(space, theta, cases, cfg, *, seed, vmax, duration, mesh, budget=None):
-    """`judge` (without the grid) of ``cfg.sensitivity_samples`` copies of ``theta`` whose
-    free log-gains are each off by N(0, size^2), for each size in ``cfg.sensitivity`` (0.01:
-    about 1 % gain error). Per size: the judged worst IAE's quantiles over the passing copies
-    and the fraction that failed. The draws are fixed by ``seed`` (common random numbers
-    across methods)."""
-    n = cfg.sensitivity_samples
-    if not n or not cfg.sensitivity:
+def gain_sensitivity(space, theta, cases, cfg, rng, *, vmax, duration, mesh, budget=None):
+    """`judge` (without the grid) of `SENSITIVITY_SAMPLES` copies of ``theta`` whose free
+    log-gains are each off by N(0, size^2), for each size in ``cfg.sensitivity`` (0.01: about
+    1 % gain error). Per size: the judged worst IAE's quantiles over the passing copies and
+    the fraction that failed. The draws come from ``rng``."""
+    n = SENSITIVITY_SAMPLES
+    if not cfg.sensitivity:
         return []
-    rng = np.random.default_rng([seed, 17])
     no_grid = dataclasses.replace(cfg, grid_points=0)
     kw = {"vmax": vmax, "duration": duration, "mesh": mesh, "stage": "sensitivity"}
+    kw |= {"grid_range": (1.0, 1.0)}
     out = []
     for size in cfg.sensitivity:
         errors = size * rng.standard_normal((n, space.dim))  # of the log-gains, not of theta

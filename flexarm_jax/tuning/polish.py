@@ -3,31 +3,28 @@
 Per step and candidate k:
 
 1. Randomized smoothing: ``copies`` perturbed copies of theta_k (log-gains jittered by
-   ``sigma``; optionally every mass ratio by +-``mass_spread``), all in one batch, on the runs
-   of the margin score's coarse set (benchmark + jittered plant copies). Each run's loss is the
-   bounded IAE of the gradient model (switching law as tanh of width ``eps``; ``friction``
-   exact by default; S = ``substeps``); its gradient w.r.t. theta is taken in forward mode
-   (3-6 gains: one pass with a tangent per free gain, no stored trajectory; ``mode =
-   "forward-per-run"``: the same by `jax.jacfwd` per run), or with ``mode = "reverse"`` in
-   checkpointed reverse mode (both slower on this batch). Averaging over
-   the copies gives a per-run loss L_r and gradient g_r.
+   ``sigma``), all in one batch, on the coarse runs of the margin score (benchmark + jittered
+   plant copies). Each run's loss is the bounded IAE of the gradient model (switching law as
+   tanh of width ``eps``, exact friction, the margin's substeps); its gradient w.r.t. theta is
+   taken in forward mode (one `jax.jvp` of the whole batch per free gain, no stored
+   trajectory). Averaging over the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
    ``temperature_end`` (early steps lower every bad run, late steps the worst one); and the
    LP step below, which handles a worst run that switches.
 3. Line search on the exact objective: for ``trials`` step lengths rho = radius x 2^(1-j), the
    step that minimises the linearised worst case max_r L_r + g_r . step in the trust region
-   |step_i| <= rho (a small LP: the minimax QP/LP over the per-run gradients), and the step of
-   length rho along the log-sum-exp direction; all candidates and trials scored as one batch
-   by the margin score (`margin.MarginObjective`, exact laws, raced). The
-   best trial is accepted if it beats the current score (radius: 1.5 x its length), otherwise
-   the candidate stays and its radius shrinks (x ``shrink``); a candidate whose radius falls under
-   ``min_radius`` has converged and leaves the batch.
+   |step_i| <= rho (a small LP over the per-run gradients), and the step of length rho along
+   the log-sum-exp direction; all candidates and trials scored as one batch by the margin
+   score (exact laws, raced). The best trial is accepted if it beats the current score
+   (radius: 1.5 x its length), otherwise the candidate stays and its radius shrinks (x
+   ``shrink``); a candidate whose radius falls under ``min_radius`` has converged and the
+   next start of the queue takes its place.
 4. Successive halving (``halve_every``): after every ``halve_every`` steps the worse half of
    the candidates still being polished stops, so the later steps go to the best basins.
 
-The state is plain NumPy (`PolishState`), checkpointed as JSON after every step; the random
-numbers of step i come from (seed, i), so a resumed run repeats an uninterrupted one.
+The state is plain NumPy (`PolishState`, JSON-able); each step's random numbers come from the
+generator it is given (the pipeline draws it from the run's seed and the step's index).
 """
 
 from __future__ import annotations
@@ -35,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -42,28 +40,38 @@ import numpy as np
 
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import run_closed_loop
-from .config import POLISH_MODES
 from .evaluate import Budget, Model, as_float, bucket, case_arrays, gain_offsets
 from .targets import GainSpace, build_controller
 
 
+class PolishSettings(NamedTuple):
+    """Everything one polish step reads (the pipeline builds it from ``[polish]`` or
+    ``[refine]``)."""
+
+    starts: int  # candidates polished at a time
+    queue: int  # further starts that replace a converged candidate
+    steps: int
+    copies: int  # perturbed copies per gradient (randomized smoothing)
+    sigma: float  # log-gain jitter of the copies
+    eps: float  # tanh width of the gradient model's switching law, rad/s
+    radius: float  # initial trust radius, log units
+    substeps: int  # plant substeps of the gradient model
+    halve_every: int = 2  # every this many steps the worse half stops (0: never)
+    min_radius: float = 0.005  # a candidate whose radius falls below this has converged
+    shrink: float = 0.5  # radius factor after a step that found nothing better
+    trials: int = 2  # step lengths (an LP step and an LSE step each)
+    temperature_start: float = 0.1  # log-sum-exp temperature / mean loss, annealed ...
+    temperature_end: float = 0.02  # ... geometrically to this
+
+
 @functools.lru_cache(maxsize=16)
-def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward"):
+def loss_and_grad_fn(space: GainSpace, model: Model, mesh):
     """Jitted (eps, (theta (N, d), scen, ratio, plant)) -> (loss (N,), dloss/dtheta (N, d)).
 
-    ``mode`` "forward": one `jax.jvp` of the whole batch per free gain (tangent k = gain k of
-    every run; run n depends on its own theta only, so its output tangent is dloss_n/dtheta_nk),
-    the d tangents batched gain-major, (d, N): XLA:CPU vectorises over the runs.
-    "forward-per-run": `jax.jacfwd` inside the per-run `vmap`, the tangents (N, d): the same
-    arithmetic, the shipped mode until session 15 and what `optimize/compare.toml` keeps (its
-    results differ at float32 rounding, which the search then amplifies). "reverse":
-    `jax.value_and_grad` with `SimConfig(checkpoint=True)`. Same values to rounding; the
-    fastest at the tuner's S = 10 is "forward" (benchmarks/run.py, "tuner's gradient model")."""
-    if mode not in POLISH_MODES:
-        raise ValueError(f"[polish] mode must be one of {', '.join(POLISH_MODES)}; got {mode!r}")
+    One `jax.jvp` of the whole batch per free gain (tangent k = gain k of every run; run n
+    depends on its own theta only, so its output tangent is dloss_n/dtheta_nk), the d tangents
+    batched gain-major, (d, N): XLA:CPU vectorises over the runs."""
     config = model.sim_config()
-    if mode == "reverse":
-        config = dataclasses.replace(config, checkpoint=True)
 
     def run_loss(th, sc, m, pl, eps):
         ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, eps)
@@ -72,56 +80,33 @@ def _loss_and_grad_fn(space: GainSpace, model: Model, mesh, mode: str = "forward
     def flat(shared, batched):
         (eps,) = shared
         theta, scen, ratio, plant = batched
-        if mode == "forward":
 
-            def batch_loss(th):
-                return jax.vmap(run_loss, in_axes=(0, 0, 0, 0, None))(th, scen, ratio, plant, eps)
+        def batch_loss(th):
+            return jax.vmap(run_loss, in_axes=(0, 0, 0, 0, None))(th, scen, ratio, plant, eps)
 
-            d = theta.shape[1]
-            basis = jnp.broadcast_to(jnp.eye(d, dtype=theta.dtype)[:, None, :], (d, *theta.shape))
-            value, cols = jax.vmap(
-                lambda tangent: jax.jvp(batch_loss, (theta,), (tangent,)), out_axes=(None, 0)
-            )(basis)
-            return value, cols.T
-
-        def one(th, sc, m, pl):
-            def loss(t):
-                value = run_loss(t, sc, m, pl, eps)
-                return value, value
-
-            if mode == "reverse":
-                (value, _), grad = jax.value_and_grad(loss, has_aux=True)(th)
-                return value, grad
-            jac, value = jax.jacfwd(loss, has_aux=True)(th)
-            return value, jac
-
-        return jax.vmap(one)(*batched)
+        d = theta.shape[1]
+        basis = jnp.broadcast_to(jnp.eye(d, dtype=theta.dtype)[:, None, :], (d, *theta.shape))
+        value, cols = jax.vmap(
+            lambda tangent: jax.jvp(batch_loss, (theta,), (tangent,)), out_axes=(None, 0)
+        )(basis)
+        return value, cols.T
 
     return batch_jit(flat, mesh)
 
 
-def smoothed_gradients(
-    space, thetas, cases, cfg, *, seed, step, vmax, duration, mesh, budget, stage="polish-gradient"
-):
-    """Per candidate and run: mean loss L (K, R) and mean gradient G (K, R, d) over the copies."""
-    rng = np.random.default_rng([seed, step])
+def smoothed_gradients(space, thetas, cases, cfg, rng, *, vmax, duration, mesh, budget, stage):
+    """Per candidate and run: mean loss L (K, R) and mean gradient G (K, R, d) over the copies
+    (the first copy is the candidate itself)."""
     k, c, r = thetas.shape[0], cfg.copies, len(cases)
     jitter = rng.standard_normal((k, c, space.dim)) * cfg.sigma
-    jitter[:, 0] = 0.0  # the first copy is the candidate itself
+    jitter[:, 0] = 0.0
     theta = space.clip(thetas[:, None, :] + jitter).reshape(k * c, space.dim)
     theta = np.repeat(theta, r, axis=0) + np.tile(
         space.from_log_gains(gain_offsets(cases, space.dim)), (k * c, 1)
     )
-    mass = 1.0 + cfg.mass_spread * rng.uniform(-1.0, 1.0, (k * c, r))
-    mass[::c] = 1.0
-    runs = [
-        cs._replace(mass_ratio=cs.mass_ratio * mass[i, j])
-        for i in range(k * c)
-        for j, cs in enumerate(cases)
-    ]
-    scen, ratios, plant = case_arrays(runs, duration)
-    model = Model(law=cfg.sign, friction=cfg.friction, substeps=cfg.substeps, vmax=vmax)
-    fn = _loss_and_grad_fn(space, model, mesh, cfg.mode)
+    scen, ratios, plant = case_arrays(list(cases) * (k * c), duration)
+    model = Model(law="smooth", substeps=cfg.substeps, vmax=vmax)
+    fn = loss_and_grad_fn(space, model, mesh)
     n = theta.shape[0]
     size = round_up(bucket(n), mesh_size(mesh))
     pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
@@ -177,7 +162,7 @@ def minimax_lp_step(losses, grads, theta, radius, lower, upper):
 @dataclasses.dataclass
 class PolishState:
     """Candidates being polished: theta (K, d), margin score (K,), step radius (K,), and the
-    queue of further starts (theta, score) that replace a candidate once it has converged."""
+    queue of further starts (score, theta) that replace a candidate once it has converged."""
 
     theta: np.ndarray
     score: np.ndarray
@@ -188,30 +173,26 @@ class PolishState:
     converged: list = dataclasses.field(default_factory=list)  # (score, theta) of finished ones
 
     def to_json(self) -> dict:
-        return {
-            "theta": self.theta.tolist(),
-            "score": self.score.tolist(),
-            "radius": self.radius.tolist(),
-            "step": self.step,
-            "history": self.history,
-            "queue": self.queue,
-            "converged": self.converged,
-        }
+        out = dataclasses.asdict(self)
+        return {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in out.items()}
 
     @classmethod
     def from_json(cls, d: dict) -> PolishState:
+        arrays = {k: np.asarray(d[k], float) for k in ("theta", "score", "radius")}
         return cls(
-            np.asarray(d["theta"], float),
-            np.asarray(d["score"], float),
-            np.asarray(d["radius"], float),
-            int(d["step"]),
-            list(d["history"]),
-            [list(q) for q in d["queue"]],
-            [list(c) for c in d["converged"]],
+            **arrays,
+            step=int(d["step"]),
+            history=list(d["history"]),
+            queue=[list(q) for q in d["queue"]],
+            converged=[list(c) for c in d["converged"]],
         )
 
+    def active(self, cfg: PolishSettings) -> bool:
+        """Whether another step is due: steps left and a candidate not converged."""
+        return self.step < cfg.steps and bool(np.any(self.radius >= cfg.min_radius))
 
-def init_polish(thetas, scores, cfg) -> PolishState:
+
+def init_polish(thetas, scores, cfg: PolishSettings) -> PolishState:
     """The first ``cfg.starts`` (theta, score) pairs are polished; the rest wait in the queue."""
     thetas, scores = np.asarray(thetas, float), np.asarray(scores, float)
     k = cfg.starts
@@ -221,10 +202,9 @@ def init_polish(thetas, scores, cfg) -> PolishState:
     )
 
 
-def _halve(state: PolishState, cfg):
+def halve(state: PolishState, cfg: PolishSettings):
     """Successive halving: after every ``halve_every`` steps the worse half of the candidates
-    still being polished (by margin score) stops (radius -1: recorded, not restarted), so the
-    later, finer steps go to the best basins."""
+    still being polished (by margin score) stops (radius -1: recorded, not restarted)."""
     if not cfg.halve_every or state.step % cfg.halve_every:
         return
     active = np.nonzero(state.radius >= cfg.min_radius)[0]
@@ -234,7 +214,7 @@ def _halve(state: PolishState, cfg):
         state.radius[k] = -1.0
 
 
-def _restart_converged(state: PolishState, cfg):
+def restart_converged(state: PolishState, cfg: PolishSettings):
     """A candidate whose radius fell under ``min_radius`` is recorded and replaced by the next
     start in the queue (radius reset), so the budget keeps improving new basins."""
     for k in np.nonzero((state.radius >= 0.0) & (state.radius < cfg.min_radius))[0]:
@@ -249,19 +229,20 @@ def polish_step(
     state: PolishState,
     space,
     cases,
-    cfg,
+    cfg: PolishSettings,
     objective,
+    rng: np.random.Generator,
     *,
-    seed,
     vmax,
     duration,
     mesh,
     budget: Budget,
     weights=None,
     stage="polish",
-):
+) -> PolishState:
     """One step for every candidate that has not converged (in place); returns the state.
 
+    ``objective(thetas, stage, threshold)`` scores trials (raced against ``threshold``);
     ``weights`` (one per case) scale each run's loss and gradient, as in the margin score; the
     runs are counted as ``{stage}-gradient`` and ``{stage}-line-search``."""
     active = np.nonzero(state.radius >= cfg.min_radius)[0]
@@ -275,8 +256,7 @@ def polish_step(
         state.theta[active],
         cases,
         cfg,
-        seed=seed,
-        step=state.step,
+        rng,
         vmax=vmax,
         duration=duration,
         mesh=mesh,
@@ -309,13 +289,14 @@ def polish_step(
             state.radius[k] = min(lengths[i, j % cfg.trials] * 1.5, 4.0 * cfg.radius)
         else:
             state.radius[k] *= cfg.shrink
-    _restart_converged(state, cfg)
+    restart_converged(state, cfg)
     state.step += 1
-    _halve(state, cfg)
+    halve(state, cfg)
+    best = min([*state.score, *(c[0] for c in state.converged)])
     state.history.append(
         {
             "step": state.step,
-            "best": float(min([*state.score, *(c[0] for c in state.converged)])),
+            "best": float(best),
             "runs": budget.total,
             "active": int(active.size),
             "tau": float(tau),

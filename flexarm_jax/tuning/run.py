@@ -1,5 +1,5 @@
 """`make tune`: the gradient pipeline on every target, one seed, with checkpoints and atomic
-outputs; `make tune-compare` uses the same runner for each (method, seed).
+outputs.
 
 Outputs in ``out_dir``: ``tuned_<target>.json`` (``"gains"`` is the judged pick; for a
 boundary-layer target ``"gains"`` includes ``"eps"``), ``report.md`` and figures. While a
@@ -27,7 +27,7 @@ from collections.abc import Callable
 from ..io import write_json_atomic
 from ..sharding import mesh_size
 from .config import ConfigError, TuneConfig
-from .pipeline import continues_from, in_dependency_order, run_method
+from .pipeline import TuneState, continues_from, tune
 from .provenance import provenance, provenance_change
 from .targets import split_target
 
@@ -70,17 +70,22 @@ class StopFlag:
         return self
 
 
-def result_name(target: str, method: str = "gradient", seed: int | None = None) -> str:
-    if method == "gradient" and seed is None:
-        return f"tuned_{target}.json"
-    return f"{method}_{target}_seed{seed}.json"
+def result_name(target: str) -> str:
+    return f"tuned_{target}.json"
+
+
+def in_dependency_order(config, targets) -> list[str]:
+    """``targets`` with each one that `continues_from` another of them moved after the others
+    (it reuses their finished results); otherwise in the given order."""
+    names = frozenset(targets)
+    return sorted(targets, key=lambda t: continues_from(config, t) in names)
 
 
 def checkpoint_name(target: str) -> str:
     return f"checkpoint_{target}.json"
 
 
-def _same_settings(
+def same_settings(
     saved: dict | None, config: TuneConfig, ignore=("targets",), target: str | None = None
 ) -> bool:
     """Whether settings saved with a result or checkpoint are ``config``'s, apart from the
@@ -112,7 +117,7 @@ def settings_of(settings: dict, target: str) -> dict:
 def reusable(saved: dict, config: TuneConfig, settings_key="settings", ignore=("targets",)):
     """None if a stored result (or checkpoint) was made with ``config``'s settings by this
     code, else why not (a short phrase for the log or an error)."""
-    if not _same_settings(saved.get(settings_key), config, ignore, saved.get("target")):
+    if not same_settings(saved.get(settings_key), config, ignore, saved.get("target")):
         return "made with different settings"
     change = provenance_change(saved.get("provenance"))
     return None if change is None else f"made by other code or libraries ({change})"
@@ -168,15 +173,16 @@ def tune_target(
     """The gradient pipeline on one target, checkpointed after every stage and step; writes
     and returns its result."""
     path = os.path.join(out_dir, checkpoint_name(target))
-    ckpt = {"config": config.to_dict(), "provenance": provenance(), "target": target, "state": {}}
+    ckpt = {"config": config.to_dict(), "provenance": provenance(), "target": target}
     saved = _load_checkpoint(config, out_dir, target) if resume else None
+    state = None
     if saved is not None:
-        ckpt["state"] = saved["state"]
+        state = TuneState.from_json(saved["state"])
         log(f"[{target}] resuming from {path}")
     stop = should_stop or (lambda: False)
 
-    def save():
-        write_json_atomic(path, ckpt)
+    def save(state: TuneState):
+        write_json_atomic(path, {**ckpt, "state": state.to_json()})
         if stop():
             raise TuningInterrupted(f"stopped; checkpoint {path}")
 
@@ -185,16 +191,8 @@ def tune_target(
     exact = finished_result(config, out_dir, source) if source else None
     if exact is not None:
         log(f"[{target}] continues {source}'s finished pipeline ({result_name(source)})")
-    result = run_method(
-        config,
-        target,
-        "gradient",
-        seed=config.seed,
-        mesh=mesh,
-        log=log,
-        state=ckpt["state"],
-        save=save,
-        exact=exact,
+    result = tune(
+        config, target, seed=config.seed, mesh=mesh, log=log, state=state, save=save, exact=exact
     )
     result["settings"], result["provenance"] = config.to_dict(), provenance()
     write_json_atomic(os.path.join(out_dir, result_name(target)), result)
@@ -219,8 +217,6 @@ def run_tuning(
     if not (isinstance(jobs, int) and jobs >= 1):
         raise ConfigError(f"jobs must be an integer >= 1; got {jobs!r}")
     os.makedirs(out_dir, exist_ok=True)
-    if resume and os.path.exists(os.path.join(out_dir, "checkpoint.json")):
-        log(f"note: {out_dir}/checkpoint.json is of an older version and is not resumed from")
     provenance()  # of the code as it is now, before any work (a later edit is not this run's)
     results, todo = {}, []
     for target in dict.fromkeys(config.targets):
@@ -270,7 +266,7 @@ def _jax_options() -> dict:
     return {k: getattr(jax.config, k) for k in _MIRRORED_JAX_OPTIONS}
 
 
-def _worker(config, target, out_dir, resume, jax_options, devices, mesh_devices, ready):
+def run_worker(config, target, out_dir, resume, jax_options, devices, mesh_devices, ready):
     """One target in a spawned process: JAX set up as in the parent (its XLA_FLAGS come with
     the environment), the same device count and mesh size, its own Ctrl-C / SIGTERM handling
     (``ready`` is set once it is installed); it stops too if the parent is gone."""
@@ -354,7 +350,7 @@ def _run_processes(config, out_dir, targets, resume, should_stop, jobs, mesh_dev
                 pending.remove(target)
                 ready = ctx.Event()
                 p = ctx.Process(
-                    target=_worker,
+                    target=run_worker,
                     args=(config, target, out_dir, resume, opts, devices, mesh_devices, ready),
                     name=f"tune-{target}",
                 )

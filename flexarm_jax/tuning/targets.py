@@ -3,9 +3,10 @@
 A target's parameter vector theta holds log(gain) of its free gains. For a controller with a
 switching law (`Controller.has_switching_law`) there are two targets: ``<name>`` keeps the
 exact law (the deployed and judged law is the exact sign), and ``<name>-bl`` deploys the
-boundary-layer law tanh(s / eps) with ``eps`` a tuned gain (judged with its own eps). A
-controller's `option_targets` add ``<name>-<suffix>`` targets that also tune a traced option
-(PID's ``pid-df``: its derivative filter, rad/s). Nothing here names a specific controller.
+boundary-layer law tanh(s / eps) with ``eps`` a tuned gain (judged with its own eps). The
+registry `TUNING` holds how each controller is tuned (`TuningSpec`): frozen gains, option
+targets ``<name>-<suffix>`` that also tune a traced option (PID's ``pid-df``: its derivative
+filter, rad/s) and gains searched as products.
 """
 
 from __future__ import annotations
@@ -276,6 +277,17 @@ class GainSpace:
                 cols.append(jnp.full(theta.shape[:-1], self.initial[i], dtype=theta.dtype))
         return jnp.stack(cols, axis=-1)
 
+    def to_dict(self) -> dict:
+        """The ``[gains.<target>]`` table of this box (`config.gain_space` reads it back)."""
+        return {
+            "free": list(self.free),
+            "bounds": {
+                n: [lo, hi] for n, lo, hi in zip(self.free, self.lower, self.upper, strict=True)
+            },
+            "initial": dict(zip(self.names, self.initial, strict=True)),
+            "ratios": dict(self.ratios),
+        }
+
     def gains_dict(self, theta) -> dict:
         """Plain-Python parameters of one theta vector."""
         values = dict(zip(self.names, self.initial, strict=True))
@@ -288,12 +300,10 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
     """(controller, gains) of one full parameter vector (traceable).
 
     law "deployed": the law the target deploys (exact sign, or tanh with the tuned eps);
-    law "smooth": the switching law as tanh(s / smooth_eps), for gradients; law "surrogate":
-    the exact switching law differentiated as tanh(s / smooth_eps). A boundary-layer target
-    keeps its own tanh law; as a gradient model ("smooth" or "surrogate") its width is
-    sqrt(eps^2 + smooth_eps^2), at least the exact-sign targets' smoothing: the thin layers
-    of its best basin (eps of 1e-3 rad/s and less) would otherwise give the polish the
-    chattering gradient of an exact sign (docs/tuning.md, polish).
+    law "smooth": the gradient model, the switching law as tanh(s / smooth_eps). A
+    boundary-layer target's gradient model widens its own layer to sqrt(eps^2 +
+    smooth_eps^2): its thin layers (eps of 1e-3 rad/s and less) would otherwise give the
+    chattering gradient of an exact sign.
     """
     name, bl, option = _parse(target)
     ctrl = make_controller(name)
@@ -301,12 +311,10 @@ def build_controller(target: str, vector, law: str, smooth_eps=None):
     gains = ctrl.gains_type(*(vector[i] for i in range(n)))
     if option:
         ctrl = dataclasses.replace(ctrl, **{option[0]: vector[n]})
-    if bl and law != "deployed" and smooth_eps is not None:
+    if bl and law == "smooth":
         ctrl = ctrl.smoothed(jnp.sqrt(vector[n] ** 2 + jnp.asarray(smooth_eps) ** 2))
     elif bl:
         ctrl = ctrl.smoothed(vector[n])
     elif law == "smooth" and ctrl.has_switching_law:
         ctrl = ctrl.smoothed(smooth_eps)
-    elif law == "surrogate" and ctrl.has_switching_law:
-        ctrl = ctrl.surrogate(smooth_eps)
     return ctrl, gains
