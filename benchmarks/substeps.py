@@ -3,9 +3,10 @@ per-period recurrences (`SimConfig.signals`), and the agreement of the two.
 
     .venv/bin/python benchmarks/substeps.py            # writes docs/substeps.md
 
-The batch is the tuner's: 256 SM-ADRC gain sets (paper gains jittered) x the six SPEC 10 runs
-(10 V, exact sign and friction, 15 s), float32, sharded over one XLA CPU device per core, as
-`flexarm_jax.tuning.evaluate` runs it. Each timing is the best of 2 calls after a compiling one.
+The batch is the tuner's: 256 SM-ADRC gain sets (paper gains jittered) x the six runs of the
+robust benchmark (docs/benchmark.md#the-robust-benchmark: 10 V, exact sign and friction, 15 s),
+float32, sharded over one XLA CPU device per core, as `flexarm_jax.tuning.evaluate` runs it.
+Each timing is the best of 2 calls after a compiling one.
 """
 
 import os
@@ -63,9 +64,10 @@ def main(argv=None):
             "<!-- written by `python benchmarks/substeps.py`; do not edit by hand -->",
             "# Plant substeps: per-substep signals vs per-period recurrences",
             "",
-            f"{args.sets} SM-ADRC gain sets x 6 SPEC 10 runs (15 s, 10 V, exact sign and "
-            f"friction, float32) on {jax.device_count()} XLA {jax.devices()[0].platform} "
-            f"device(s); {time.strftime('%Y-%m-%d')}. Runs/s after compilation (best of 2).",
+            f"{args.sets} SM-ADRC gain sets x the 6 runs of the "
+            "[robust benchmark](benchmark.md#the-robust-benchmark) (15 s, 10 V, exact sign and "
+            f"friction, float32) on {jax.device_count()} XLA {jax.devices()[0].platform} device(s);"
+            f"  {time.strftime('%Y-%m-%d')}. Runs/s after compilation (best of 2).",
             "The last column: runs whose IAE agrees to 1e-4 and whose divergence flag agrees "
             "(float32 rounding differs between the two; the exact sign is chaotic).",
             "",
