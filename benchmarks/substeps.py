@@ -67,7 +67,7 @@ def main(argv=None):
             f"{args.sets} SM-ADRC gain sets x the 6 runs of the "
             "[robust benchmark](benchmark.md#the-robust-benchmark) (15 s, 10 V, exact sign and "
             f"friction, float32) on {jax.device_count()} XLA {jax.devices()[0].platform} device(s);"
-            f"  {time.strftime('%Y-%m-%d')}. Runs/s after compilation (best of 2).",
+            f" {time.strftime('%Y-%m-%d')}. Runs/s after compilation (best of 2).",
             "The last column: runs whose IAE agrees to 1e-4 and whose divergence flag agrees "
             "(float32 rounding differs between the two; the exact sign is chaotic).",
             "",
