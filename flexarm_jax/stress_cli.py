@@ -71,11 +71,11 @@ def register(sub):
 
     p = sub.add_parser(
         "stress",
-        help="worst-case SPEC 10 IAE of paper and tuned gains under each SPEC 11 effect",
+        help="worst-case benchmark IAE of paper and tuned gains under each realism effect",
         description="For the paper gains and the tuned gains (--tuned DIR, default "
-        f"{DEFAULT_TUNED_DIR} when present) of each controller: the worst IAE over the SPEC 10 "
+        f"{DEFAULT_TUNED_DIR} when present) of each controller: the worst IAE over the robust "
         "benchmark (tracking at 5 mass ratios + varying-mass, 10 V, exact laws, float64; the "
-        "worse of S = 50 and S = 100) under each realism effect alone at its SPEC 11 stress "
+        "worse of S = 50 and S = 100) under each realism effect alone at its stress "
         "levels and under the combined realistic rig. Prints a table, writes JSON and a figure.",
     )
     p.add_argument("--out", required=True, metavar="FILE.json")
@@ -100,7 +100,7 @@ def register(sub):
         "--substeps",
         default="50,100",
         help="plant substeps per 1 ms (comma-separated; the worst counts). Default: the "
-        "SPEC 10 judge's 50,100; a smaller value is a cheaper, non-judge setting",
+        "judge's 50,100; a smaller value is a cheaper, non-judge setting",
     )
     p.add_argument(
         "--derivative-filter",

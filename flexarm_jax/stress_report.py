@@ -108,7 +108,7 @@ def plot_stress(result, path):
     fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=8, frameon=False)
     s = result["settings"]
     fig.suptitle(
-        "SPEC 10 benchmark under SPEC 11 effects (S = "
+        "robust benchmark under realism effects (S = "
         + ", ".join(map(str, s["substeps"]))
         + f", {'float64' if s['float64'] else 'float32'}; x: a run diverged)",
         fontsize=10,
@@ -146,7 +146,11 @@ def generated_section(result, plot, command, doc_dir) -> str:
         if tuned
         else "no tuned gain files found (paper gains only)"
     )
-    judge = "the SPEC 10 judge's model" if s["judge"] else "**a cheaper, non-judge model**"
+    judge = (
+        "the judge's model (docs/benchmark.md#the-judge)"
+        if s["judge"]
+        else "**a cheaper, non-judge model**"
+    )
     lines = [
         BEGIN,
         "",
@@ -158,7 +162,7 @@ def generated_section(result, plot, command, doc_dir) -> str:
         f"{s['vmax']:g} V, S = {', '.join(map(str, s['substeps']))} (the worst counts), "
         f"{s['duration']:g} s; benchmark runs: {', '.join(s['benchmark'])}; noise seeds "
         f"{s['seeds']} (the worst counts; common random numbers across gain sets). "
-        f"Realistic rig: {rig}. Gains: paper (SPEC 1) and {tuned_text}.",
+        f"Realistic rig: {rig}. Gains: paper (the article) and {tuned_text}.",
         "",
         "Each cell: the worst IAE (rad s) over the benchmark runs, seeds and substep counts; "
         "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite); a diverged "

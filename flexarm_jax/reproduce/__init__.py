@@ -1,11 +1,12 @@
-"""`flexarm reproduce`: rerun the article's simulations and judge each of its claims (SPEC 7-9).
+"""`flexarm reproduce`: rerun the article's simulations and judge each of its claims
+(docs/reproduction.md).
 
-Every SPEC 7 scenario (tracking at tip-mass ratios 0.1, 1 and 4, sine disturbance, varying mass)
-is run for the four controllers with the paper gains, SM-ADRC with both sign laws (exact sign
-and tanh(s / eps)), under the paper preset (no voltage limit) and the realistic preset
-(|V| <= 10 V). The same set is rerun under each assumption SPEC marks as a choice (gear ratio,
-sliding-surface form, DOB filter bandwidth, ideal vs PD inner loop, plant substeps; plus a
-10x faster sample time) to show which verdicts depend on it.
+Every scenario of docs/model.md#scenarios (tracking at tip-mass ratios 0.1, 1 and 4, sine
+disturbance, varying mass) is run for the four controllers with the paper gains, SM-ADRC with
+both sign laws (exact sign and tanh(s / eps)), under the paper preset (no voltage limit) and
+the realistic preset (|V| <= 10 V). The same set is rerun under each assumed choice of
+docs/model.md (gear ratio, sliding-surface form, DOB filter bandwidth, ideal vs PD inner loop,
+plant substeps; plus a 10x faster sample time) to show which verdicts depend on it.
 
 Batching: all runs that share a `SimConfig` are one vmapped `jax.lax.scan`; the controller
 choice, scenario signals, mass ratio, gains and plant parameters are batched leaves. The three

@@ -9,7 +9,7 @@ CONTROLLER_ORDER = ("pid", "pid-dob", "adrc", "sm-adrc")
 OTHERS = ("pid", "pid-dob", "adrc")
 NAMES = {"pid": "PID", "pid-dob": "PID+DOB", "adrc": "ADRC", "sm-adrc": "SM-ADRC"}
 
-#: Table 3 of the article (unstated units; compare ratios, SPEC 8).
+#: Table 3 of the article (unstated units; compare ratios: docs/model.md#metrics).
 ARTICLE_TABLE3 = {
     "iae": {"pid": 338.7690, "pid-dob": 335.5991, "adrc": 385.8804, "sm-adrc": 119.9095},
     "iae_6_7": {"pid": 6.5293, "pid-dob": 3.4917, "adrc": 3.9336, "sm-adrc": 1.4116},

@@ -359,7 +359,7 @@ _CLAIMS = {1: _claim1, 2: _claim2, 3: _claim3, 4: _claim4, 5: _claim5}
 
 
 def judge_claims(table: Mapping, criteria: Criteria = DEFAULT_CRITERIA) -> list[dict]:
-    """Verdicts on the five claims of SPEC 9 from one metrics table (a pure function).
+    """Verdicts on the article's five claims (`CLAIM_TEXT`) from one metrics table (pure).
 
     Args:
       table: ``table[scenario][mass_key][controller] -> metrics`` for one preset and one SM-ADRC

@@ -214,7 +214,10 @@ def register(sub):
     p.add_argument("--out", default="results/reproduce", help="output folder")
     p.add_argument("--preset", choices=("paper", "realistic", "both"), default="both")
     p.add_argument(
-        "--duration", type=positive_float("--duration"), default=15.0, help="horizon, s (SPEC: 15)"
+        "--duration",
+        type=positive_float("--duration"),
+        default=15.0,
+        help="horizon, s (the article's: 15)",
     )
     p.add_argument(
         "--variants",

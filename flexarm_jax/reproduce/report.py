@@ -81,7 +81,7 @@ def render_summary(results: Mapping) -> str:
         rows.append(
             [_claim_title(cid)] + [results["verdicts"]["baseline"][p][s][str(cid)] for p, s in cols]
         )
-    return _table(["claim (SPEC 9)", *(combo_label(p, s) for p, s in cols)], rows)
+    return _table(["claim", *(combo_label(p, s) for p, s in cols)], rows)
 
 
 def render_claims_detail(results: Mapping, preset: str, sign: str) -> str:
@@ -227,7 +227,7 @@ def _check_outcomes(results, vname, preset, sign, cid):
 
 
 def render_contradictions(results: Mapping) -> str:
-    """For every check that fails under the SPEC defaults: where, by how much, and which of the
+    """For every check that fails under the defaults: where, by how much, and which of the
     tested assumptions (if any) make it pass."""
     presets = results["meta"]["presets"]
     cols = combos(presets)
@@ -279,7 +279,7 @@ def render_contradictions(results: Mapping) -> str:
         lines.append("What the runs say about the causes:")
         lines.append("")
         lines += [f"- {n}" for n in notes]
-    return "\n".join(lines) if lines else "Every check passes under the SPEC defaults."
+    return "\n".join(lines) if lines else "Every check passes under the defaults."
 
 
 def _sens_run(results, vname, preset, scen, mk, controller, sign):
@@ -338,12 +338,12 @@ def _mechanism_notes(results: Mapping) -> list[str]:
         notes.append(
             "Sine disturbance: our max |e| are "
             + ", ".join(f"{NAMES[c]} {factors[c]:.1f}x" for c in CONTROLLER_ORDER)
-            + " the article's values (SPEC reads the article's '0.1 sin(pi t)' torque "
+            + " the article's values (the model reads the article's '0.1 sin(pi t)' torque "
             "disturbance as d = 0.1 sin(pi t) rad at the tip and assumes its reference curve), "
             "so only the ordering and the factors between controllers are compared. "
             "PID+DOB comes closest to SM-ADRC "
             f"({sine['pid-dob']['max_abs_error'] / sine['sm-adrc']['max_abs_error']:.2f}x); the "
-            "article's DOB filter is not given (SPEC assumes wq = 40 rad/s)."
+            "article's DOB filter is not given (assumed: wq = 40 rad/s)."
         )
     for sign in SIGN_LAWS:
         vm_ideal = _sens_run(results, "ideal-inner", p0, "varying-mass", "1", "sm-adrc", sign)
@@ -361,8 +361,8 @@ def _mechanism_notes(results: Mapping) -> list[str]:
         notes.append(
             f"Sliding surface: with the text's s = e1 + eta e2, SM-ADRC (sign) tracks worse than "
             f"PID at nominal mass (IAE {val(text, 'iae')} vs {fmt(pid['iae'])} rad s). The "
-            f"article's eqs. 24 and 27 only hold for s = eta e1 + e2 (SPEC 6), and only that "
-            f"form gives SM-ADRC the lead the article reports."
+            f"article's eqs. 24 and 27 only hold for s = eta e1 + e2 (docs/model.md#controllers), "
+            f"and only that form gives SM-ADRC the lead the article reports."
         )
     sm01 = [
         (v, p, s)
@@ -426,12 +426,13 @@ def render_report(results: Mapping) -> str:
         f"{meta['wall_s']:.0f} s). Do not edit by hand: `make reproduce` regenerates this file, "
         f"`{meta['results_file']}` (every run's metrics) and the figures.",
         "",
-        "Model: SPEC (the article's plant, inner PD loop and controllers with the paper gains; "
+        "Model: the paper preset of docs/model.md (the article's plant, inner PD loop and "
+        "controllers with the paper gains; "
         "ideal sensors; exact stick/slip Coulomb friction; Ts = 1 ms, one plant step per "
         "period). Presets: **paper** = no voltage limit; **realistic** = |V| <= 10 V. SM-ADRC "
         f"is run with the exact sign law (**sign**) and with tanh(s/eps), eps = {meta['eps']:g} "
         "(**tanh**). The article's reference curve, gear ratio and DOB filter are not given; "
-        "SPEC's choices are used and their influence is measured below.",
+        "the choices of docs/model.md are used and their influence is measured below.",
         "",
         "## Verdicts",
         "",
@@ -447,7 +448,7 @@ def render_report(results: Mapping) -> str:
         "## Table 3 analogue (tracking at nominal mass, impact at 6 s)",
         "",
         "The article's Table 3 has unstated units and a different reference curve, so only the "
-        "ratios to SM-ADRC are comparable (SPEC 8).",
+        "ratios to SM-ADRC are comparable.",
         "",
     ]
     for p, s in combos(presets):
@@ -459,9 +460,9 @@ def render_report(results: Mapping) -> str:
     parts += [
         "## Sensitivity of the verdicts to the assumptions",
         "",
-        "Each row reruns every scenario with one SPEC choice changed (the controllers it does "
+        "Each row reruns every scenario with one assumption changed (the controllers it does "
         "not affect keep their baseline runs). Cells list the verdicts of claims 1-5 (R / P / "
-        "N); a bold letter differs from the SPEC-default row. With the ideal inner loop the "
+        "N); a bold letter differs from the defaults' row. With the ideal inner loop the "
         "motor (and so its voltage) is not simulated, so the 10 V limit has no effect there.",
         "",
         render_sensitivity(results),
@@ -478,7 +479,7 @@ def render_report(results: Mapping) -> str:
     ]
     for f in results["figures"]:
         parts += [f"![{f['caption']}](figures/{f['file']})", "", f"*{f['caption']}*", ""]
-    parts += ["## Every run (SPEC defaults)", ""]
+    parts += ["## Every run (the defaults)", ""]
     for p in presets:
         parts += [f"**{PRESET_TEXT[p]}**", "", render_runs(results, p), ""]
     parts += [

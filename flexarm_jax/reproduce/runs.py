@@ -41,7 +41,8 @@ def mass_key(ratio: float) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Variant:
-    """One set of modelling assumptions (SPEC marks each as a choice); baseline = SPEC defaults.
+    """One set of modelling assumptions (docs/model.md marks each assumed choice); baseline = the
+    defaults.
 
     ``affects``: the controllers whose runs change under it (the others reuse the baseline).
     """
@@ -58,9 +59,7 @@ class Variant:
 
 
 VARIANTS = (
-    Variant(
-        "baseline", "SPEC defaults: n = 50, s = eta e1 + e2, wq = 40 rad/s, PD inner loop, S = 1"
-    ),
+    Variant("baseline", "defaults: n = 50, s = eta e1 + e2, wq = 40 rad/s, PD inner loop, S = 1"),
     Variant("n20", "gear ratio n = 20", gear_ratio=20.0),
     Variant("n100", "gear ratio n = 100", gear_ratio=100.0),
     Variant(
@@ -73,7 +72,7 @@ VARIANTS = (
     Variant("wq80", "DOB filter wq = 80 rad/s", wq=80.0, affects=("pid-dob",)),
     Variant("ideal-inner", "ideal inner loop (gearbox angle = u)", inner_loop="ideal"),
     Variant("substeps10", "S = 10 plant substeps per period", substeps=10),
-    Variant("ts0.1ms", "Ts = 0.1 ms (near continuous time; beyond SPEC's list)", ts=1e-4),
+    Variant("ts0.1ms", "Ts = 0.1 ms (near continuous time)", ts=1e-4),
 )
 VARIANT_NAMES = tuple(v.name for v in VARIANTS)
 
@@ -88,7 +87,7 @@ class Job(NamedTuple):
 
 
 def make_jobs(presets: Sequence[str], variants: Sequence[Variant]) -> list[Job]:
-    """Every run: preset x variant x (controller, sign law) affected x SPEC 7 case."""
+    """Every run: preset x variant x (controller, sign law) affected x case of `CASES`."""
     jobs = []
     for preset in presets:
         for variant in variants:
@@ -244,7 +243,7 @@ def run_group(
             member_gains = jax.tree.map(lambda x: np.asarray(x, dtype), member_gains)
             gains.append(MultiGains(np.int32(members.index(member_of(job))), member_gains))
             plants.append(PlantParams(gear_ratio=job.variant.gear_ratio))
-        # the SPEC 7 scenarios in their one batched shape (as the tuner and stress use them);
+        # the built-in scenarios in their one batched shape (as the tuner and stress use them);
         # what the chunk's runs share is compiled in, so XLA folds its arithmetic
         scenarios = stack_scenarios([job.scenario for job in chunk], duration)
         shared, varying, values = split_stacked(scenarios)
