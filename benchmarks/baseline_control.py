@@ -3,8 +3,9 @@
 The closed loop (plant with the semi-implicit Coulomb step, inner PD loop, SM-ADRC) is written
 as one discrete-time `control.NonlinearIOSystem` with ``dt = Ts`` whose update function is
 plain Python on scalars; the reference and the disturbance are its inputs. python-control
-then steps it one sample at a time. One run of the ``tracking`` scenario (SPEC 7), paper
-preset, substeps 1, no voltage limit, exact or smooth sign, any friction mode.
+then steps it one sample at a time. One run of the ``tracking`` scenario
+(docs/model.md#scenarios), paper preset, substeps 1, no voltage limit, exact or smooth sign,
+any friction mode.
 
 python-control is an optional dev dependency (``pip install control``); `available()` says
 whether it is installed.

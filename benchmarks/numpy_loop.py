@@ -2,7 +2,7 @@
 
 This is what a user would otherwise write: one Python iteration per control period, every
 operation an array operation over the batch. It implements the same model as
-`flexarm_jax.simulate` (SPEC 2-8) for the configurations the benchmarks use:
+`flexarm_jax.simulate` (docs/model.md) for the configurations the benchmarks use:
 
 * scenario ``tracking`` (impact pulse) or ``sine`` (constant tip mass ``mass_ratio x m0``);
 * controller SM-ADRC, gain law eq. 24, surface s = eta e1 + e2, sign ``exact`` or ``smooth``;
@@ -45,7 +45,7 @@ FRICTION_CODES = {"exact": 0, "smooth": 1, "off": 2}
 
 
 class Problem(NamedTuple):
-    """Everything one loop needs, as plain floats and NumPy arrays (units as in SPEC 1-8).
+    """Everything one loop needs, as plain floats and NumPy arrays (units as in docs/model.md).
 
     ``r, dr, ddr``: reference at t_0..t_N (rad, rad/s, rad/s^2), shape (N + 1,).
     ``d``: disturbance at the substep times (rad), shape (N, S). ``params``: the float
@@ -265,13 +265,13 @@ def simulate_numpy(problem: Problem, mass_ratios, *, trace: bool = False) -> dic
         nz1 = z1 + ts * (z2 + b1 * ep)
         nz2 = z2 + ts * (z3 + b2 * ep + bhat * u)
         nz3 = z3 + ts * (b3 * ep)
-        # Inner PD loop with coupling decoupling (SPEC 5).
+        # Inner PD loop with coupling decoupling (docs/model.md#inner-loop).
         thr = n * u
         dthr = (thr - thr_prev) * inv_ts if k > 0 else zeros
         vc = (km1 * (thr - thm) + km2 * (dthr - wm)) / bm + v * wm / kmot
         v_raw = vc + coup / kn
         volt = np.clip(v_raw, -vmax, vmax) if problem.use_vmax else v_raw
-        # Plant substeps (SPEC 3), voltage held.
+        # Plant substeps (docs/model.md#time-stepping), voltage held.
         pthm, pwm, ptht, pwt = thm, wm, tht, wt
         for j in range(problem.substeps):
             cp = c * (pthm / n - ptht)
@@ -286,7 +286,7 @@ def simulate_numpy(problem: Problem, mass_ratios, *, trace: bool = False) -> dic
             pthm = pthm + h * pwm
             pwt = pwt + hw0sq * (pthm / n - ptht - d_all[k, j])
             ptht = ptht + h * pwt
-        # Sample k + 1: error, divergence and metrics (SPEC 8).
+        # Sample k + 1: error, divergence and metrics (docs/model.md#metrics).
         e = r_all[k + 1] - ptht
         finite = np.isfinite(pthm) & np.isfinite(pwm) & np.isfinite(ptht) & np.isfinite(pwt)
         finite &= np.isfinite(nz1) & np.isfinite(nz2) & np.isfinite(nz3) & np.isfinite(thr)
