@@ -1,4 +1,4 @@
-"""Outer-loop controllers (SPEC 6): PID, PID+DOB, ADRC and SM-ADRC.
+"""Outer-loop controllers (docs/model.md#controllers): PID, PID+DOB, ADRC and SM-ADRC.
 
 Each controller is a small pytree: its mode switches are static fields (changing them
 recompiles), its continuous settings (e.g. the smoothing width ``eps``) are traced. Gains are a
@@ -183,7 +183,7 @@ class Controller(abc.ABC):
         return self.gains_type._fields
 
     def default_gains(self):
-        """The paper-preset gains (SPEC 1)."""
+        """The paper-preset gains (docs/model.md#parameters)."""
         return self.gains_type()
 
     def make_gains(self, values=None, **kwargs):
@@ -205,7 +205,7 @@ class Controller(abc.ABC):
 def _pid_step(gains, state: PIDState, e, ts, wd=0.0):
     """PID with the backward-difference derivative, low-pass filtered by wd / (s + wd)
     (backward Euler: Df_k = Df_{k-1} + a (D_k - Df_{k-1}), a = Ts wd / (1 + Ts wd)) when the
-    filter bandwidth wd (rad/s) is > 0; wd = 0: the raw difference (SPEC 6, bit for bit)."""
+    filter bandwidth wd (rad/s) is > 0; wd = 0: the raw difference (bit for bit)."""
     integral = state.integral + ts * e
     raw = state.started * (e - state.e_prev) / ts
     wd = jnp.asarray(wd, raw.dtype)
@@ -251,7 +251,8 @@ class PID(Controller):
 
     ``derivative_filter`` (traced, rad/s): bandwidth wd of a first-order low-pass filter
     wd / (s + wd) on the derivative (beyond the article: a remedy for encoder quantisation and
-    gauge noise, SPEC 11); 0 (default) = the article's raw difference, bit for bit.
+    gauge noise, docs/benchmark.md#realism-options); 0 (default) = the article's raw
+    difference, bit for bit.
     """
 
     derivative_filter: float = 0.0

@@ -8,8 +8,8 @@
 - XLA:CPU's multi-output fusion (``xla_cpu_use_multi_output_fusion``, a backend option):
   sibling outputs of one loop body are computed in one kernel instead of each output's
   kernel recomputing what they share. The engine then materialises nothing by hand
-  (`simulate._region`). It is faster at few substeps and slower at many (docs/performance.md,
-  O9, measures both);
+  (`simulate._region`). It pays most at few substeps (docs/performance.md, O9, measures S = 1
+  and S = 100);
 - XLA's copy insertion with region analysis (``xla_cpu_copy_insertion_use_region_analysis``):
   fewer copies of the loop state inside the loop body (2 instead of 3 full-batch copies a
   period in the sweep engine), the same arithmetic (metrics equal bit for bit; O16 in

@@ -40,7 +40,8 @@ class SimConfig:
       substeps: plant substeps S per control period (h = Ts / S).
       friction: Coulomb friction model: "exact" (stick/slip), "smooth" (tanh), "off".
       vmax: motor voltage limit in V, or None for no limit (paper preset).
-      inner_loop: "pd" (SPEC 5) or "ideal" (gearbox angle follows u exactly; motor not simulated).
+      inner_loop: "pd" (docs/model.md#inner-loop) or "ideal" (gearbox angle follows u exactly;
+        motor not simulated).
       divergence_threshold: |e| in rad above which a run is flagged diverged.
       error_bound: B in rad of the bounded error B tanh(|e|/B) used by `iae_bounded`.
       signals: how the tip mass and disturbance are sampled at the substeps of a period:
@@ -65,10 +66,10 @@ class SimConfig:
         (docs/performance.md, O13).
       divergence_check: what a sample's divergence test reads besides |e| > threshold:
         "outputs" (e, u, V and kappa non-finite, or the total variation of u overflowing:
-        SPEC 8 tests e; the others keep every metric finite), "state" (also every leaf of the
-        loop state; the engine's test before O15) or "auto" (default: "outputs" for
-        ``forward_only`` runs, whose state after a divergence is unused, "state" for traces
-        and gradients, whose frozen state must be finite). The same runs diverge in the
+        docs/model.md#metrics; u, V and kappa keep every metric finite), "state" (also every
+        leaf of the loop state) or "auto" (default: "outputs" for ``forward_only`` runs, whose
+        state after a divergence is unused, "state" for traces and gradients, whose frozen
+        state must be finite). The same runs diverge in the
         benchmark; XLA may fuse the two differently, so metrics can differ at rounding
         (docs/performance.md, O15). The tuner's score batches use "state".
     """

@@ -1,9 +1,10 @@
 """The plant extension point (`Plant`) and the article's flexible link (`PlantParams`).
 
 A plant is everything below the outer controller: the mechanics and the actuator (for the
-article's arm, the motor with its inner PD loop, SPEC 5). It is a pytree value: its physical
-parameters are traced leaves (they can be vmapped and differentiated), its mode switches are
-static fields or come from the static `SimConfig`. The engine (`simulate.py`) only calls::
+article's arm, the motor with its inner PD loop, docs/model.md#inner-loop). It is a pytree
+value: its physical parameters are traced leaves (they can be vmapped and differentiated), its
+mode switches are static fields or come from the static `SimConfig`. The engine
+(`simulate.py`) only calls::
 
     state, inner = plant.init(), plant.init_inner()           # at rest
     meas = plant.measure(state)                               # meas.tip_angle -> controller
@@ -254,7 +255,8 @@ def inner_loop_voltage(plant: PlantParams, config, inner: InnerLoopState, meas, 
 
 
 def plant_substep(plant: PlantParams, config, state: PlantState, voltage, w0sq, d, h):
-    """One semi-implicit substep of length h (SPEC 3) with held voltage V, omega0^2 and d."""
+    """One semi-implicit substep of length h (docs/model.md#time-stepping) with held voltage V,
+    omega0^2 and d."""
     n, J = plant.gear_ratio, plant.motor_inertia
     coup = coupling_torque(plant, state)
     tau = plant.motor_constant * voltage - coup / n

@@ -1,4 +1,5 @@
-"""Scenarios (SPEC 7): reference trajectory, tip disturbance d(t) and tip-mass profile.
+"""Scenarios (docs/model.md#scenarios): reference trajectory, tip disturbance d(t) and tip-mass
+profile.
 
 Every signal is a small pytree with a ``__call__(t)``; their numbers are traced, so changing
 an amplitude or a knot does not recompile. User signals can be given as sampled arrays
@@ -32,7 +33,7 @@ def _static(**kw):
 @jax.tree_util.register_dataclass
 @_dc
 class QuinticReference:
-    """Rest-to-rest quintic out and back (SPEC 7, assumed): r = A (q((t-t1)/Tm) - q((t-t2)/Tm)).
+    """Rest-to-rest quintic out and back (assumed): r = A (q((t-t1)/Tm) - q((t-t2)/Tm)).
 
     q(x) = 10 x^3 - 15 x^4 + 6 x^5 with x clipped to [0, 1]. Units: rad, s.
     """
@@ -223,7 +224,7 @@ class LogLinearMassProfile:
         if np.any(ratios <= 0):
             raise ValidationError("mass_profile ratios must be > 0")
         # NumPy float64 leaves: cast to JAX's precision where used, so that a float64 run
-        # (the tuner's judge) sees the exact knots even if the profile was made under float32
+        # (the tuner's judge) sees the exact knots even if the profile is made under float32
         return cls(np.asarray(times, float), np.log(np.asarray(ratios, float)))
 
     def __call__(self, t):
@@ -245,7 +246,7 @@ VARYING_MASS_RATIOS = (1.0, 1.0, 0.1, 0.1, 18.0, 18.0, 4.0, 4.0, 0.1, 0.1)
 def substep_sampler(signal, t0, t1, n):
     """(carry, step) giving signal(tt) at the n substep times tt of the period [t0, t1):
     ``value, carry = step(carry, tt)``. Signals with a ``substep_sampler`` method supply a
-    cheap recurrence (the per-substep exp/sin/interp was ~90 % of the cost at 50 substeps);
+    cheap recurrence (docs/substeps.md measures the difference);
     the rest are evaluated at tt."""
     method = getattr(signal, "substep_sampler", None)
     if method is not None:
@@ -275,7 +276,8 @@ class Scenario:
 
 
 def make_scenario(name: str, duration: float = 15.0) -> Scenario:
-    """One of the SPEC 7 scenarios: "tracking", "sine" or "varying-mass"."""
+    """One of the built-in scenarios (docs/model.md#scenarios): "tracking", "sine" or
+    "varying-mass"."""
     if name not in SCENARIOS:
         raise ValidationError(f"scenario must be one of {', '.join(SCENARIOS)}; got {name!r}")
     if not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):

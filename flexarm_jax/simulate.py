@@ -1,4 +1,5 @@
-"""The closed loop as one `jax.lax.scan` over control periods, with metrics (SPEC 3, 8).
+"""The closed loop as one `jax.lax.scan` over control periods, with metrics
+(docs/model.md#time-stepping, docs/model.md#metrics).
 
 `simulate` runs one configuration, jitted once per static configuration (controller modes,
 `SimConfig`, scenario duration and kind, trace on/off); gains, masses, eps and signal
@@ -37,13 +38,13 @@ METRIC_NAMES = (
 
 
 class Metrics(NamedTuple):
-    """Per-run metrics (SPEC 8). Units: rad s, rad, V, rad.
+    """Per-run metrics (docs/model.md#metrics). Units: rad s, rad, V, rad.
 
     After a divergence the metrics are those accumulated over the samples before it.
     ``t_diverged`` is the time (s) of the first bad sample, -1 when the run did not diverge.
     ``iae_bounded`` is Ts sum B tanh(|e_k| / B) over all N samples, counting B for every
     sample from the divergence on: finite, large for unstable runs, a smooth tuning loss.
-    ``time_saturated`` is the time (s) the voltage limit was active (0 without a limit).
+    ``time_saturated`` is the time (s) the voltage limit is active (0 without a limit).
     """
 
     iae: jax.Array
@@ -140,7 +141,7 @@ def one_period(controller, gains, scenario: Scenario, mass_ratio, plant: Plant, 
         t_next = sample_time(k + 1, ts)
         mass0, mass_step = substep_sampler(scenario.mass_profile, t_k, t_next, n_sub)
         dist0, dist_step = substep_sampler(scenario.disturbance, t_k, t_next, n_sub)
-    else:  # "exact": every signal evaluated at every substep time (SPEC 3 as written)
+    else:  # "exact": every signal evaluated at every substep time
         mass0 = dist0 = ()
 
         def mass_step(c, tt):

@@ -60,10 +60,9 @@ CONSTANT_MODEL = True
 # whose gains differ run by run, does not come here).
 CONSTANT_GAINS = True
 # With the plant and scenario compiled in, the substep loop runs one substep per iteration
-# (`SimConfig.substep_unroll`, O13): XLA:CPU then runs 4 kernels a substep instead of 5
-# (in a body of 5 unrolled substeps): 1.36-1.47x faster at S = 50 in one-off timings
-# (docs/performance.md, O13, measures S = 10 and 100); the traced model of the tuner's
-# batches is not faster so. None: the config's.
+# (`SimConfig.substep_unroll`, O13): XLA:CPU then runs fewer kernels a substep than in a body
+# of 5 unrolled substeps, which is faster (docs/performance.md, O13, measures S = 10 and 100);
+# the traced model of the tuner's batches keeps 5. None: the config's.
 SUBSTEP_UNROLL: int | None = 1
 # The periods run as three scans split at the 6-7 s window of iae_6_7 (O14), so that metric
 # is summed only inside it (`batch.batched_runs`'s ``window_scans``).
