@@ -15,7 +15,7 @@ Main entry points:
   - the progress bar lives in `flexarm_jax.progress`, the result arrays and their file output
     in `flexarm_jax.sweep_result` (both re-exported here);
   - `sweep_metrics` / `sweep_rows`: a plain batch over mass ratios (thin wrappers of
-    `evaluate_points`, kept for existing callers; ``flexarm sweep`` uses `run_sweep`).
+    `evaluate_points`; ``flexarm sweep`` uses `run_sweep`).
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
 """Independent NumPy/Python float64 reference implementation of the closed-loop
-flexible-arm simulation specified in shared/SPEC.md ("paper preset").
+flexible-arm simulation defined in docs/model.md ("paper preset").
 
 Written independently of the JAX package, to cross-check it in tests.  Only
 numpy and the standard library are used.  The step loop is plain Python: one
 control period at a time, with the plant substeps nested inside.
 
-Choices where SPEC.md leaves room (see the report / docstring of
+Choices where docs/model.md leaves room (see also the docstring of
 ``simulate_reference``):
 
 * omega0 used by the DOB nominal model is sqrt(c / (m0 L^2)) computed from the

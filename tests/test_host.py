@@ -61,8 +61,8 @@ def test_engine_with_and_without_multi_output_fusion_gives_equal_metrics():
 
 def test_copy_insertion_with_region_analysis_removes_copies_and_changes_no_bit():
     """O16: the flag `use_all_cores` adds next to the fusion leaves fewer copies in the
-    compiled program (a forward-only batch, as the sweeps run) and every metric bit for bit as
-    it was."""
+    compiled program (a forward-only batch, as the sweeps run) and every metric bit for bit the
+    same as with the fusion alone."""
     fused = _run([host.FUSION_FLAG], forward_only=True)
     analysed = _run([host.FUSION_FLAG, host.COPY_ANALYSIS_FLAG], forward_only=True)
     assert analysed["copies"] < fused["copies"]

@@ -1,4 +1,5 @@
-"""The accumulated metrics equal the SPEC 8 recipe applied to the recorded trace.
+"""The accumulated metrics equal their definitions (docs/model.md#metrics) applied to the
+recorded trace.
 
 The engine accumulates the metrics inside the scan (no stored trajectory); here they are
 recomputed from the trace of the same run with plain NumPy, including a run that diverges
@@ -17,7 +18,7 @@ VMAX = 10.0
 
 
 def recipe(trace, config: fj.SimConfig) -> dict:
-    """SPEC 8 from the trace: sums over the valid samples t_1..t_N."""
+    """The metrics from the trace: sums over the valid samples t_1..t_N."""
     t = np.asarray(trace.t)
     valid = np.asarray(trace.valid, bool)
     e = np.where(valid, np.asarray(trace.error), 0.0)

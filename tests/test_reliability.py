@@ -1,4 +1,4 @@
-"""API errors a user can act on, and finite metrics for every input (issue 11).
+"""API errors a user can act on, and finite metrics for every input.
 
 The property test draws random gain sets (log-uniform in boxes 10x wider than the tuning
 boxes on each side), tip-mass ratios in [0.05, 30] and runs every controller with and without
@@ -27,7 +27,8 @@ QUICK = fj.Scenario(
     mass_profile=ConstantSignal(1.0),
     duration=0.4,
 )
-ISSUE_DOB = {"kp": 0.894, "ki": 0.0236, "kd": 0.00151, "wq": 1007.0}  # rad/s; mass ratio 28.9
+# a PID+DOB gain set whose DOB bandwidth lies beyond the Euler range 1/Ts, at mass ratio 28.9
+ISSUE_DOB = {"kp": 0.894, "ki": 0.0236, "kd": 0.00151, "wq": 1007.0}  # wq in rad/s
 
 
 # ------------------------------------------------------------------------- shapes and errors
@@ -75,9 +76,10 @@ def test_dob_bandwidth_beyond_the_euler_range_is_rejected_with_the_range():
 
 
 def test_the_issue_dob_case_has_finite_metrics_when_gains_are_traced():
-    """Traced gains (the tuner's path) cannot be checked. In float32 (the default precision) the
-    issue's run overflowed tv_u to inf while the state stayed finite (the 10 V limit holds the
-    plant back); the overflowing command now counts as the divergence."""
+    """Traced gains (the tuner's path) cannot be checked. In float32 (the default precision) this
+    run's command grows until its total variation tv_u would overflow to inf while the state
+    stays finite (the 10 V limit holds the plant back); the overflowing command counts as the
+    divergence, so every metric stays finite."""
     ctrl = fj.PIDDOB()
     run = jax.jit(run_closed_loop, static_argnums=(5, 6))
     with jax.enable_x64(False):

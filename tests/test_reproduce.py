@@ -39,7 +39,7 @@ def _m(iae=0.1, iae_6_7=0.001, max_abs_error=0.03, diverged=False, **kw):
 
 
 def _article_table():
-    """Every claim of SPEC 9 holds exactly as the article states it."""
+    """Every claim of the article holds exactly as it states it."""
     art = rp.ARTICLE_TABLE3
     scale = 1e-3
     nominal = {
@@ -264,7 +264,7 @@ def test_batched_runs_match_simulate_with_make_scenario():
         np.testing.assert_allclose(
             trace["mass_ratio"], np.asarray(ref.trace.mass_ratio), rtol=1e-13
         )
-    assert got[3][0]["diverged"]  # ADRC at 0.1 m0 diverges (SPEC 9 claim 3)
+    assert got[3][0]["diverged"]  # ADRC at 0.1 m0 diverges (the article's claim 3)
 
 
 def test_batched_substep_runs_sample_the_mass_like_simulate():

@@ -1,4 +1,4 @@
-"""`stack_scenarios` / `batchable_scenario`: the one batching of the SPEC 7 scenarios that the
+"""`stack_scenarios` / `batchable_scenario`: the one batching of the built-in scenarios that the
 tuner, `flexarm stress` and `flexarm reproduce` share, sample what `make_scenario` samples."""
 
 import jax
