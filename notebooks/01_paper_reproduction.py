@@ -239,8 +239,8 @@ plt.show()
 # %% [markdown]
 # ## 3. The article's scenarios for the four controllers
 #
-# `reproduce.run_all` runs every SPEC 7 case (tracking at tip-mass ratios 1, 0.1 and 4,
-# the sine disturbance $d = 0.1\sin(\pi t)$ rad, and the tip mass varying in
+# `reproduce.run_all` runs every scenario of `docs/model.md` (tracking at tip-mass ratios 1,
+# 0.1 and 4, the sine disturbance $d = 0.1\sin(\pi t)$ rad, and the tip mass varying in
 # [0.1, 18] $m_0$) for PID, PID+DOB, ADRC and SM-ADRC with both sign laws, as one
 # vmapped batch per preset: **paper** (no voltage limit) and **realistic**
 # ($|V| \le 10$ V). `reproduce.analyse` turns the metrics into the Table 3 analogue and
@@ -280,7 +280,7 @@ for fig_info in figures:
 # %% [markdown]
 # ## 4. The claims: verdicts
 #
-# Each claim of the article (SPEC 9) is turned into explicit checks (`judge_claims`); a
+# Each claim of the article is turned into explicit checks (`judge_claims`); a
 # claim is *reproduced* when every check passes, *not reproduced* when none does, and
 # *partly* otherwise.
 

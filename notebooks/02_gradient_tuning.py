@@ -18,15 +18,15 @@
 #    and checks it against central finite differences;
 # 2. tunes the SM-ADRC gains for the whole tip-mass range with the gradient pipeline of
 #    `flexarm_jax.tuning` (screen, margin, smoothed minimax gradient polish, judge);
-# 3. shows what the SPEC 10 judge (float64, exact laws, S = 50 and 100) says of the result,
-#    against the paper gains, over the masses.
+# 3. shows what the judge (`docs/benchmark.md`: float64, exact laws, S = 50 and 100) says of
+#    the result, against the paper gains, over the masses.
 #
 # `make tune` runs the same pipeline at full size for every target; `make tune-compare` compares
 # it with random search and CMA-ES at equal runs.
 #
 # **FAST mode.** With `FLEXARM_FAST=1` (what `make test` sets) the gradient check uses a 5 s
 # horizon and the tuning a 3 s benchmark with few candidates and small substep counts (so its
-# numbers only show the mechanics). The full version (15 s, the SPEC 10 benchmark and judge,
+# numbers only show the mechanics). The full version (15 s, the robust benchmark and its judge,
 # 2000 candidates, 8 polish steps) takes a few minutes on two CPU cores.
 
 # %%
@@ -177,7 +177,7 @@ plt.show()
 # %% [markdown]
 # ## 2. Robust tuning across tip masses
 #
-# The benchmark (SPEC 10) is `tracking` at tip-mass ratios 0.1, 0.3, 1, 4 and 18 plus the
+# The robust benchmark (`docs/benchmark.md`) is `tracking` at tip-mass ratios 0.1, 0.3, 1, 4 and 18 plus the
 # `varying-mass` scenario, under the realistic preset ($|V| \le 10$ V). `tuning.run_method`
 # runs the gradient pipeline as a sequence of stages, each batch-wide:
 #

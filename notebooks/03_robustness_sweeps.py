@@ -54,7 +54,7 @@ from flexarm_jax.style import CONTROLLER_LABELS
 # %matplotlib inline
 
 FAST = os.environ.get("FLEXARM_FAST", "") not in ("", "0")
-DURATION = 15.0  # s, the SPEC horizon
+DURATION = 15.0  # s, the article's horizon
 N_MASS = 32 if FAST else 256  # mass ratios of the 1-D sweep
 MAP_MASS, MAP_GAINS = (4, 6) if FAST else (16, 24)  # map: masses x gains x gains
 SHARD_GRID = (16, 16) if FAST else (64, 64)  # mass x eta points of the sharded sweep
@@ -141,7 +141,7 @@ display(Markdown("\n".join(lines)))
 # ## 2. Stability maps over two gains
 #
 # For each pair of gains on a log grid, `run_sweep` simulates `tracking` at every mass of a
-# log-spaced set over the SPEC 10 range 0.1-18 $m_0$ (paper preset, exact sign); the left map
+# log-spaced set over the robust benchmark's range 0.1-18 $m_0$ (paper preset, exact sign); the left map
 # is the fraction of those masses at which the run stays stable, the right map the worst-case
 # IAE over the masses (marked where some mass diverged). The star marks the paper gains. Two
 # maps: ADRC over its bandwidths $(\omega_c, \omega_o)$, SM-ADRC over $(\hat b, \lambda_1)$ with
@@ -188,8 +188,8 @@ for controller, x, x_grid, y, y_grid in MAPS:
 # (around the paper's 56.94) and $\lambda_1 \ge 0.05$, larger than the paper's 0.02. With the
 # paper gains SM-ADRC is not robust over the range (section 1), but the same law with a larger
 # sliding-mode gain is, on this grid: robustness over the masses is a question of tuning
-# (notebook 02) as much as of the control law. This is the paper preset; SPEC 10 also limits
-# the voltage to 10 V.
+# (notebook 02) as much as of the control law. This is the paper preset; the robust benchmark
+# (`docs/benchmark.md`) also limits the voltage to 10 V.
 
 # %% [markdown]
 # ## 3. Linear stability: spectral radius of the one-period map

@@ -11,8 +11,8 @@
 # %% [markdown]
 # # 04 - Beyond the article: encoder, gauge noise, delay and plant mismatch
 #
-# The article simulates ideal sensors, no computation delay and a perfectly known plant. SPEC 11
-# adds what a real rig has, as a wrapper around the article's plant
+# The article simulates ideal sensors, no computation delay and a perfectly known plant. The
+# realism options (`docs/benchmark.md`) add what a real rig has, as a wrapper around the article's plant
 # (`flexarm_jax.realism.RealisticPlant`): the controllers and the inner loop keep the nominal
 # parameters, while
 #
@@ -25,7 +25,7 @@
 #
 # Every option is a traced leaf of the plant pytree, so a batch of different levels and noise
 # seeds is one vmapped simulation (`realism.stack_plants` + `simulate_batch(...,
-# plants_batched=True)`). The full stress test of the paper and tuned gains on the SPEC 10
+# plants_batched=True)`). The full stress test of the paper and tuned gains on the robust
 # benchmark is `flexarm stress`; its table and figure are in `docs/realism.md`.
 #
 # **FAST mode** (`FLEXARM_FAST=1`, what `make test` sets): 3 s runs and coarser grids.
@@ -103,7 +103,7 @@ plt.show()
 # ## Sliders: one run on the realistic rig
 #
 # Pick a controller and set each effect; the figure shows the tip angle and the applied voltage
-# against the ideal model (dashed). The defaults are the SPEC 11 "realistic rig" (4096 counts,
+# against the ideal model (dashed). The defaults are the "realistic rig" (4096 counts,
 # 1e-3 N m, one sample of delay).
 
 # %%
@@ -180,7 +180,7 @@ else:
 # ```
 #
 # runs the paper and the tuned gains (`results/tune/tuned_<controller>.json`, written by
-# `make tune`) of the four controllers on the SPEC 10 benchmark (six runs, 10 V, exact laws,
-# float64, the worse of S = 50 and S = 100) under every effect at its SPEC 11 stress levels and
+# `make tune`) of the four controllers on the robust benchmark (six runs, 10 V, exact laws,
+# float64, the worse of S = 50 and S = 100) under every effect at its stress levels and
 # under the combined rig, as one batched simulation per controller and substep count, and writes
 # the table and figure of `docs/realism.md`.
