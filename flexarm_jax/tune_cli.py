@@ -7,6 +7,7 @@ set before JAX starts its backend; ``--devices 1`` turns it off.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -92,7 +93,7 @@ def run(args, prog="flexarm tune") -> int:
     def log(s):
         print(s, flush=True)
 
-    from .tuning.report import tune_table
+    from .tune_report import tune_table, write_tune_report
     from .tuning.run import StopFlag, TuningFailed, TuningInterrupted, run_tuning
 
     out = args.out or "results/tune"
@@ -119,9 +120,11 @@ def run(args, prog="flexarm tune") -> int:
     except TuningFailed as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
-    print("\njudged (float64, exact laws, worse of S = 50 and 100, 64-ratio grid):")
+    files = write_tune_report(out, results)
+    print("\njudged (float64, exact laws, the worse of the judge's substep counts, mass grid):")
     print(tune_table(results))
-    print(f"\nwrote {out}/report.md, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")
+    written = ", ".join(os.path.join(out, f) for f in files)
+    print(f"\nwrote {written}, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")
     return 0
 
 

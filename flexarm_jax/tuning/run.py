@@ -209,7 +209,6 @@ def run_tuning(
     log: Callable = print,
     mesh=None,
     should_stop: Callable | None = None,
-    write_report=True,
     jobs: int = 1,
 ) -> dict:
     """Tune every target of ``config`` with the gradient pipeline (``jobs`` at a time, each in
@@ -242,13 +241,7 @@ def run_tuning(
             results[target] = tune_target(
                 config, target, out_dir, resume=resume, log=log, mesh=mesh, should_stop=should_stop
             )
-    results = {t: results[t] for t in dict.fromkeys(config.targets)}
-    if write_report:
-        from .report import write_tune_report
-
-        files = write_tune_report(out_dir, results)
-        log("wrote " + ", ".join(os.path.join(out_dir, f) for f in files))
-    return results
+    return {t: results[t] for t in dict.fromkeys(config.targets)}
 
 
 # ------------------------------------------------------------------ targets side by side

@@ -12,6 +12,7 @@ import jax
 import pytest
 from conftest import quiet, tiny
 
+from flexarm_jax.tune_report import write_tune_report
 from flexarm_jax.tuning import ConfigError, config_from_dict
 from flexarm_jax.tuning import run as runner
 from flexarm_jax.tuning.run import (
@@ -44,10 +45,11 @@ def test_outputs_are_the_results_a_report_and_no_checkpoints(two_targets):
             saved = json.load(f)
         assert saved["gains"] == r["gains"] and saved["settings"] == TWO.to_dict()
         assert saved["provenance"] == provenance()
-    assert (out / "report.md").exists() and (out / "iae_vs_mass.png").exists()
     assert not list(out.glob("checkpoint_*"))
+    files = write_tune_report(str(out), res)
+    assert {"report.md", "iae_vs_mass.png"} <= set(files)
     report = (out / "report.md").read_text()
-    assert "PID" in report and "SM-ADRC (boundary layer)" in report
+    assert "| PID |" in report and "| SM-ADRC (boundary layer) |" in report
 
 
 @pytest.mark.parametrize("stop_at", [2, 6])
@@ -63,15 +65,15 @@ def test_a_stopped_run_resumes_to_the_same_result(two_targets, tmp_path, stop_at
         return saves["n"] == stop_at
 
     with pytest.raises(TuningInterrupted):
-        run_tuning(TWO, str(tmp_path), log=quiet, should_stop=stop, write_report=False)
+        run_tuning(TWO, str(tmp_path), log=quiet, should_stop=stop)
     (ckpt,) = tmp_path.glob("checkpoint_*")
     json.loads(ckpt.read_text())  # plain JSON
-    res = run_tuning(TWO, str(tmp_path), resume=True, log=quiet, write_report=False)
+    res = run_tuning(TWO, str(tmp_path), resume=True, log=quiet)
     for target in whole:
         assert res[target]["gains"] == whole[target]["gains"]
         assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
     lines = []
-    run_tuning(TWO, str(tmp_path), resume=True, log=lines.append, write_report=False)
+    run_tuning(TWO, str(tmp_path), resume=True, log=lines.append)
     assert sum("done (from" in s for s in lines) == 2
 
 
@@ -79,14 +81,14 @@ def test_targets_side_by_side_give_the_results_of_one_after_the_other(two_target
     """``jobs`` = 2: each target in its own spawned process computes what the in-process run
     computes, to the bit; sm-adrc-bl listed after sm-adrc waits for and continues its result."""
     _, whole = two_targets
-    res = run_tuning(TWO, str(tmp_path), log=quiet, write_report=False, jobs=2)
+    res = run_tuning(TWO, str(tmp_path), log=quiet, jobs=2)
     for target in whole:
         assert res[target]["gains"] == whole[target]["gains"]
         assert res[target]["judge"]["worst_iae"] == whole[target]["judge"]["worst_iae"]
         assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
     # listed first, sm-adrc-bl waits for sm-adrc's worker and continues its result
     both = tiny(targets=["sm-adrc-bl", "sm-adrc"])
-    res = run_tuning(both, str(tmp_path / "b"), log=quiet, write_report=False, jobs=2)
+    res = run_tuning(both, str(tmp_path / "b"), log=quiet, jobs=2)
     assert res["sm-adrc-bl"]["budget"]["runs"] == whole["sm-adrc-bl"]["budget"]["runs"]
     assert os.path.getmtime(tmp_path / "b" / "tuned_sm-adrc.json") <= os.path.getmtime(
         tmp_path / "b" / "tuned_sm-adrc-bl.json"

@@ -10,9 +10,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ..io import savefig_atomic, write_text_atomic
-from .evaluate import DIVERGED_PENALTY
-from .targets import target_label
+from .io import savefig_atomic, write_text_atomic
+from .tuning.evaluate import DIVERGED_PENALTY
+from .tuning.targets import target_label
 
 METHOD_LABELS = {"gradient": "gradient pipeline", "random": "random search", "cma": "CMA-ES"}
 METHOD_COLORS = {"gradient": "#d62728", "random": "#7f7f7f", "cma": "#1f77b4"}
@@ -29,19 +29,23 @@ def gains_text(gains: dict, free) -> str:
 
 
 def tune_table(results: dict) -> str:
+    """The judged table: per target its score, per substep count, the grid, runs, gains."""
+    first = next(iter(results.values()))["judge"]
+    subs = list(first["worst_iae_per_substeps"])
     rows = [
-        "| target | judged worst IAE (rad s) | S = 50 | S = 100 | grid (64 ratios) | runs | "
-        "wall (s) | tuned gains |",
-        "|---|---|---|---|---|---|---|---|",
+        "| target | judged worst IAE (rad s) | "
+        + " | ".join(f"S = {s}" for s in subs)
+        + f" | grid ({len(first['grid_mass_ratios'])} ratios) | runs | wall (s) | tuned gains |",
+        "|---|---|" + "---|" * len(subs) + "---|---|---|---|",
     ]
     for t, r in results.items():
         j = r["judge"]
         per = j["worst_iae_per_substeps"]
         grid = "no divergence" if not j["grid_diverged"] else f"{len(j['grid_diverged'])} diverged"
         rows.append(
-            f"| {target_label(t)} | {_cell(j)} | {per.get('50', float('nan')):.4g} | "
-            f"{per.get('100', float('nan')):.4g} | {grid} | {r['runs']} | {r['wall_s']:.0f} | "
-            f"{gains_text(r['gains'], r['free'])} |"
+            f"| {target_label(t)} | {_cell(j)} | "
+            + " | ".join(f"{per.get(s, float('nan')):.4g}" for s in subs)
+            + f" | {grid} | {r['runs']} | {r['wall_s']:.0f} | {gains_text(r['gains'], r['free'])} |"
         )
     return "\n".join(rows)
 
@@ -132,10 +136,10 @@ def write_tune_report(out_dir: str, results: dict) -> list[str]:
     text = [
         "# Tuning report (`make tune`: gradient pipeline, one seed)",
         "",
-        "Every score is the SPEC 10 judge: float64, exact sign (boundary-layer targets: their",
-        "own tanh law with the tuned eps) and exact friction; the worse of S = 50 and S = 100",
-        "on the six benchmark runs; FAIL if any benchmark run diverges or any of the 64",
-        "tracking mass ratios in [0.1, 18] diverges at S = 50.",
+        "Every score is the judge's (docs/benchmark.md#the-judge): float64, exact sign",
+        "(boundary-layer targets: their own tanh law with the tuned eps) and exact friction;",
+        "the worse of its substep counts on the benchmark runs; FAIL if any benchmark run",
+        "diverges or any tracking run of its mass-ratio grid diverges.",
         "",
         tune_table(results),
         "",
