@@ -15,7 +15,16 @@ from .controllers import CONTROLLERS
 from .errors import ValidationError
 from .params import FRICTION_MODES
 from .plant import PLANTS
-from .realism import EFFECTS, MAX_DELAY, check_realism, is_neutral, realistic_plant
+from .realism import (
+    EFFECTS,
+    MAX_DELAY,
+    NEUTRAL_OPTIONS,
+    OPTIONS,
+    check_realism,
+    is_neutral,
+    option_name,
+    realistic_plant,
+)
 from .scenarios import SCENARIOS
 
 # Controller fields set from the same-named command-line options (``--gain-law`` ->
@@ -233,7 +242,7 @@ SEED_HELP = "noise seed (0 .. 2**32 - 1); equal seeds give equal noise"
 def parse_number(field: str, integer: bool):
     """argparse type of a realism option: a number (an integer if ``integer``) in its range."""
 
-    option = EFFECTS[field].option if field in EFFECTS else f"--{field}"
+    option = option_name(field)
 
     def parse(text):
         try:
@@ -255,8 +264,12 @@ def parse_number(field: str, integer: bool):
 
 def add_realism_options(p: argparse.ArgumentParser):
     """--encoder-counts, --gauge-noise, --delay-samples, --stiffness-scale, --inertia-scale,
-    --friction-scale and --seed (all neutral by default: the article's model)."""
-    g = p.add_argument_group("realism (SPEC 11; defaults: the article's ideal model)")
+    --friction-scale, --loop-gain, --loop-delay and --seed (all neutral by default: the
+    article's model; docs/benchmark.md#realism-options, and
+    docs/benchmark.md#deployability-requirements for the loop gain and delay at u)."""
+    g = p.add_argument_group(
+        "realism (docs/benchmark.md#realism-options; defaults: the article's ideal model)"
+    )
     g.add_argument(
         "--encoder-counts",
         type=parse_number("encoder_counts", True),
@@ -283,12 +296,26 @@ def add_realism_options(p: argparse.ArgumentParser):
             default=1.0,
             help=f"true / nominal ({e.label}); the controllers keep the nominal value",
         )
+    g.add_argument(
+        "--loop-gain",
+        type=parse_number("loop_gain", False),
+        default=1.0,
+        metavar="K",
+        help="the inner loop receives K u (> 0); the controller keeps its own u",
+    )
+    g.add_argument(
+        "--loop-delay",
+        type=parse_number("loop_delay", True),
+        default=0,
+        metavar="D",
+        help=f"the inner loop receives K u from D control periods earlier (0 .. {MAX_DELAY})",
+    )
     g.add_argument("--seed", type=parse_number("seed", True), default=0, help=SEED_HELP)
 
 
 def realism_options(args) -> dict:
     """The realism options given on the command line (every field, neutral when absent)."""
-    return {f: getattr(args, f, e.neutral) for f, e in EFFECTS.items()}
+    return {f: getattr(args, f, v) for f, v in NEUTRAL_OPTIONS.items()}
 
 
 def wrap_plant(plant, args):
@@ -301,7 +328,7 @@ def wrap_plant(plant, args):
         return plant
     if not isinstance(plant, PlantParams):
         raise ValidationError(
-            f"the realism options ({', '.join(e.option for e in EFFECTS.values())}) need "
+            f"the realism options ({', '.join(option_name(f) for f in OPTIONS)}) need "
             f"--plant flexible-link; got --plant {plant.name}"
         )
     return realistic_plant(plant, seed=getattr(args, "seed", 0), **options)

@@ -1,5 +1,7 @@
-"""Beyond the article: sensor quantisation and noise, computation delay and plant mismatch
-(SPEC 11), as a `Plant` wrapper around the article's arm.
+"""Beyond the article: sensor quantisation and noise, computation delay, plant mismatch
+([realism options](../docs/benchmark.md#realism-options)) and a loop gain and delay at the
+outer command u ([deployability requirements](../docs/benchmark.md#deployability-requirements)),
+as a `Plant` wrapper around the article's arm.
 
 `RealisticPlant` wraps a nominal `PlantParams` (what the controllers and the inner loop know):
 
@@ -13,15 +15,20 @@
   one converts back into the tip angle;
 - delay (`actuate`): the voltage computed from the samples at t_k is applied over
   [t_{k+D}, t_{k+D+1}) with D = ``delay_samples`` (0 V before), through a ring buffer of
-  ``max_delay + 1`` entries kept in the actuator state.
+  ``max_delay + 1`` entries kept in the actuator state;
+- loop gain and delay at u (`actuate`, before the nominal inner loop): the inner loop receives
+  K u_{k-D} with K = ``loop_gain`` and D = ``loop_delay`` control periods (0 before the first
+  one), through a ring buffer of ``max_loop_delay + 1`` entries; the controller, its observer
+  and its state keep their own u. These are margin requirements, not stress effects (they are
+  not in `EFFECTS`, see `LOOP_OPTIONS`).
 
-Every field but ``max_delay`` is traced: levels, scales, seeds and delays of one batch share one
-compiled program and can be vmapped (a stack of variants is a `RealisticPlant` whose leaves have
-a leading batch axis, see `stack_plants`). The noise of sample k of a run is
-``normal(fold_in(fold_in(PRNGKey(seed), stream), k))``: equal (seed, stream) give equal noise
-whatever the controller or gains (common random numbers), `split_runs` gives the runs of a batch
-independent streams. With every option at its neutral value the results equal those of the
-nominal plant bit for bit (tested).
+Every field but ``max_delay`` and ``max_loop_delay`` is traced: levels, scales, seeds and delays
+of one batch share one compiled program and can be vmapped (a stack of variants is a
+`RealisticPlant` whose leaves have a leading batch axis, see `stack_plants`). The noise of
+sample k of a run is ``normal(fold_in(fold_in(PRNGKey(seed), stream), k))``: equal (seed,
+stream) give equal noise whatever the controller or gains (common random numbers), `split_runs`
+gives the runs of a batch independent streams. With every option at its neutral value the
+results equal those of the nominal plant bit for bit (tested).
 
 The sensor memory (sample index, previous quantised angle) lives in the plant state; `actuate`
 hands its next value to `substep` inside the held input, so the engine is unchanged.
@@ -46,7 +53,8 @@ SEED_LIMIT = 2**32
 
 
 class Effect(NamedTuple):
-    """One SPEC 11 effect: option name, neutral value, value "when on", stress levels, unit."""
+    """One realism effect (docs/benchmark.md#realism-options): field, option name, label,
+    neutral value, value "when on", stress levels, unit."""
 
     field: str
     option: str
@@ -108,10 +116,41 @@ EFFECTS: dict[str, Effect] = {
         ),
     )
 }
-# The combined "realistic rig": every sensor/delay effect at its SPEC 11 "default when on"
-# value; the mismatches (no default in SPEC 11) stay neutral.
+# The combined "realistic rig": every sensor/delay effect at its "default when on" value
+# (docs/benchmark.md#realism-options); the mismatches (no such default) stay neutral.
 RIG = {f: e.default_on for f, e in EFFECTS.items() if e.default_on is not None}
 NEUTRAL = {f: e.neutral for f, e in EFFECTS.items()}
+
+
+class LoopOption(NamedTuple):
+    """A loop option at the outer command u (docs/benchmark.md#deployability-requirements):
+    field, option name, label, neutral value, unit. Not a stress effect."""
+
+    field: str
+    option: str
+    label: str
+    neutral: float
+    unit: str
+
+
+LOOP_OPTIONS: dict[str, LoopOption] = {
+    o.field: o
+    for o in (
+        LoopOption("loop_gain", "--loop-gain", "loop gain at u", 1.0, "x u"),
+        LoopOption("loop_delay", "--loop-delay", "loop delay at u", 0, "control periods"),
+    )
+}
+OPTIONS = (*EFFECTS, *LOOP_OPTIONS)  # every realism option (without seed and stream)
+NEUTRAL_OPTIONS = {**NEUTRAL, **{f: o.neutral for f, o in LOOP_OPTIONS.items()}}
+
+
+def option_name(field: str) -> str:
+    """The command-line option of a realism field ("loop_gain" -> "--loop-gain")."""
+    if field in EFFECTS:
+        return EFFECTS[field].option
+    if field in LOOP_OPTIONS:
+        return LOOP_OPTIONS[field].option
+    return "--" + field.replace("_", "-")
 
 
 def _static(default):
@@ -148,26 +187,47 @@ class RealHold(NamedTuple):
 
 
 class RealInner(NamedTuple):
-    """The nominal inner loop's state plus the delay ring buffer (hold, V, V before limit)."""
+    """The nominal inner loop's state, the voltage delay ring buffer (hold, V, V before limit)
+    and its write position, and the loop-delay ring buffer of K u (rad) and its position."""
 
     base: Any
     buffer: tuple
     pos: jax.Array
+    loop_buffer: tuple
+    loop_pos: jax.Array
+
+
+def ring_delay(buffers: tuple, pos, values: tuple, delay, size: int):
+    """Write ``values`` at slot ``pos`` of the ring ``buffers`` (each of length ``size``) and
+    read the entries written ``delay`` calls earlier (0 until then). Returns (read values,
+    new buffers, next position). One-hot masks, not a dynamic index: exact (one nonzero term),
+    and XLA:CPU's multi-output fusion (`host`) aborts on a vmapped dynamic update-slice/gather."""
+    slots = jnp.arange(size, dtype=jnp.int32)
+    write = slots == pos
+    buffers = tuple(jnp.where(write, x, b) for b, x in zip(buffers, values, strict=True))
+    read = slots == jnp.mod(pos - delay, size)
+    out = tuple(jnp.sum(jnp.where(read, b, 0.0)) for b in buffers)
+    return out, buffers, jnp.mod(pos + 1, size)
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RealisticPlant(Plant):
-    """The article's arm with realistic sensors, delay and plant mismatch (SPEC 11).
+    """The article's arm with realistic sensors, delay, plant mismatch and a loop gain and
+    delay at u (docs/benchmark.md#realism-options, docs/benchmark.md#deployability-requirements).
 
     Attributes:
       base: the nominal plant (what the controllers and the inner loop know).
       encoder_counts: counts per motor revolution N; 0 = ideal encoder.
       gauge_noise: standard deviation of the strain-gauge noise, N m (0 = none).
-      delay_samples: computation delay D in samples (0 .. max_delay).
+      delay_samples: computation delay D in samples (0 .. max_delay), on the voltage.
       stiffness_scale, inertia_scale, friction_scale: true c, J, Gamma_coul / nominal.
+      loop_gain: K (> 0): the inner loop receives K u; 1 = neutral.
+      loop_delay: D in control periods (0 .. max_loop_delay): the inner loop receives K u from
+        D periods earlier (0 before the first one); 0 = neutral.
       seed, stream: the noise key: fold_in(PRNGKey(seed), stream).
-      max_delay: static length - 1 of the delay buffer (0: no buffer at all).
+      max_delay: static length - 1 of the voltage delay buffer (0: no buffer at all).
+      max_loop_delay: static length - 1 of the loop-delay buffer (0: no buffer at all).
     """
 
     base: PlantParams = PAPER_PLANT
@@ -177,9 +237,12 @@ class RealisticPlant(Plant):
     stiffness_scale: Any = 1.0
     inertia_scale: Any = 1.0
     friction_scale: Any = 1.0
+    loop_gain: Any = 1.0
+    loop_delay: Any = 0
     seed: Any = 0
     stream: Any = 0
     max_delay: int = _static(0)
+    max_loop_delay: int = _static(0)
 
     name: ClassVar[str] = "realistic"
     cli_options: ClassVar[tuple[str, ...]] = ()
@@ -213,14 +276,16 @@ class RealisticPlant(Plant):
 
     def check(self):
         """Raise ValidationError for concrete option values outside their allowed ranges."""
-        check_realism(**{f: getattr(self, f) for f in (*EFFECTS, "seed", "stream")})
-        if isinstance(self.delay_samples, jax.core.Tracer):
-            return
-        d = np.max(np.asarray(self.delay_samples))
-        if d > self.max_delay:
-            raise ValidationError(
-                f"delay_samples must be <= max_delay = {self.max_delay} (the delay buffer); got {d}"
-            )
+        check_realism(**{f: getattr(self, f) for f in (*OPTIONS, "seed", "stream")})
+        for field, size in (("delay_samples", "max_delay"), ("loop_delay", "max_loop_delay")):
+            value = getattr(self, field)
+            if isinstance(value, jax.core.Tracer):
+                continue
+            d, top = np.max(np.asarray(value)), getattr(self, size)
+            if d > top:
+                raise ValidationError(
+                    f"{field} must be <= {size} = {top} (the delay buffer); got {d}"
+                )
 
     # --------------------------------------------------------------------------- protocol
     def init(self) -> RealState:
@@ -228,10 +293,11 @@ class RealisticPlant(Plant):
 
     def init_inner(self) -> RealInner:
         base = self.base.init_inner()
-        if self.max_delay == 0:
-            return RealInner(base, (), jnp.zeros((), jnp.int32))
-        z = jnp.zeros(self.max_delay + 1, float_zero().dtype)
-        return RealInner(base, (z, z, z), jnp.zeros((), jnp.int32))
+        dtype, pos = float_zero().dtype, jnp.zeros((), jnp.int32)
+        buffer = () if self.max_delay == 0 else (jnp.zeros(self.max_delay + 1, dtype),) * 3
+        size = self.max_loop_delay + 1
+        loop_buffer = () if self.max_loop_delay == 0 else (jnp.zeros(size, dtype),)
+        return RealInner(base, buffer, pos, loop_buffer, pos)
 
     def measure(self, state: RealState) -> RealMeasurement:
         ps = state.plant
@@ -246,23 +312,24 @@ class RealisticPlant(Plant):
         wm_encoder = jnp.where(meas.sample > 0, meas.thm_step / ts, 0.0)
         wm = jnp.where(jnp.asarray(self.encoder_counts) > 0, wm_encoder, meas.wm)
         nominal_meas = Measurement(meas.thm, wm, meas.coupling_torque, meas.tip_angle)
-        hold, v, v_raw, base_inner = self.base.actuate(config, inner.base, nominal_meas, u, ts)
+        received = self.loop_gain * u  # what the inner loop receives: K u_{k-D}
+        loop_buffer, loop_pos = inner.loop_buffer, inner.loop_pos
+        if self.max_loop_delay > 0:
+            delay = jnp.clip(jnp.asarray(self.loop_delay, jnp.int32), 0, self.max_loop_delay)
+            (received,), loop_buffer, loop_pos = ring_delay(
+                loop_buffer, loop_pos, (received,), delay, self.max_loop_delay + 1
+            )
+        hold, v, v_raw, base_inner = self.base.actuate(
+            config, inner.base, nominal_meas, received, ts
+        )
         buffer, pos = inner.buffer, inner.pos
         if self.max_delay > 0:
-            size = self.max_delay + 1
             delay = jnp.clip(jnp.asarray(self.delay_samples, jnp.int32), 0, self.max_delay)
-            # one-hot masks, not a dynamic index: exact (one nonzero term), and XLA:CPU's
-            # multi-output fusion (`host`) aborts on the vmapped dynamic update-slice/gather
-            slots = jnp.arange(size, dtype=jnp.int32)
-            write = slots == pos
-            buffer = tuple(
-                jnp.where(write, x, b) for b, x in zip(buffer, (hold, v, v_raw), strict=True)
+            (hold, v, v_raw), buffer, pos = ring_delay(
+                buffer, pos, (hold, v, v_raw), delay, self.max_delay + 1
             )
-            read = slots == jnp.mod(pos - delay, size)
-            hold, v, v_raw = (jnp.sum(jnp.where(read, b, 0.0)) for b in buffer)
-            pos = jnp.mod(pos + 1, size)
         out = RealHold(hold, meas.sample + 1, meas.thm)
-        return out, v, v_raw, RealInner(base_inner, buffer, pos)
+        return out, v, v_raw, RealInner(base_inner, buffer, pos, loop_buffer, loop_pos)
 
     def substep(self, config, state: RealState, hold: RealHold, mass_ratio, d, h):
         ps = self.true_plant().substep(config, state.plant, hold.base, mass_ratio, d, h)
@@ -282,12 +349,16 @@ def _values(value):
 
 def check_realism(**options):
     """Raise ValidationError naming the option and its allowed range for a bad concrete value
-    (arrays: every element). Options: the `EFFECTS` fields, ``seed``, ``stream``."""
+    (arrays: every element). Options: the `EFFECTS` and `LOOP_OPTIONS` fields, ``seed``,
+    ``stream``."""
     for name, value in options.items():
+        if name not in (*OPTIONS, "seed", "stream"):
+            raise ValidationError(
+                f"unknown realism option {name!r}; allowed: {', '.join((*OPTIONS, 'seed'))}"
+            )
         if value is None or isinstance(value, jax.core.Tracer):
             continue
-        option = EFFECTS[name].option if name in EFFECTS else f"--{name}"
-        label = f"{name} ({option})"
+        label = f"{name} ({option_name(name)})"
         try:
             arr = _values(value)
         except (TypeError, ValueError):
@@ -310,14 +381,22 @@ def check_realism(**options):
             raise ValidationError(
                 f"{label} must be an integer in 0 .. {MAX_DELAY} (control samples); got {value!r}"
             )
+        elif name == "loop_delay" and not (
+            integer and np.all(arr >= 0) and np.all(arr <= MAX_DELAY)
+        ):
+            raise ValidationError(
+                f"{label} must be an integer in 0 .. {MAX_DELAY} (control periods); got {value!r}"
+            )
+        elif name == "loop_gain" and not np.all(arr > 0):
+            raise ValidationError(
+                f"{label} must be finite and > 0 (the factor on u; 1 = nominal); got {value!r}"
+            )
         elif name.endswith("_scale") and not np.all(arr > 0):
             raise ValidationError(f"{label} must be > 0 (true / nominal); got {value!r}")
         elif name in ("seed", "stream") and not (
             integer and np.all(arr >= 0) and np.all(arr < SEED_LIMIT)
         ):
             raise ValidationError(f"{label} must be an integer in 0 .. 2**32 - 1; got {value!r}")
-        elif name not in (*EFFECTS, "seed", "stream"):
-            raise ValidationError(f"unknown realism option {name!r}; allowed: {', '.join(EFFECTS)}")
 
 
 def realistic_plant(
@@ -329,14 +408,18 @@ def realistic_plant(
     stiffness_scale=1.0,
     inertia_scale=1.0,
     friction_scale=1.0,
+    loop_gain=1.0,
+    loop_delay=0,
     seed=0,
     stream=0,
     max_delay: int | None = None,
+    max_loop_delay: int | None = None,
 ) -> RealisticPlant:
     """A validated `RealisticPlant` around ``base`` (default: the article's arm).
 
-    ``max_delay`` (static buffer length - 1) defaults to the largest ``delay_samples``; give a
-    larger one to share a compiled program between different delays.
+    ``max_delay`` and ``max_loop_delay`` (static buffer lengths - 1) default to the largest
+    ``delay_samples`` and ``loop_delay``; give larger ones to share a compiled program between
+    different delays.
     """
     options = {
         "encoder_counts": encoder_counts,
@@ -345,47 +428,53 @@ def realistic_plant(
         "stiffness_scale": stiffness_scale,
         "inertia_scale": inertia_scale,
         "friction_scale": friction_scale,
+        "loop_gain": loop_gain,
+        "loop_delay": loop_delay,
         "seed": seed,
         "stream": stream,
     }
     check_realism(**options)
-    if max_delay is None:
-        max_delay = int(np.max(_values(delay_samples)))
-    if isinstance(max_delay, bool) or not isinstance(max_delay, int | np.integer):
-        raise ValidationError(
-            f"max_delay must be an integer in 0 .. {MAX_DELAY}; got {max_delay!r}"
-        )
-    if not 0 <= max_delay <= MAX_DELAY:
-        raise ValidationError(
-            f"max_delay must be an integer in 0 .. {MAX_DELAY}; got {max_delay!r}"
-        )
+    sizes = {
+        "max_delay": (max_delay, delay_samples),
+        "max_loop_delay": (max_loop_delay, loop_delay),
+    }
+    for name, (size, delays) in sizes.items():
+        if size is None:
+            size = int(np.max(_values(delays)))
+        if isinstance(size, bool) or not isinstance(size, int | np.integer):
+            raise ValidationError(f"{name} must be an integer in 0 .. {MAX_DELAY}; got {size!r}")
+        if not 0 <= size <= MAX_DELAY:
+            raise ValidationError(f"{name} must be an integer in 0 .. {MAX_DELAY}; got {size!r}")
+        sizes[name] = int(size)
+    integer = ("delay_samples", "loop_delay")
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
     leaves = {
-        k: np.asarray(v, np.int32 if k == "delay_samples" else np.uint32)
-        if k in ("delay_samples", "seed", "stream")
+        k: np.asarray(v, np.int32 if k in integer else np.uint32)
+        if k in (*integer, "seed", "stream")
         else np.asarray(v, dtype)
         for k, v in options.items()
     }
-    plant = RealisticPlant(
-        base=PlantParams() if base is None else base, max_delay=int(max_delay), **leaves
-    )
+    plant = RealisticPlant(base=PlantParams() if base is None else base, **sizes, **leaves)
     plant.check()
     return plant
 
 
 def is_neutral(**options) -> bool:
-    """Whether every given effect is at its neutral value (seed and stream ignored)."""
-    return all(np.all(_values(v) == EFFECTS[k].neutral) for k, v in options.items() if k in EFFECTS)
+    """Whether every given effect and loop option is at its neutral value (seed and stream
+    ignored)."""
+    return all(
+        np.all(_values(v) == NEUTRAL_OPTIONS[k]) for k, v in options.items() if k in NEUTRAL_OPTIONS
+    )
 
 
 def stack_plants(plants: Sequence[RealisticPlant]) -> RealisticPlant:
     """One `RealisticPlant` whose leaves have a leading axis (one entry per plant), for a
-    vmapped batch; the delay buffer is sized for the largest delay of all of them."""
+    vmapped batch; the delay buffers are sized for the largest delays of all of them."""
     plants = list(plants)
     if not plants:
         raise ValidationError("stack_plants needs at least one plant")
-    max_delay = max(p.max_delay for p in plants)
-    plants = [dataclasses.replace(p, max_delay=max_delay) for p in plants]
+    sizes = {k: max(getattr(p, k) for p in plants) for k in ("max_delay", "max_loop_delay")}
+    plants = [dataclasses.replace(p, **sizes) for p in plants]
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
 
     def stack(*xs):
@@ -421,8 +510,9 @@ class Variant(NamedTuple):
 
 
 def realism_variants(effects: Sequence[str] = (*EFFECTS, "rig"), *, nominal: bool = True):
-    """The SPEC 11 stress settings: per effect each of its levels alone, "rig" the combined
-    realistic rig (`RIG`), and first (``nominal``) the neutral setting. Returns `Variant`s."""
+    """The stress settings (docs/benchmark.md#realism-options): per effect each of its levels
+    alone, "rig" the combined realistic rig (`RIG`), and first (``nominal``) the neutral setting.
+    Returns `Variant`s."""
     out = [Variant("nominal", None, {})] if nominal else []
     for effect in effects:
         if effect == "rig":
