@@ -29,6 +29,7 @@ from .controllers import make_controller
 from .errors import ValidationError
 from .params import PAPER_PLANT, SimConfig
 from .plant import Plant, float_zero
+from .realism import RealisticPlant
 from .simulate import check_mass_ratio, initial_loop_state, one_period
 from .stability import linearization_model, rest_scenario
 
@@ -148,13 +149,19 @@ def loop_models(
 ) -> list[LoopModel]:
     """The `LoopModel` of every mass ratio (one vmapped `jax.jacfwd`; float64 under x64).
 
-    The model is friction off, no voltage limit, the smooth sign (`stability.linearization_model`)
-    and ``substeps`` plant substeps per control period of ``ts`` s. States that influence
-    neither u nor a state that does (`_influencing_states`) are dropped: they cannot change L
-    or the loop, and the unused derivative-filter state of PID (no filter) has the eigenvalue
-    1 exactly, bounded but not "asymptotically stable". Their eigenvalues are kept as
-    ``inert_poles``; one outside the unit circle still makes the loop unstable.
+    The model is friction off, no voltage limit, the smooth sign
+    (`stability.linearization_model`) and ``substeps`` plant substeps per control period of
+    ``ts`` s; ``plant`` has ideal sensors. States that influence neither u nor a state that
+    does (`_influencing_states`) are dropped: they cannot change L or the loop, and the unused
+    derivative-filter state of PID (no filter) has the eigenvalue 1 exactly, bounded but not
+    "asymptotically stable". Their eigenvalues are kept as ``inert_poles``; one outside the
+    unit circle still makes the loop unstable.
     """
+    if isinstance(plant, RealisticPlant):
+        raise ValidationError(
+            "plant must have ideal sensors and no delay buffers (e.g. the article's PlantParams): "
+            "a RealisticPlant's sample counter and ring buffers are no time-invariant linear map"
+        )
     if isinstance(controller, str):
         controller = make_controller(controller)
     gains = controller.default_gains() if gains is None else controller.make_gains(gains)
@@ -247,11 +254,12 @@ def frequency_grid(model: LoopModel, points: int = 4000) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ margins
 def _crossings(grid, values, ok, refine):
-    """``refine(lo, hi)`` on every grid interval where ``values`` changes sign and ``ok``
-    holds at both ends."""
-    change = np.sign(values[:-1]) * np.sign(values[1:]) <= 0
+    """The zeros of ``values`` where ``ok`` holds: grid points where it is exactly 0, and
+    ``refine(lo, hi)`` on every grid interval where it changes sign, ``ok`` at both ends."""
+    change = np.sign(values[:-1]) * np.sign(values[1:]) < 0
     idx = np.flatnonzero(change & ok[:-1] & ok[1:])
-    return np.array([refine(grid[i], grid[i + 1]) for i in idx], float)
+    refined = [refine(grid[i], grid[i + 1]) for i in idx]
+    return np.sort(np.concatenate([refined, grid[(values == 0) & ok]]))
 
 
 def _peak(grid, fun):

@@ -14,6 +14,7 @@ import pytest
 
 import flexarm_jax as fj
 from flexarm_jax import cli
+from flexarm_jax.errors import ValidationError
 from flexarm_jax.margins import (
     SM_NOTE,
     LoopModel,
@@ -359,3 +360,8 @@ def test_cli_bad_input_exits_2_with_one_line(argv, words, capsys):
     assert err.startswith("flexarm: error:") and "\n" not in err
     for w in words:
         assert w in err
+
+
+def test_a_plant_with_sensor_memory_or_delay_buffers_is_refused():
+    with pytest.raises(ValidationError, match="plant must have ideal sensors"):
+        loop_models("pid", None, [1.0], plant=realistic_plant(loop_delay=2))
