@@ -41,6 +41,13 @@ def add_arguments(p: argparse.ArgumentParser):
         default=None,
         help="screened candidates per target",
     )
+    p.add_argument(
+        "--requirements",
+        choices=("default", "none"),
+        default=None,
+        help="default: tune deployable gains (the [requirements] of the settings); none: the "
+        "ideal-model optimum, every requirement off",
+    )
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
     p.add_argument("--duration", type=float, default=None, help="scenario length, s")
     p.add_argument(
@@ -59,6 +66,8 @@ def add_arguments(p: argparse.ArgumentParser):
 
 
 def overrides_from_args(args) -> dict:
+    from .tuning.config import NO_REQUIREMENTS
+
     over: dict = {}
     if args.target:
         over["targets"] = list(dict.fromkeys(args.target))
@@ -70,6 +79,8 @@ def overrides_from_args(args) -> dict:
         over["screen"] = {"candidates": args.candidates}
     if args.duration is not None:
         over["benchmark"] = {"duration": args.duration}
+    if args.requirements == "none":
+        over["requirements"] = dict(NO_REQUIREMENTS)
     return over
 
 

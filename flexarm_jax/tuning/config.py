@@ -59,7 +59,6 @@ class ScreenConfig:
 class MarginConfig:
     copies: int = _f("int", 0, 1000)
     spread: float = _f("float", 0.0, 0.9)
-    copy_weight: float = _f("float", 0.0, 1.0)
     substeps: int = _f("int", 1, 1000)
 
 
@@ -85,13 +84,32 @@ class SearchConfig:
 class RefineConfig:
     steps: int = _f("int", 0, 100000)
     radius: float = _f("float", 0.0, 5.0, lo_open=True)
-    sigma: float = _f("float", 0.0, 2.0)
 
 
 @dataclasses.dataclass(frozen=True)
 class ContinuationConfig:
     eps: tuple = _f("floats", 0.0, 10.0, lo_open=True)
-    starts: int = _f("int", 1, 4096)
+
+
+@dataclasses.dataclass(frozen=True)
+class RequirementsConfig:
+    """What a deployable gain set holds (docs/benchmark.md#deployability-requirements); an
+    empty list (or gain_error = 0) turns an item off."""
+
+    loop_gain: tuple = _f("floats", 0.0, 100.0, lo_open=True)
+    loop_delay: tuple = _f("ints", 1, 100)
+    delay_samples: tuple = _f("ints", 1, 100)
+    stiffness: tuple = _f("floats", 0.0, 10.0, lo_open=True)
+    gain_error: float = _f("float", 0.0, 0.5)
+    safety: float = _f("float", 0.0, 1.0)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.loop_gain or self.loop_delay or self.delay_samples or self.stiffness)
+
+    @property
+    def any(self) -> bool:
+        return self.active or self.gain_error > 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +129,7 @@ SECTIONS = {
     "refine": RefineConfig,
     "continuation": ContinuationConfig,
     "judge": JudgeConfig,
+    "requirements": RequirementsConfig,
 }
 TOP_LEVEL = {
     "seed": {"kind": "int", "lo": 0, "hi": 2**31 - 1, "lo_open": False, "choices": None},
@@ -130,6 +149,7 @@ class TuneConfig:
     refine: RefineConfig
     continuation: ContinuationConfig
     judge: JudgeConfig
+    requirements: RequirementsConfig
     gains: dict  # target -> GainSpace (every target, defaults where not given)
 
     def __post_init__(self):
@@ -146,6 +166,11 @@ class TuneConfig:
             raise ConfigError("[judge] substeps must list at least one substep count")
         if not self.continuation.eps:
             raise ConfigError("[continuation] eps must list at least one layer width")
+        if self.benchmark.plant != "flexible-link" and self.requirements.active:
+            raise ConfigError(
+                '[requirements] need plant = "flexible-link" (the realism options wrap the '
+                "article's plant), or every item off"
+            )
         for t in self.targets:
             space = self.gains[t]
             if not split_target(t)[1]:
@@ -332,6 +357,32 @@ def config_from_dict(data: dict[str, Any]) -> TuneConfig:
             )
     kwargs["gains"] = {t: gain_space(t, gains.get(t)) for t in target_names()}
     return TuneConfig(**kwargs)
+
+
+NO_REQUIREMENTS = {
+    "loop_gain": [],
+    "loop_delay": [],
+    "delay_samples": [],
+    "stiffness": [],
+    "gain_error": 0.0,
+}
+
+
+def requirements_at_level(level: float) -> dict:
+    """The ``[requirements]`` of the one-parameter ladder: at level l, loop gain x[1/(1+l),
+    1+l], loop delay ceil(2 l) samples, stiffness +-10 l %, and one sample of voltage delay
+    and 1 % gain errors at every l > 0; l = 1 is the default set, l = 0 the ideal model."""
+    if not (isinstance(level, int | float) and math.isfinite(level) and level >= 0):
+        raise ConfigError(f"requirement level must be a finite number >= 0; got {level!r}")
+    if level == 0:
+        return dict(NO_REQUIREMENTS)
+    return {
+        "loop_gain": [1.0 / (1.0 + level), 1.0 + level],
+        "loop_delay": [math.ceil(2 * level)],
+        "delay_samples": [1],
+        "stiffness": [1.0 - 0.1 * level, 1.0 + 0.1 * level],
+        "gain_error": 0.01,
+    }
 
 
 def load_config(path: str | None = None, overrides: dict | None = None) -> TuneConfig:

@@ -1,11 +1,11 @@
 """A margin, not a knife edge: the robustness score every search stage ranks by.
 
 The score of a gain set is the worst of: its IAE on the benchmark and, weighted by
-``copy_weight`` (0.5), on ``copies`` jittered copies of it (mass ratio, link stiffness, motor
+`COPY_WEIGHT` (0.5), on ``copies`` jittered copies of it (mass ratio, link stiffness, motor
 inertia and Coulomb friction each within +-``spread``), at S = ``substeps`` (10, float32); and
 its IAE on the benchmark as the judge simulates it (float64 at each of the judge's substep
 counts, 50 and 100); all with the exact laws, plus `DIVERGED_PENALTY` if any of those runs
-diverged. The copies are a constraint (no divergence; IAE at most 1 / copy_weight times the
+diverged. The copies are a constraint (no divergence; IAE at most 1 / COPY_WEIGHT times the
 score) rather than what is minimised: the judged IAE is. A gain set's margin score is
 therefore never below its judged benchmark score: a candidate that only passes in float32 or
 at S = 50 is not an incumbent.
@@ -27,6 +27,7 @@ from .evaluate import (
 
 # The margin stage gives the judge's runs to this many best gain sets by coarse score.
 MARGIN_TOP = 32
+COPY_WEIGHT = 0.5  # weight of the jittered copies' IAE in the score
 
 
 class MarginObjective:
@@ -38,7 +39,7 @@ class MarginObjective:
         self.fine = tuple(cases)
         # weight of each coarse run in the score (and in the polish's minimax direction)
         self.weights = np.array(
-            [1.0] * len(cases) + [cfg.copy_weight] * (len(self.coarse) - len(cases))
+            [1.0] * len(cases) + [COPY_WEIGHT] * (len(self.coarse) - len(cases))
         )
         self.coarse_model = Model(substeps=cfg.substeps, vmax=vmax)
         self.fine_models = [Model(substeps=s, x64=True, vmax=vmax) for s in judge_substeps]

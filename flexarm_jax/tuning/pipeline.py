@@ -26,10 +26,12 @@ import time
 
 import numpy as np
 
+from .config import config_from_dict
 from .evaluate import Budget, benchmark_cases, distinct_best, fmt, realism_cases
 from .judge import gain_sensitivity, judge
 from .margin import MARGIN_TOP, MarginObjective
 from .polish import PolishSettings, PolishState, init_polish, polish_step
+from .requirements import RequirementObjective, deployability
 from .screen import screen, sobol_candidates
 from .search import global_search
 from .targets import EPS, split_target
@@ -108,14 +110,17 @@ class Run:
         cases = benchmark_cases(b.mass_ratios, b.varying_mass, b.plant)
         self.cases = cases + realism_cases(cases, b.realism, b.realism_seeds)
         self.kw = {"vmax": b.vmax, "duration": b.duration, "mesh": mesh}
-        self.objective = MarginObjective(
-            self.space,
-            self.cases,
-            config.margin,
-            judge_substeps=config.judge.substeps,
-            rng=self.rng("margin"),
-            **self.kw,
-        )
+        if config.requirements.active:
+            self.objective = RequirementObjective(self.space, self.cases, config, **self.kw)
+        else:
+            self.objective = MarginObjective(
+                self.space,
+                self.cases,
+                config.margin,
+                judge_substeps=config.judge.substeps,
+                rng=self.rng("margin"),
+                **self.kw,
+            )
         self.t0 = time.perf_counter()
 
     def rng(self, name: str, call: int | None = None) -> np.random.Generator:
@@ -167,7 +172,7 @@ def refine_settings(config) -> PolishSettings:
         starts=config.search.starts,
         queue=0,
         steps=r.steps,
-        sigma=r.sigma,
+        sigma=r.radius / 4,
         radius=r.radius,
         halve_every=0,
         min_radius=min(p.min_radius, r.radius / 8),
@@ -179,7 +184,16 @@ def refine_settings(config) -> PolishSettings:
 def screen_stage(run: Run, state: TuneState, rng) -> TuneState:
     cfg = run.config.screen
     thetas = sobol_candidates(run.space, cfg.candidates, rng)
-    kept, _ = screen(run.space, thetas, run.cases, cfg, budget=state.budget, log=run.log, **run.kw)
+    kept, _ = screen(
+        run.space,
+        thetas,
+        run.cases,
+        cfg,
+        budget=state.budget,
+        log=run.log,
+        objective=run.objective,
+        **run.kw,
+    )
     state.kept = kept.tolist()
     state.done.append("screen")
     return state
@@ -296,7 +310,7 @@ def exact_stage(run: Run, state: TuneState, rng) -> TuneState:
 
 def lift_stage(run: Run, state: TuneState, rng) -> TuneState:
     cfg, exact = run.config.continuation, state.exact
-    pool = sorted(exact["pool"], key=lambda j: j["score"])[: cfg.starts]
+    pool = sorted(exact["pool"], key=lambda j: j["score"])[: run.config.judge.pool]
     thetas = np.array([run.space.encode({**j["gains"], EPS: e}) for j in pool for e in cfg.eps])
     run.log(
         f"[{run.target}] from {exact['target']} (judged {fmt(exact['judge']['score'])}, "
@@ -329,6 +343,28 @@ def run_stages(run: Run, stages, state: TuneState) -> TuneState:
     return state
 
 
+def pick_deployable(run: Run, judged: list, budget: Budget):
+    """The pick of the judged pool and its deployability record: with requirements, the best
+    judged gain set that passes and is deployable (checked in order; the best judged one if
+    none is); without, the best judged one, checked against the default requirements (for
+    the report only, outside the budget)."""
+    order = sorted(judged, key=lambda j: j["score"])
+    req = run.config.requirements
+    config = run.config
+    if not req.any:
+        config = dataclasses.replace(config, requirements=config_from_dict({}).requirements)
+        budget = Budget()
+    for j in order:
+        if not j["passed"] and req.any:
+            continue
+        checked = deployability(
+            run.space, j["theta"], run.cases, config, j, budget=budget, **run.kw
+        )
+        if checked["deployable"] or not req.any:
+            return j, checked
+    return order[0], None
+
+
 def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
     """The result (JSON-able): the best judged of the ``[judge] pool`` best distinct gain sets,
     and, outside the method's budget, how its judged score moves when its gains are off."""
@@ -336,7 +372,7 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
         run.monitor(state, "done")
     thetas, _ = state.best(run.config.judge.pool, 0.01)
     judged = run.judge(thetas, state.budget)
-    pick = min(judged, key=lambda j: j["score"])
+    pick, checked = pick_deployable(run, judged, state.budget)
     state.curve.append(
         {"runs": state.budget.total, "label": "final pick", "judged": pick["score"], "margin": None}
     )
@@ -381,6 +417,7 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
         "polish_history": state.polish.history if state.polish else [],
         "refine_history": state.refine.history if state.refine else [],
         "continued_from": (state.exact or {}).get("target"),
+        "requirements": checked,
     }
 
 

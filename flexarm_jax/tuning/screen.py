@@ -9,9 +9,18 @@ candidates that are already worse than the survivors.
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
-from .evaluate import SCORE_METRICS, Budget, Model, distinct_best, evaluate, worst_score
+from .evaluate import (
+    DIVERGED_PENALTY,
+    SCORE_METRICS,
+    Budget,
+    Model,
+    distinct_best,
+    evaluate,
+    worst_score,
+)
 from .targets import GainSpace
 
 
@@ -35,24 +44,50 @@ def first_round_cases(cases) -> tuple:
     return tuple(dict.fromkeys(ends)) if tracking else tuple(cases[:1])
 
 
-def screen(space: GainSpace, thetas, cases, cfg, *, vmax, duration, mesh, budget: Budget, log):
-    """(kept thetas (k, dim), their worst-case scores on all ``cases``) of the screened set."""
+def screen(
+    space: GainSpace,
+    thetas,
+    cases,
+    cfg,
+    *,
+    vmax,
+    duration,
+    mesh,
+    budget: Budget,
+    log,
+    objective=None,
+):
+    """(kept thetas (k, dim), their worst-case scores on all ``cases``) of the screened set.
+
+    With a `RequirementObjective`, round 1 also drops the candidates that some requirement
+    case makes diverge on the first-round runs, and round 2's candidates are ranked by their
+    constrained score (every case raced), all in the screen's model."""
     model = Model(substeps=cfg.substeps, vmax=vmax)
     first = first_round_cases(cases)
     rest = tuple(c for c in cases if c not in first)
     kw = {"duration": duration, "mesh": mesh, "budget": budget, "stage": "screen"}
-    kw |= {"metrics": SCORE_METRICS}
+    constrained = hasattr(objective, "constrain")
+    kw |= {"metrics": ("iae", "diverged", "rms_voltage") if constrained else SCORE_METRICS}
 
     def progress(done, total):
         if done == total or done % (8 * 4096) < 4096:
             log(f"  screen: {done}/{total} runs")
 
-    s1 = worst_score(evaluate(space, thetas, first, model, progress=progress, **kw))
+    m1 = evaluate(space, thetas, first, model, progress=progress, **kw)
+    s1 = worst_score(m1)
+    if constrained:  # only the ones that may hold every case go on
+        alive = np.nonzero(s1 < DIVERGED_PENALTY)[0]
+        s1[alive[objective.diverging(thetas[alive], first, model, budget, "screen")]] = np.inf
     n2 = min(len(thetas), max(cfg.keep, int(np.ceil(cfg.second_round * len(thetas)))))
     top = np.argsort(s1, kind="stable")[:n2]
-    scores = s1[top]
+    m = jax.tree.map(lambda x: x[top], m1)
     if rest:
-        scores = np.maximum(scores, worst_score(evaluate(space, thetas[top], rest, model, **kw)))
+        m2 = evaluate(space, thetas[top], rest, model, **kw)
+        m = jax.tree.map(lambda a, b: np.concatenate([a, b], axis=1), m, m2)
+    if constrained:
+        scores, _ = objective.constrain(thetas[top], m, model, budget, "screen")
+    else:
+        scores = worst_score(m)
     keep = distinct_best(thetas[top], scores, cfg.keep)
     return thetas[top][keep], scores[keep]
 

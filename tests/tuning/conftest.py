@@ -3,6 +3,7 @@
 import pytest
 
 from flexarm_jax.tuning import Case, config_from_dict, tune
+from flexarm_jax.tuning.config import NO_REQUIREMENTS
 
 SHORT = 2.5  # s: covers the start of the move (1 s) and the first mass change (2 s)
 CASES = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
@@ -14,8 +15,9 @@ TINY = {
     "polish": {"starts": 2, "steps": 2, "copies": 2},
     "search": {"runs": 60, "starts": 2, "popsize": 4},
     "refine": {"steps": 1},
-    "continuation": {"eps": [1e-3, 1e-2], "starts": 2},
+    "continuation": {"eps": [1e-3, 1e-2]},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "sensitivity": [0.01]},
+    "requirements": NO_REQUIREMENTS,  # the ideal-model pipeline (test_requirements: with them)
 }
 # runs of one fully margin-scored gain set: the benchmark (3 runs) and one jittered copy at
 # S = 2, and the benchmark at the judge's S = 4 and S = 8

@@ -31,7 +31,7 @@ def test_the_margin_score_is_the_worst_of_its_parts_and_never_below_the_judged()
         parts.append(worst_score(judged))
     np.testing.assert_allclose(s, np.max(parts, axis=0), rtol=1e-6)
     assert np.all(s >= parts[1]) and np.all(s >= parts[2])
-    assert obj.weights.tolist() == [1.0] * n + [0.5] * n  # the copies count x copy_weight
+    assert obj.weights.tolist() == [1.0] * n + [0.5] * n  # the copies count x COPY_WEIGHT
 
 
 def test_racing_runs_the_judges_runs_only_below_the_threshold():

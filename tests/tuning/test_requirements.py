@@ -1,0 +1,154 @@
+"""Deployability requirements (`tuning.requirements`): the cases, the constrained score, the
+final check in the judge's model, and the pipeline tuning under them."""
+
+import numpy as np
+import pytest
+from conftest import SHORT, quiet, tiny
+
+from flexarm_jax.tuning import Budget, Case, GainSpace, Model, config_from_dict, evaluate, tune
+from flexarm_jax.tuning.config import ConfigError, requirements_at_level
+from flexarm_jax.tuning.evaluate import worst_parts
+from flexarm_jax.tuning.requirements import (
+    INFEASIBLE,
+    METRICS,
+    RequirementObjective,
+    deployability,
+    gain_error_offsets,
+    requirement_cases,
+    violation,
+)
+
+KW = {"vmax": 10.0, "duration": SHORT, "mesh": None}
+BENCH = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
+# the ideal-model PID optimum (`flexarm tune --requirements none`, seed 0): on the edge
+KNIFE_EDGE = {"kp": 24.72, "ki": 27.99, "kd": 0.3311}
+SLOW = {"kp": 3.12, "ki": 0.09067, "kd": 0.01453}  # a deployable PID set
+
+
+def test_the_default_cases_in_race_order_stretched_by_the_safety():
+    req = config_from_dict({}).requirements
+    stated = [(r.item, r.value) for r in requirement_cases(req)]
+    assert stated == [
+        ("stiffness", 0.9),
+        ("stiffness", 1.1),
+        ("loop_delay", 2),
+        ("loop_gain", 0.5),
+        ("loop_gain", 2.0),
+        ("delay_samples", 1),
+    ]
+    stretched = {(r.item, round(r.value, 6)) for r in requirement_cases(req, 0.1)}
+    assert ("stiffness", 0.89) in stretched and ("stiffness", 1.11) in stretched
+    assert ("loop_gain", round(2.0**1.1, 6)) in stretched  # 6 dB -> 6.6 dB
+    assert ("loop_gain", round(0.5**1.1, 6)) in stretched and ("loop_delay", 2) in stretched
+    assert requirement_cases(req)[2].realism == (("loop_delay", 2),)
+    assert requirement_cases(req)[0].realism == (("stiffness_scale", 0.9),)
+
+
+def test_the_ladder_of_requirement_levels():
+    assert config_from_dict({"requirements": requirements_at_level(1.0)}).requirements == (
+        config_from_dict({}).requirements
+    )
+    half = requirements_at_level(0.5)
+    assert half["loop_gain"] == [1 / 1.5, 1.5] and half["loop_delay"] == [1]
+    assert half["stiffness"] == [0.95, 1.05] and half["gain_error"] == 0.01
+    assert requirements_at_level(1.5)["loop_delay"] == [3]
+    none = config_from_dict({"requirements": requirements_at_level(0)}).requirements
+    assert not none.active and not none.any
+    with pytest.raises(ConfigError, match="level must be a finite number >= 0"):
+        requirements_at_level(-1)
+    with pytest.raises(ConfigError, match=r"\[requirements\] loop_delay must be an integer"):
+        config_from_dict({"requirements": {"loop_delay": [1.5]}})
+
+
+def test_a_case_holds_when_it_stays_within_its_ratios():
+    class M:  # metrics of 3 gain sets on 2 runs
+        iae = np.array([[1.0, 2.9], [1.0, 3.3], [0.1, 0.2]])
+        rms_voltage = np.array([[1.0, 1.9], [1.0, 1.0], [0.1, 5.0]])
+        diverged = np.array([[False, False], [False, False], [True, False]])
+
+    v = violation(M, nominal_iae=np.ones(3), nominal_rms=np.ones(3))
+    assert v[0] == 0.0  # 2.9 <= 3 x 1 and 1.9 <= 2 x 1
+    assert v[1] == pytest.approx(3.3 / 3 - 1)
+    assert v[2] >= 10.0  # a diverged run
+    rms = violation(M, nominal_iae=np.full(3, 10.0), nominal_rms=np.full(3, 0.5))
+    assert rms[0] == pytest.approx(1.9 / 1.0 - 1)
+
+
+def test_the_constrained_score_equals_each_case_run_on_its_own():
+    """The raced batch (every gain set, case after case) gives what the cases give run one
+    gain set at a time; a gain set that breaks a case ranks after every one that holds."""
+    config = config_from_dict({"margin": {"substeps": 2}, "judge": {"substeps": [4]}})
+    space = GainSpace.default("pid")
+    obj = RequirementObjective(space, BENCH, config, **KW)
+    thetas = np.stack([space.encode(SLOW), space.encode(KNIFE_EDGE), space.encode()])
+    got = obj(thetas, Budget(), "x")
+    model = Model(substeps=2, vmax=10.0)
+    for i, theta in enumerate(thetas):
+        nominal = evaluate(space, theta[None], BENCH, model, metrics=METRICS, duration=SHORT)
+        n_iae, n_div = worst_parts(nominal)
+        n_rms = np.max(nominal.rms_voltage)
+        if n_div[0]:  # no case runs for a gain set that diverges on the benchmark
+            assert got[i] == pytest.approx(n_iae[0] + INFEASIBLE, rel=1e-9)
+            continue
+        broken = 0.0
+        for cases in obj.cases:
+            if broken:
+                break
+            m = evaluate(space, theta[None], cases, model, metrics=METRICS, duration=SHORT)
+            broken += float(violation(m, n_iae, np.array([n_rms]))[0])
+        if broken:
+            assert got[i] == pytest.approx(INFEASIBLE + broken, rel=1e-9)
+        else:
+            judged = evaluate(
+                space, theta[None], BENCH, Model(substeps=4, x64=True), duration=SHORT
+            )
+            assert got[i] == pytest.approx(max(n_iae[0], worst_parts(judged)[0][0]), rel=1e-6)
+    assert got[0] < INFEASIBLE <= got[1]  # the slow set holds, the knife edge does not
+
+
+def test_gain_error_patterns_are_every_sign_of_every_free_gain():
+    space = GainSpace.default("sm-adrc")
+    offsets = gain_error_offsets(space, 0.01)
+    assert offsets.shape == (2**space.dim, space.dim)
+    assert len({tuple(np.sign(o)) for o in offsets}) == 2**space.dim
+    np.testing.assert_allclose(np.exp(offsets), 1.0 + 0.01 * np.sign(offsets), rtol=1e-12)
+
+
+def test_the_knife_edge_optimum_of_the_ideal_model_is_not_deployable():
+    """Full-length runs in the judge's model (S = 50): the ideal-model PID optimum breaks a
+    stated case; the slow set holds every case and its gain errors."""
+    config = config_from_dict({"judge": {"substeps": [50]}})
+    space = GainSpace.default("pid")
+    bench = (Case("tracking", 0.1), Case("tracking", 1.0))
+    kw = {"vmax": 10.0, "duration": 15.0, "mesh": None, "budget": Budget()}
+    edge = deployability(space, space.encode(KNIFE_EDGE), bench, config, {"passed": True}, **kw)
+    slow = deployability(space, space.encode(SLOW), bench, config, {"passed": True}, **kw)
+    assert not edge["deployable"] and not all(c["holds"] for c in edge["cases"])
+    assert slow["deployable"] and all(c["holds"] for c in slow["cases"])
+    assert [g["diverged"] for g in slow["gain_errors"]] == [0, 0]
+    assert [g["patterns"] for g in slow["gain_errors"]] == [8, 8]
+    assert {c["requirement"] for c in slow["cases"]} >= {
+        "loop gain x2 at u",
+        "true link stiffness x0.9",
+    }
+    worst = max(c["iae_ratio"] for c in slow["cases"])
+    assert 1.0 < worst <= 3.0 and slow["nominal_iae"] > 0
+
+
+def test_the_pipeline_tunes_under_the_requirements_and_records_them():
+    config = tiny(
+        targets=["pid"],
+        requirements={
+            "loop_gain": [0.5, 2.0],
+            "loop_delay": [2],
+            "delay_samples": [1],
+            "stiffness": [0.9, 1.1],
+            "gain_error": 0.01,
+        },
+    )
+    r = tune(config, "pid", seed=0, log=quiet)
+    req = r["requirements"]
+    assert req is not None and req["deployable"] and r["judge"]["passed"]
+    assert len(req["cases"]) == 6 and all(c["holds"] for c in req["cases"])
+    assert r["budget"]["runs"]["requirements"] > 0
+    assert r["runs"] == sum(r["budget"]["runs"].values())
