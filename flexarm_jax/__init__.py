@@ -13,6 +13,7 @@ from .controllers import (
     SMADRCGains,
     make_controller,
 )
+from .modal import ModalLink
 from .params import (
     PAPER_CONFIG,
     PAPER_PLANT,
@@ -59,6 +60,7 @@ __all__ = [
     "FunctionSignal",
     "LogLinearMassProfile",
     "Metrics",
+    "ModalLink",
     "PIDDOBGains",
     "PIDGains",
     "PlantParams",

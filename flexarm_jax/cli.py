@@ -38,6 +38,7 @@ SUBCOMMAND_MODULES = (
     "flexarm_jax.reproduce",
     "flexarm_jax.tune_cli",
     "flexarm_jax.stress_cli",
+    "flexarm_jax.modes_cli",
 )
 
 

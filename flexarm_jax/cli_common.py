@@ -85,6 +85,25 @@ def positive_int(name):
     return int_at_least(name, 1)
 
 
+def number_in(name, lo, hi, *, integer=False, hi_open=False):
+    """argparse type: a number (an integer if ``integer``) in [lo, hi] ([lo, hi) with
+    ``hi_open``), else an error naming the option and the range."""
+    kind = "an integer" if integer else "a number"
+    span = f"{lo:g} .. {hi:g}" if not hi_open else f"[{lo:g}, {hi:g})"
+
+    def parse(text):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            value = None
+        ok = value is not None and math.isfinite(value) and lo <= value
+        if not (ok and (value < hi if hi_open else value <= hi)):
+            raise argparse.ArgumentTypeError(f"{name} must be {kind} in {span}; got {text!r}")
+        return value
+
+    return parse
+
+
 def add_devices_option(p, what: str = "XLA CPU devices"):
     """``--devices N`` (the commands that use every core by default; 1 turns sharding off)."""
     p.add_argument(
@@ -136,6 +155,19 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
     p.add_argument("--plant", choices=tuple(PLANTS), default="flexible-link")
+    # --plant modal (docs/modal.md); None: the plant's default
+    p.add_argument(
+        "--beam-mass", type=positive_float("--beam-mass"), default=None, help="modal: link mass, kg"
+    )
+    p.add_argument(
+        "--modes", type=number_in("--modes", 1, 4, integer=True), default=None, help="modal: 1-4"
+    )
+    p.add_argument(
+        "--modal-damping",
+        type=number_in("--modal-damping", 0.0, 1.0, hi_open=True),
+        default=None,
+        help="modal: damping ratio of every mode, 0 <= zeta < 1",
+    )
     p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
     p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
     p.add_argument("--x64", action="store_true", help="simulate in float64")
@@ -174,7 +206,15 @@ def build_plant(args):
     from .plant import make_plant
 
     name = getattr(args, "plant", "flexible-link")
-    return wrap_plant(make_plant(name, **declared_options(PLANTS[name].cli_options, args)), args)
+    fields = PLANTS[name].cli_options
+    # an option of another plant (unset: None) is an error rather than silently ignored
+    for other in PLANTS.values():
+        for field in other.cli_options:
+            if field not in fields and getattr(args, field, None) is not None:
+                option = "--" + field.replace("_", "-")
+                raise CLIError(f"{option} is an option of --plant {other.name}; got --plant {name}")
+    options = {k: v for k, v in declared_options(fields, args).items() if v is not None}
+    return wrap_plant(make_plant(name, **options), args)
 
 
 def build_model(args):

@@ -253,16 +253,25 @@ def inner_loop_voltage(plant: PlantParams, config, inner: InnerLoopState, meas, 
     return v, v_raw, InnerLoopState(thr, jnp.ones_like(inner.started))
 
 
-def plant_substep(plant: PlantParams, config, state: PlantState, voltage, w0sq, d, h):
-    """One semi-implicit substep of length h (SPEC 3) with held voltage V, omega0^2 and d."""
+def motor_step(plant, config, thm, wm, voltage, coup, h):
+    """The motor over one substep of length h (docs/model.md#time-stepping): viscous friction
+    implicit, Coulomb friction by `coulomb_step`, then the angle with the new speed. ``plant``
+    is any plant with the article's motor fields (`PlantParams`, `modal.ModalLink`); ``coup``
+    is the coupling torque (N m, link side) at the start of the substep. Returns (thm, wm)."""
     n, J = plant.gear_ratio, plant.motor_inertia
-    coup = coupling_torque(plant, state)
     tau = plant.motor_constant * voltage - coup / n
     denom = 1.0 + h * plant.viscous_friction / J
-    wf = (state.wm + h * tau / J) / denom
+    wf = (wm + h * tau / J) / denom
     lam = (h * plant.coulomb_friction / J) / denom
     wm = coulomb_step(wf, lam, config.friction)
-    thm = state.thm + h * wm
+    return thm + h * wm, wm
+
+
+def plant_substep(plant: PlantParams, config, state: PlantState, voltage, w0sq, d, h):
+    """One semi-implicit substep of length h (SPEC 3) with held voltage V, omega0^2 and d."""
+    n = plant.gear_ratio
+    coup = coupling_torque(plant, state)
+    thm, wm = motor_step(plant, config, state.thm, state.wm, voltage, coup, h)
     wt = state.wt + h * w0sq * (thm / n - state.tht - d)
     tht = state.tht + h * wt
     return PlantState(thm, wm, tht, wt)
