@@ -114,8 +114,8 @@ class ModalLink(Plant):
     Mode 1 is advanced as the article's link is (docs/model.md#time-stepping): semi-implicit
     Euler against the hub angle after the motor's update, whose stability limit is the article's
     (omega_1 never exceeds the massless link's sqrt(c / (m L^2))). Modes 2 .. N are integrated
-    exactly over each substep (their omega_i h can be large for a light beam): a hub speed step
-    at the start of the substep, then the damped oscillator in closed form.
+    exactly over each substep (their omega_i h can be large for a light beam), driven by the
+    hub's uniform acceleration over the substep (`advance_modes`).
     """
 
     motor_inertia: float = 6.87e-5
@@ -225,16 +225,20 @@ class ModalLink(Plant):
 
 
 def advance_modes(om2, pi, static, zeta, e, r, hub, d, h):
-    """The modal tip deflections e_i and rates r_i (rad, rad/s) over one substep of length h.
+    """The modal tip deflections e_i and rates r_i (rad, rad/s; the rates relative to the hub's
+    speed) over one substep of length h.
 
     ``hub`` = (thh0, wh0, thh1, wh1, jump): the hub angle and speed before and after the
-    motor's update (rad, rad/s) and the hub's jump at the start (rad, the ideal inner loop;
-    0 otherwise). ``static`` = pi_i / g_i, the static tip deflection per unit d.
+    motor's update (rad, rad/s) and the hub's jump at the start (rad: the ideal inner loop,
+    whose hub is otherwise at rest; 0 for the motor). ``static`` = pi_i / g_i, the static tip
+    deflection per unit d.
 
     Mode 1, in the absolute coordinates y = e + pi thh, v = r + pi thh' (a massless one-mode
     link: y = tht, v = wt): v += h omega^2 (pi thh1 - y - static d) (damping implicit), y += h v:
-    the article's link update term for term. Modes 2..N: the hub's jump and speed step shift
-    e and r by -pi jump and -pi (wh1 - wh0); then the damped oscillator about -static d, exactly.
+    the article's link update term for term. Modes 2..N: the hub's jump shifts e by -pi jump;
+    over the substep the hub accelerates uniformly, a = (wh1 - wh0) / h (the motor torque is
+    constant over it), so the mode is a damped oscillator about -pi a / omega^2 - static d,
+    advanced exactly (a stiff mode follows it quasi-statically).
     """
     thh0, wh0, thh1, wh1, jump = hub
     om = jnp.sqrt(om2)
@@ -247,8 +251,8 @@ def advance_modes(om2, pi, static, zeta, e, r, hub, d, h):
     if e.shape[0] == 1:
         return e1, r1
     om2, om, pi, static = om2[1:], om[1:], pi[1:], static[1:]
-    z = e[1:] - pi * jump + static * d
-    zd = r[1:] - pi * (wh1 - wh0)
+    centre = -pi * (wh1 - wh0) / (h * om2) - static * d
+    z, zd = e[1:] - pi * jump - centre, r[1:]
     a = zeta * om
     wd = om * jnp.sqrt(1.0 - zeta**2)
     decay = jnp.exp(-a * h)
@@ -258,7 +262,7 @@ def advance_modes(om2, pi, static, zeta, e, r, hub, d, h):
         decay * (z * cos + (zd + a * z) * sin_over),
         decay * (zd * cos - (om2 * z + a * zd) * sin_over),
     )
-    return jnp.concatenate([e1, z - static * d]), jnp.concatenate([r1, zd])
+    return jnp.concatenate([e1, z + centre]), jnp.concatenate([r1, zd])
 
 
 def describe_modes(plant: ModalLink, mass_ratios) -> list[dict]:
