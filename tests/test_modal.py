@@ -89,11 +89,12 @@ def test_static_compliance_converges_to_the_cantilever():
     assert np.all(np.diff(ratio) > 0) and 0 < 1 - ratio[3] < 1e-4
 
 
-def _finite_elements(mass_ratio, elements=40):
-    """Euler-Bernoulli beam elements (cubic Hermite, consistent mass), clamped root, lumped tip
-    mass: the first frequencies (rad/s), tip participations and root-torque gains."""
+def _fe_matrices(mass_ratio, elements=40):
+    """Euler-Bernoulli beam elements (cubic Hermite, consistent mass) of the 0.05 kg beam,
+    clamped root, lumped tip mass: stiffness K, mass M and the nodal deflections of a unit hub
+    rotation (dofs: deflection and slope of nodes 1..elements)."""
     plant = ModalLink()
-    length, ei, c = plant.link_length, plant.flexural_rigidity, plant.link_stiffness
+    length, ei = plant.link_length, plant.flexural_rigidity
     le, rho = length / elements, MB / length
     k = (ei / le**3) * np.array(
         [
@@ -118,14 +119,22 @@ def _finite_elements(mass_ratio, elements=40):
         kk[sl, sl] += k
         mm[sl, sl] += m
     mm[-2, -2] += mass_ratio * plant.nominal_tip_mass
-    kk, mm = kk[2:, 2:], mm[2:, 2:]  # clamped: no root deflection or slope
-    lam, vec = scipy.linalg.eigh(kk, mm)  # mass-normalised: vec.T mm vec = I
     rigid = np.zeros(size - 2)
-    rigid[0::2] = le * np.arange(1, elements + 1)  # deflection of a unit hub rotation
+    rigid[0::2] = le * np.arange(1, elements + 1)
     rigid[1::2] = 1.0
+    return kk[2:, 2:], mm[2:, 2:], rigid  # clamped: no root deflection or slope
+
+
+def _finite_elements(mass_ratio):
+    """The finite-element model's frequencies (rad/s), tip participations and root-torque
+    gains, from its mass-normalised modes."""
+    plant = ModalLink()
+    kk, mm, rigid = _fe_matrices(mass_ratio)
+    lam, vec = scipy.linalg.eigh(kk, mm)  # vec.T mm vec = I
     gamma = rigid @ mm @ vec
     tip = vec[-2]
-    return np.sqrt(lam), gamma * tip / length, lam * gamma * length / (tip * c)
+    length = plant.link_length
+    return np.sqrt(lam), gamma * tip / length, lam * gamma * length / (tip * plant.link_stiffness)
 
 
 @pytest.mark.parametrize("ratio", [0.1, 1.0, 18.0])
@@ -137,6 +146,73 @@ def test_finite_element_model_agrees_on_the_first_two_modes(ratio):
     np.testing.assert_allclose(row["root_torque_gain"], g_fe[:2], rtol=1e-3)
     # the plant's table gives the same frequencies
     np.testing.assert_allclose(ModalLink(modes=2).omega(ratio), omega_fe[:2], rtol=1e-3)
+
+
+def _fe_motor_run(plant, mass_ratio, voltage, h, samples, every):
+    """The motor (friction: viscous only) driving the finite-element beam, the voltage held over
+    each step h, integrated exactly (matrix exponential): the tip angle and the gauge's
+    reconstruction thm/n - coup/c every ``every`` steps, coup = n k V - n^2 v thh' - J n^2 thh''
+    (the hub's balance)."""
+    kk, mm, rigid = _fe_matrices(mass_ratio)
+    n, j, v, k = plant.gear_ratio, plant.motor_inertia, plant.viscous_friction, plant.motor_constant
+    size = len(rigid) + 1  # hub angle thh, then the beam's relative dofs
+    mass = np.zeros((size, size))
+    mass[0, 0] = j * n**2 + rigid @ mm @ rigid
+    mass[0, 1:] = mass[1:, 0] = mm @ rigid
+    mass[1:, 1:] = mm
+    stiff, damp = np.zeros((size, size)), np.zeros((size, size))
+    stiff[1:, 1:], damp[0, 0] = kk, n**2 * v
+    inv = np.linalg.inv(mass)
+    a = np.block([[np.zeros((size, size)), np.eye(size)], [-inv @ stiff, -inv @ damp]])
+    aug = np.zeros((2 * size + 1, 2 * size + 1))
+    aug[: 2 * size, : 2 * size] = a * h
+    aug[size : 2 * size, -1] = inv[:, 0] * n * k * h
+    step = scipy.linalg.expm(aug)
+    x, tip, gauge = np.zeros(2 * size), [], []
+    for i in range(samples * every):
+        x = step[: 2 * size, : 2 * size] @ x + step[: 2 * size, -1] * voltage[i]
+        if (i + 1) % every == 0:
+            q, qd = x[:size], x[size:]
+            acc = inv @ (np.eye(size)[0] * n * k * voltage[i] - stiff @ q - damp @ qd)
+            coup = n * k * voltage[i] - n**2 * v * qd[0] - j * n**2 * acc[0]
+            tip.append(q[0] + q[-2] / plant.link_length)
+            gauge.append(q[0] - coup / plant.link_stiffness)
+    return np.array(tip), np.array(gauge)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _driven(plant, voltage, mass_ratio, config):
+    """The plant driven by a voltage held over each substep: tip angle and measured tip angle
+    after every substep."""
+    h = config.ts / config.substeps
+
+    def step(s, v):
+        s = plant.substep(config, s, v, mass_ratio, 0.0, h)
+        return s, (plant.tip_angle(s), plant.measure(s).tip_angle)
+
+    return jax.lax.scan(step, plant.init(), voltage)[1]
+
+
+def test_motor_driven_link_agrees_with_a_finite_element_simulation():
+    """0.5 sin(60 t) V for 0.5 s (60 rad/s, near mode 2) at tip mass m0, friction off except
+    the viscous term: the tip angle and the strain gauge's reconstruction of it agree with the
+    finite-element model, closer with more modes. The gauge overstates the tip by ~50 %."""
+    cfg = fj.SimConfig(substeps=50, friction="off")
+    h, every, samples = cfg.ts / cfg.substeps, cfg.substeps, 500
+    voltage = 0.5 * np.sin(60.0 * h * np.arange(samples * every))
+    tip_fe, gauge_fe = _fe_motor_run(ModalLink(), 1.0, voltage, h, samples, every)
+    assert np.max(np.abs(gauge_fe)) > 1.4 * np.max(np.abs(tip_fe))
+    errors = []
+    for modes in (2, 4):
+        tip, gauge = (
+            np.asarray(a)[every - 1 :: every]
+            for a in _driven(ModalLink(modes=modes, coulomb_friction=0.0), voltage, 1.0, cfg)
+        )
+        pairs = ((tip, tip_fe), (gauge, gauge_fe))
+        errors.append([np.max(np.abs(a - b)) / np.max(np.abs(b)) for a, b in pairs])
+    (_, gauge2), (tip4, gauge4) = errors
+    assert tip4 < 2e-4 and gauge4 < 3e-3
+    assert gauge2 < 0.03 and gauge4 < gauge2 / 3
 
 
 def test_table_agrees_with_root_finding():
@@ -182,6 +258,14 @@ def test_one_mode_massless_limit_is_the_article_plant(scenario):
     assert rel[0] / rel[1] == pytest.approx(100.0, rel=0.05)
     assert rel[2] < 1e-6 and rel[2] < rel[1] / 100
     assert rel[0] > 1e-7  # the beam's mass does change the result
+
+
+def test_one_mode_massless_limit_with_the_ideal_inner_loop_is_the_article_plant():
+    cfg = fj.SimConfig(substeps=2, inner_loop="ideal")
+    ref = float(fj.simulate("adrc", None, SHORT, 1.0, config=cfg).metrics.iae)
+    plant = ModalLink(beam_mass=1e-9, modes=1)
+    res = fj.simulate("adrc", None, SHORT, 1.0, plant=plant, config=cfg).metrics
+    assert float(res.iae) == pytest.approx(ref, rel=1e-7)
 
 
 def test_coupling_torque_and_tip_angle_of_the_massless_link_are_the_article_ones():
