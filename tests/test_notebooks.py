@@ -12,6 +12,7 @@ EXPECTED = (
     "02_gradient_tuning.ipynb",
     "03_robustness_sweeps.ipynb",
     "04_realism.ipynb",
+    "05_modal_link.ipynb",
 )
 
 
