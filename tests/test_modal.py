@@ -310,7 +310,8 @@ def _free_run(plant, ratio, seconds, config, disturbance=0.0):
 
 def test_energy_is_conserved_without_friction_damping_and_voltage():
     """Three modes (two integrated exactly), tip mass 0.1 m0, 15 s at S = 200: constant to 1e-3.
-    (The article's own update drifts by O(h): 0.5 % at S = 50 here, as on the article's plant.)"""
+    (The article's update is not symplectic: the energy drifts by O(h), 0.2 % at S = 50 from this
+    state, as on the massless one-mode link.)"""
     plant = ModalLink(modes=3, viscous_friction=0.0, coulomb_friction=0.0)
     cfg = fj.SimConfig(substeps=200, friction="off")
     e0, energy, _ = _free_run(plant, 0.1, 15.0, cfg)
