@@ -39,6 +39,7 @@ SUBCOMMAND_MODULES = (
     "flexarm_jax.tune_cli",
     "flexarm_jax.stress_cli",
     "flexarm_jax.margins_cli",
+    "flexarm_jax.modes_cli",
 )
 
 
