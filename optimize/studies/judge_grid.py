@@ -49,8 +49,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     use_all_cores()
 
-    from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning.config import ConfigError, load_config
     from flexarm_jax.tuning.grid import (
         box_bound,
         box_markdown,
@@ -60,6 +58,9 @@ def main(argv=None) -> int:
         knife_edge_markdown,
     )
     from flexarm_jax.tuning.optimum import write_page
+
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.tuning.config import ConfigError, load_config
     from flexarm_jax.tuning.pipeline import Context
 
     try:

@@ -32,15 +32,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     use_all_cores()
 
-    from flexarm_jax.io import write_json_atomic
-    from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning.config import ConfigError, load_config
     from flexarm_jax.tuning.optimum import (
         OptimumSettings,
         judge_optimum,
         optimum_markdown,
         write_page,
     )
+
+    from flexarm_jax.io import write_json_atomic
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.tuning.config import ConfigError, load_config
     from flexarm_jax.tuning.provenance import provenance
 
     over = {"targets": args.target} if args.target else {}
