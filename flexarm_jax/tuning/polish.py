@@ -10,13 +10,14 @@ Per step and candidate k:
    trajectory). Averaging over the copies gives a per-run loss L_r and gradient g_r.
 2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
    with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
-   ``temperature_end`` (early steps lower every bad run, late steps the worst one); and the
-   LP step below, which handles a worst run that switches.
+   ``temperature_end`` (early steps lower every bad run, late steps the worst one), fed to
+   Adam (`optax.adam`, one state per candidate: its momentum and scaling over the steps give
+   the direction); and the LP step below, which handles a worst run that switches.
 3. Line search on the exact objective: for ``trials`` step lengths rho = radius x 2^(1-j), the
    step that minimises the linearised worst case max_r L_r + g_r . step in the trust region
-   |step_i| <= rho (a small LP over the per-run gradients), and the step of length rho along
-   the log-sum-exp direction; all candidates and trials scored as one batch by the margin
-   score (exact laws, raced). The best trial is accepted if it beats the current score
+   |step_i| <= rho (a small LP over the per-run gradients), and the Adam step scaled to
+   length rho (max norm); all candidates and trials scored as one batch by the objective
+   (exact laws, raced). The best trial is accepted if it beats the current score
    (radius: 1.5 x its length), otherwise the candidate stays and its radius shrinks (x
    ``shrink``); a candidate whose radius falls under ``min_radius`` has converged and the
    next start of the queue takes its place.
@@ -37,6 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from ..sharding import batch_jit, mesh_size, round_up
 from ..simulate import run_closed_loop
@@ -159,6 +161,35 @@ def minimax_lp_step(losses, grads, theta, radius, lower, upper):
     return steps
 
 
+# The direction of the gradient trials: Adam's update of the log-sum-exp gradient (its size
+# is the trust radius's, so the learning rate only scales what is normalised away).
+ADAM = optax.adam(1.0)
+
+
+def adam_init(theta) -> dict:
+    """A fresh Adam state (JSON-able) for each row of ``theta`` (K, d)."""
+    st = jax.vmap(ADAM.init)(jnp.asarray(theta, jnp.float64))
+    return {k: np.asarray(v).tolist() for k, v in st[0]._asdict().items()}
+
+
+def adam_directions(adam: dict, rows, grads):
+    """Adam's update for the candidates ``rows`` given their gradients (n, d), scaled to
+    max norm 1; updates their rows of ``adam`` in place."""
+    state = optax.ScaleByAdamState(
+        *(jnp.asarray(np.asarray(adam[k])[rows]) for k in ("count", "mu", "nu"))
+    )
+    updates, new = jax.vmap(lambda g, s: ADAM.update(g, (s, optax.EmptyState())))(
+        jnp.asarray(grads), state
+    )
+    for k, v in new[0]._asdict().items():
+        arr = np.asarray(adam[k])
+        arr[rows] = np.asarray(v)
+        adam[k] = arr.tolist()
+    u = np.asarray(updates, float)
+    norm = np.max(np.abs(u), axis=-1, keepdims=True)
+    return u / np.where(norm > 0, norm, 1.0)
+
+
 @dataclasses.dataclass
 class PolishState:
     """Candidates being polished: theta (K, d), margin score (K,), step radius (K,), and the
@@ -171,6 +202,11 @@ class PolishState:
     history: list = dataclasses.field(default_factory=list)  # per step: best score, runs
     queue: list = dataclasses.field(default_factory=list)
     converged: list = dataclasses.field(default_factory=list)  # (score, theta) of finished ones
+    adam: dict = dataclasses.field(default_factory=dict)  # per candidate: count, mu, nu
+
+    def __post_init__(self):
+        if not self.adam:
+            self.adam = adam_init(self.theta)
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
@@ -185,6 +221,7 @@ class PolishState:
             history=list(d["history"]),
             queue=[list(q) for q in d["queue"]],
             converged=[list(c) for c in d["converged"]],
+            adam=dict(d["adam"]),
         )
 
     def active(self, cfg: PolishSettings) -> bool:
@@ -198,7 +235,10 @@ def init_polish(thetas, scores, cfg: PolishSettings) -> PolishState:
     k = cfg.starts
     queue = [[float(v), t.tolist()] for v, t in zip(scores[k:], thetas[k:], strict=True)]
     return PolishState(
-        thetas[:k].copy(), scores[:k].copy(), np.full(min(k, len(scores)), cfg.radius), queue=queue
+        thetas[:k].copy(),
+        scores[:k].copy(),
+        np.full(min(k, len(scores)), cfg.radius),
+        queue=queue,
     )
 
 
@@ -223,6 +263,11 @@ def restart_converged(state: PolishState, cfg: PolishSettings):
         state.converged.append([float(state.score[k]), state.theta[k].tolist()])
         score, theta = state.queue.pop(0)
         state.theta[k], state.score[k], state.radius[k] = theta, score, cfg.radius
+        fresh = adam_init(np.zeros((1, state.theta.shape[1])))
+        for key, value in fresh.items():  # a new start: a new Adam state
+            rows = list(state.adam[key])
+            rows[k] = value[0]
+            state.adam[key] = rows
 
 
 def polish_step(
@@ -269,7 +314,8 @@ def polish_step(
     # log-sum-exp direction at the annealed temperature
     lengths = state.radius[active, None] * 2.0 ** (1 - np.arange(cfg.trials))[None, :]
     theta = state.theta[active]
-    lse, _ = minimax_direction(losses, grads, tau)
+    _, w = minimax_direction(losses, grads, tau)
+    lse = adam_directions(state.adam, active, np.einsum("kr,krd->kd", w, grads))
     steps = [
         minimax_lp_step(losses, grads, theta, lengths[:, j], space.log_lower, space.log_upper)
         for j in range(cfg.trials)
