@@ -1,12 +1,14 @@
 """How low can the judge go on a grid? (``make tune-grid``; `optimum` is the search.)
 
 `grid_check` grids the free log-gains around one gain set, every point run at the judge's
-first substep count (float64, exact laws). The judged score is the worse over the judge's
-substep counts, so the grid's lowest score at that count bounds from below every grid
-point's judged score: nothing on the grid can be judged lower. `box_bound` grids the whole
-tuning box by branch and bound (`_grid_minimum`), then the best basins finer; `knife_edge`
-checks how given gain sets fare when the model or the plant moves a little. The page is
-``docs/tuning_grid.md`` (`optimize/judge_grid.py`).
+first substep count (float64, exact laws; docs/benchmark.md#the-judge). The judged score is
+the worse over the judge's substep counts, so the grid's lowest score at that count bounds
+from below every grid point's judged score: nothing on the grid can be judged lower.
+`box_bound` grids the whole tuning box by branch and bound (`grid_minimum`), then the best
+basins finer; `knife_edge` checks how given gain sets fare when the model or the plant moves
+a little. Every function reads a `flexarm_jax.tuning.Run` (the benchmark runs, the settings,
+the devices). The page is ``docs/tuning_grid.md`` (`judge_grid.py`); what it shows:
+docs/tuning.md#how-low-can-the-judge-go-make-tune-optimum.
 """
 
 from __future__ import annotations
@@ -16,24 +18,22 @@ import time
 
 import numpy as np
 
-from .evaluate import (
+from flexarm_jax.tuning import Budget, Model, Run, evaluate, worst_score
+from flexarm_jax.tuning.evaluate import (
     DIVERGED_PENALTY,
     SCORE_METRICS,
-    Budget,
-    Model,
     distinct_best,
-    evaluate,
-    jittered_cases,
     worst_parts,
-    worst_score,
 )
-from .judge import gain_sensitivity, judge
-from .margin import MarginObjective
-from .screen import hard_cases
-from .targets import target_label
+from flexarm_jax.tuning.judge import gain_sensitivity
+from flexarm_jax.tuning.screen import first_round_cases
+from flexarm_jax.tuning.targets import target_label
+
+MAX_GRID = 10**6  # points of a grid around a gain set at most
+MAX_BOX = 10**7  # points of the whole-box grid at most
 
 
-def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, finalists=5):
+def grid_check(run: Run, center, *, points: int, half_width: float, levels: int = 2, finalists=5):
     """Grids of ``points`` per free log-gain, ``half_width`` (log units) either side of
     ``center`` (clipped to the box), each next level one step of the previous wide around its
     best judged point. Per level: the grid's lowest worst IAE at the judge's first substep
@@ -44,13 +44,13 @@ def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, 
             f"grid needs points >= 2, levels >= 1 and half_width > 0; "
             f"got {points}, {levels}, {half_width}"
         )
-    space, cfg = ctx.space, ctx.config.judge
-    if points**space.dim > 10**6:
+    space, cfg = run.space, run.config.judge
+    if points**space.dim > MAX_GRID:
         raise ValueError(
-            f"a grid of {points}^{space.dim} = {points**space.dim} points is over 10^6; "
+            f"a grid of {points}^{space.dim} = {points**space.dim} points is over {MAX_GRID}; "
             "use fewer points"
         )
-    model = Model(substeps=cfg.substeps[0], x64=True, vmax=ctx.kw["vmax"])
+    model = Model(substeps=cfg.substeps[0], x64=True, vmax=run.kw["vmax"])
     c, hw, out = space.clip(np.asarray(center, float)), float(half_width), []
     for level in range(levels):
         ax = np.linspace(-hw, hw, points)
@@ -60,17 +60,17 @@ def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, 
         m = evaluate(
             space,
             grid,
-            ctx.cases,
+            run.cases,
             model,
-            duration=ctx.kw["duration"],
-            mesh=ctx.kw["mesh"],
+            duration=run.kw["duration"],
+            mesh=run.kw["mesh"],
             budget=budget,
             stage="grid",
             metrics=SCORE_METRICS,
         )
         s = worst_score(m)
         best = np.argsort(s, kind="stable")[:finalists]
-        judged = judge(space, grid[best], ctx.cases, cfg, budget=budget, **ctx.kw)
+        judged = run.judge(grid[best], budget)
         pick = min(judged, key=lambda j: j["score"])
         out.append(
             {
@@ -92,8 +92,8 @@ def grid_check(ctx, center, *, points: int, half_width: float, levels: int = 2, 
     return out
 
 
-def _grid_minimum(
-    ctx,
+def grid_minimum(
+    run: Run,
     grid,
     model,
     budget,
@@ -106,25 +106,26 @@ def _grid_minimum(
     log=None,
 ):
     """Branch and bound over the gain sets ``grid`` (theta rows): every one first runs the
-    varying-mass run alone (``first``: other benchmark cases instead), whose worst IAE
-    bounds its worst over all runs from below; then, in increasing order of that bound, the
+    varying-mass run alone (without one: the tracking runs at the extreme mass ratios;
+    ``first``: other benchmark cases instead), whose worst IAE bounds its worst over all runs
+    from below; then, in increasing order of that bound, the
     other benchmark runs, ``chunk`` points per call, while the bound is at most ``ratio``
     times the lowest worst IAE found or at most ``keep``. Returns (lower bound per point,
     worst IAE per point (inf where not run in full), how many were run in full). Every point
     whose worst IAE is at most that threshold was run in full: the minimum is the grid's
     exact one, and so is the set of points at most ``keep`` or ``ratio`` x the minimum."""
-    first = first or hard_cases(ctx.cases, "varying-mass")[:1]
-    rest = tuple(c for c in ctx.cases if c not in first)
-    kw = {"duration": ctx.kw["duration"], "mesh": ctx.kw["mesh"], "metrics": SCORE_METRICS}
+    first = tuple(first or first_round_cases(run.cases))
+    rest = tuple(c for c in run.cases if c not in first)
+    kw = {"duration": run.kw["duration"], "mesh": run.kw["mesh"], "metrics": SCORE_METRICS}
     kw |= {"budget": budget, "stage": "box"}
     t0, w1, d1 = time.perf_counter(), np.empty(len(grid)), np.zeros(len(grid), bool)
     for i in range(0, len(grid), batch):
-        m = evaluate(ctx.space, grid[i : i + batch], first, model, **kw)
+        m = evaluate(run.space, grid[i : i + batch], first, model, **kw)
         w1[i : i + batch], d1[i : i + batch] = worst_parts(m)
         if log:
             n = min(i + batch, len(grid))
             log(
-                f"[{ctx.target}] box grid: {n}/{len(grid)} points, {time.perf_counter() - t0:.0f} s"
+                f"[{run.target}] box grid: {n}/{len(grid)} points, {time.perf_counter() - t0:.0f} s"
             )
     lower = w1 + DIVERGED_PENALTY * d1
     order = np.argsort(lower, kind="stable")
@@ -132,7 +133,7 @@ def _grid_minimum(
     while done < len(order) and lower[order[done]] <= max(ratio * best, keep):
         idx = order[done : done + chunk]
         if rest:
-            w2, d2 = worst_parts(evaluate(ctx.space, grid[idx], rest, model, **kw))
+            w2, d2 = worst_parts(evaluate(run.space, grid[idx], rest, model, **kw))
             worst[idx] = np.maximum(w1[idx], w2) + DIVERGED_PENALTY * (d1[idx] | d2)
         else:
             worst[idx] = lower[idx]
@@ -141,7 +142,7 @@ def _grid_minimum(
 
 
 def box_bound(
-    ctx,
+    run: Run,
     *,
     points: int,
     below=None,
@@ -152,20 +153,20 @@ def box_bound(
     log=print,
 ) -> dict:
     """The lowest worst IAE over the whole log-gain box, on grids at the judge's first
-    substep count (float64, exact laws; `_grid_minimum`, exact on each grid): first
+    substep count (float64, exact laws; `grid_minimum`, exact on each grid): first
     ``points`` per free gain over the box; then, around each of the ``basins`` best grid
     points at least two steps apart whose worst IAE is within ``basin_ratio`` of the lowest,
     ``basin_points`` per gain one box step either side. Counts the distinct points at most
     ``below`` (exactly: every point of every grid that could be was run in full); judges in
     full (grid included) the lowest point of every grid and the ``judged`` lowest of those
     at most ``below``, and counts how many of those pass the judge."""
-    space, cfg = ctx.space, ctx.config.judge
-    if points < 2 or points**space.dim > 10**7 or basin_points < 2:
+    space, cfg = run.space, run.config.judge
+    if points < 2 or points**space.dim > MAX_BOX or basin_points < 2:
         raise ValueError(
-            "box grid needs points >= 2 with points^dim <= 10^7, and basin points >= 2; "
+            f"box grid needs points >= 2 with points^dim <= {MAX_BOX}, and basin points >= 2; "
             f"got {points} and {basin_points}"
         )
-    model = Model(substeps=cfg.substeps[0], x64=True, vmax=ctx.kw["vmax"])
+    model = Model(substeps=cfg.substeps[0], x64=True, vmax=run.kw["vmax"])
     axes = [
         np.linspace(lo, hi, points) for lo, hi in zip(space.log_lower, space.log_upper, strict=True)
     ]
@@ -174,7 +175,7 @@ def box_bound(
     budget, t0 = Budget(), time.perf_counter()
     limit = -np.inf if below is None else below
     kw = {"keep": limit, "ratio": basin_ratio}
-    lower, worst, done = _grid_minimum(ctx, grid, model, budget, log=log, **kw)
+    lower, worst, done = grid_minimum(run, grid, model, budget, log=log, **kw)
     box_min = float(worst.min())
     close = np.nonzero(worst <= basin_ratio * box_min)[0]  # all of them were run in full
     centres = close[distinct_best(grid[close] / step, worst[close], basins, 2.0)]
@@ -193,7 +194,7 @@ def box_bound(
         ax = [np.linspace(-h, h, basin_points) for h in step]
         local = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, space.dim)
         local = np.unique(space.clip(grid[c] + local), axis=0)
-        _, w, d = _grid_minimum(ctx, local, model, budget, keep=limit)
+        _, w, d = grid_minimum(run, local, model, budget, keep=limit)
         record(local, w)
         k = int(np.argmin(w))
         lowest_of.append((float(w[k]), local[k]))
@@ -206,14 +207,14 @@ def box_bound(
                 "lowest": float(w[k]),
             }
         )
-        log(f"[{ctx.target}] basin {len(basin_rows)}: {worst[c]:.5g} -> {w[k]:.5g}")
+        log(f"[{run.target}] basin {len(basin_rows)}: {worst[c]:.5g} -> {w[k]:.5g}")
     under = sorted((v for v in seen.values() if v[0] <= limit), key=lambda v: v[0])
     lowest = min(f[0] for f in lowest_of)
     # each grid's lowest, then the ``judged`` lowest under ``below`` (each gain set once)
     chosen = {}
     for _, t in lowest_of + under[:judged]:
         chosen.setdefault(tuple(np.round(t, 9)), t)
-    res = judge(space, np.array(list(chosen.values())), ctx.cases, cfg, budget=budget, **ctx.kw)
+    res = run.judge(np.array(list(chosen.values())), budget)
     pick = min(res, key=lambda j: j["score"])
     good = sorted((j for j in res if j["passed"] and j["score"] <= limit), key=lambda j: j["score"])
     return {
@@ -221,6 +222,7 @@ def box_bound(
         "per_gain": points,
         "step": step.tolist(),
         "substeps": cfg.substeps[0],
+        "first": [c.label for c in first_round_cases(run.cases)],
         "passing_first": int(np.sum(lower < DIVERGED_PENALTY)),
         "fully_run": int(done),
         "box_lowest": box_min,
@@ -244,7 +246,7 @@ def box_bound(
     }
 
 
-def knife_edge(ctx, thetas, *, copy_seeds: int = 6, gain_error: float = 0.003) -> list[dict]:
+def knife_edge(run: Run, thetas, *, copy_seeds: int = 6, gain_error: float = 0.003) -> list[dict]:
     """How gain sets (theta rows) that pass the judge fare when the model or the plant moves a
     little. Per gain set, whether the benchmark diverges: in float32 at the judge's first
     substep count, in float64 at S = 20 and S = 10, and as the margin score runs it (float32
@@ -254,48 +256,37 @@ def knife_edge(ctx, thetas, *, copy_seeds: int = 6, gain_error: float = 0.003) -
     margin score passes it (no diverged run: the tuner could rank it); and
     the fraction of gain sets whose free log-gains are off by N(0, ``gain_error``^2) that fail
     the judge (`judge.gain_sensitivity`, without the grid)."""
-    cfg, kw0 = ctx.config, ctx.kw
+    cfg, kw0, space = run.config, run.kw, run.space
     thetas = np.atleast_2d(np.asarray(thetas, float))
     first = cfg.judge.substeps[0]
     kw = {"duration": kw0["duration"], "mesh": kw0["mesh"], "metrics": SCORE_METRICS}
     out = [{"theta": list(map(float, t)), "models": {}} for t in thetas]
     variants = ((first, False), (20, True), (10, True), (cfg.margin.substeps, False))
     for s, x64 in dict.fromkeys(variants):  # each model once
-        m = evaluate(
-            ctx.space, thetas, ctx.cases, Model(substeps=s, x64=x64, vmax=kw0["vmax"]), **kw
-        )
+        m = evaluate(space, thetas, run.cases, Model(substeps=s, x64=x64, vmax=kw0["vmax"]), **kw)
         for o, d in zip(out, m.diverged.any(axis=1), strict=True):
             o["models"][f"S = {s}, {'float64' if x64 else 'float32'}"] = bool(d)
-    mc = cfg.margin
-    # the copies the margin score of run seed k meets (`MarginObjective`)
-    copies = sum(
-        (
-            jittered_cases(
-                ctx.cases,
-                mc.copies,
-                mc.spread,
-                k if mc.seed < 0 else mc.seed,
-                mc.gain_spread,
-                ctx.space.dim,
-            )
-            for k in range(copy_seeds)
-        ),
-        (),
-    )
-    m = evaluate(ctx.space, thetas, copies, Model(substeps=first, x64=True, vmax=kw0["vmax"]), **kw)
-    per_seed = m.diverged.reshape(len(thetas), copy_seeds, -1).any(axis=2)
-    # the margin score each of those run seeds gives them (the tuner's ranking, `margin.py`)
+    # the margin score of run seed k (its jittered copies follow the benchmark runs)
+    objectives = [
+        Run(cfg, run.target, k, mesh=kw0["mesh"], log=run.log).objective for k in range(copy_seeds)
+    ]
+    copies = sum((o.coarse[len(run.cases) :] for o in objectives), ())
+    per_seed = np.zeros((len(thetas), copy_seeds), bool)
+    if copies:
+        model = Model(substeps=first, x64=True, vmax=kw0["vmax"])
+        m = evaluate(space, thetas, copies, model, **kw)
+        per_seed = m.diverged.reshape(len(thetas), copy_seeds, -1).any(axis=2)
+    # the margin score each of those run seeds gives them (the tuner's ranking)
     margin_ok = np.zeros(len(thetas), int)
-    for k in range(copy_seeds):
-        score = MarginObjective(
-            ctx.space, ctx.cases, mc, judge_substeps=cfg.judge.substeps, seed=k, **kw0
-        )(thetas, Budget(), "knife-edge")
-        margin_ok += score < DIVERGED_PENALTY
+    for objective in objectives:
+        margin_ok += objective(thetas, Budget(), "knife-edge") < DIVERGED_PENALTY
     sens_cfg = dataclasses.replace(cfg.judge, sensitivity=(gain_error,))
     for i, o in enumerate(out):
         o["copy_seeds"], o["copy_seeds_diverged"] = copy_seeds, int(per_seed[i].sum())
         o["margin_passed_seeds"] = int(margin_ok[i])
-        (sens,) = gain_sensitivity(ctx.space, thetas[i], ctx.cases, sens_cfg, seed=0, **kw0)
+        (sens,) = gain_sensitivity(
+            space, thetas[i], run.cases, sens_cfg, run.rng("sensitivity"), **kw0
+        )  # the same draws for every gain set
         o["gain_error"], o["gain_error_failed"] = gain_error, sens["diverged_fraction"]
     return out
 
@@ -334,9 +325,9 @@ def box_markdown(target: str, r: dict) -> str:
     g = ", ".join(f"{k} = {v:.4g}" for k, v in r["gains"].items())
     rows = [
         f"**{target_label(target)}**: {r['per_gain']} points per free gain over the whole box "
-        f"(log steps {step}), {r['points']} points; {r['passing_first']} pass the varying-mass "
-        f"run at S = {r['substeps']}, {r['fully_run']} were run in full. Then each basin: "
-        f"log steps {bstep}.",
+        f"(log steps {step}), {r['points']} points; {r['passing_first']} pass the bounding "
+        f"run{'s' if len(r['first']) > 1 else ''} ({', '.join(r['first'])}) at S = "
+        f"{r['substeps']}, {r['fully_run']} were run in full. Then each basin: log steps {bstep}.",
         "",
         "| grid | centre | its worst IAE | points | run in full | lowest worst IAE (S = "
         f"{r['substeps']}) |",

@@ -1,13 +1,13 @@
 #!/usr/bin/env python
-"""`make tune-grid`: a full log-gain grid around the lowest judged gain set, per target, as a
-check of how low the judge can go there (`flexarm_jax.tuning.grid.grid_check`); writes
-docs/tuning_grid.md.
+"""`make tune-grid`: full log-gain grids around the lowest judged gain set, and optionally over
+the whole box, per target (`grid`); writes docs/tuning_grid.md.
 
 The centre is, per target, the lowest gain set `make tune-optimum` found (``--optimum``,
 default results/tune-optimum), else the tuner's pick (``--picks``), else the initial gains.
+Every grid point runs at the judge's first substep count (docs/benchmark.md#the-judge); what
+the page shows: docs/tuning.md#how-low-can-the-judge-go-make-tune-optimum.
 """
 
-import argparse
 import json
 import os
 import sys
@@ -29,29 +29,66 @@ def _centre(target, args):
     return None, "the initial gains"
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="judge_grid.py", description=__doc__.split("\n")[0])
+def parser():
+    from flexarm_jax.cli_common import Parser, add_devices_option, int_at_least, positive_float
+    from flexarm_jax.tuning.targets import target_names
+
+    p = Parser(prog="judge_grid.py", description=__doc__.split("\n")[0])
     p.add_argument("--config", default=None, metavar="FILE.toml", help="tuning settings")
-    p.add_argument("--target", action="append", default=None, help="only this target (pid)")
-    p.add_argument("--points", type=int, default=21, help="grid points per free gain (21)")
-    p.add_argument("--half-width", type=float, default=1.0, help="log units either side (1)")
-    p.add_argument("--levels", type=int, default=2, help="each one step of the last (2)")
+    p.add_argument("--target", action="append", default=None, choices=target_names(), help="(pid)")
+    p.add_argument(
+        "--points", type=int_at_least("--points", 2), default=21, help="per free gain (21)"
+    )
+    p.add_argument(
+        "--half-width",
+        type=positive_float("--half-width"),
+        default=1.0,
+        help="log units either side (1)",
+    )
+    p.add_argument(
+        "--levels", type=int_at_least("--levels", 1), default=2, help="each one step of the last"
+    )
     p.add_argument("--optimum", default="results/tune-optimum", help="optimum_<target>.json")
     p.add_argument("--picks", default="results/tune", help="folder of tuned_<target>.json")
-    p.add_argument("--box", type=int, default=0, help="also a grid over the whole box (0: no)")
-    p.add_argument("--basins", type=int, default=4, help="box grid: basins gridded finer (4)")
-    p.add_argument("--basin-points", type=int, default=11, help="per gain in a basin (11)")
+    p.add_argument(
+        "--box",
+        type=int_at_least("--box", 0),
+        default=0,
+        help="points per gain of a grid over the whole box (0: none)",
+    )
+    p.add_argument(
+        "--basins", type=int_at_least("--basins", 1), default=4, help="box: basins gridded finer"
+    )
+    p.add_argument(
+        "--basin-points",
+        type=int_at_least("--basin-points", 2),
+        default=11,
+        help="per gain in a basin (11)",
+    )
     p.add_argument("--below", type=float, default=None, help="box grid: count points <= this")
     p.add_argument(
-        "--knife-edge", type=int, default=16, help="box grid: the judged points <= below checked"
+        "--knife-edge",
+        type=int_at_least("--knife-edge", 0),
+        default=16,
+        help="box grid: the judged points <= below checked (16)",
     )
+    add_devices_option(p, "XLA CPU devices")
     p.add_argument("--doc", default="docs/tuning_grid.md")
-    args = p.parse_args(argv)
-    use_all_cores()
+    return p
 
-    from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.grid import (
+
+def main(argv=None) -> int:
+    from flexarm_jax.cli_common import CLIError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = parser().parse_args(argv)
+    except CLIError as exc:
+        print(f"judge_grid.py: error: {exc}", file=sys.stderr)
+        return 2
+    use_all_cores(args.devices)  # before JAX starts its backend
+
+    from grid import (
         box_bound,
         box_markdown,
         grid_check,
@@ -59,8 +96,11 @@ def main(argv=None) -> int:
         knife_edge,
         knife_edge_markdown,
     )
-    from flexarm_jax.tuning.optimum import write_page
-    from flexarm_jax.tuning.pipeline import Context
+    from optimum import write_page
+
+    from flexarm_jax.sharding import resolve_mesh
+    from flexarm_jax.tuning import ConfigError, Run, load_config
+    from flexarm_jax.tuning.judge import SENSITIVITY_SAMPLES
 
     try:
         config = load_config(args.config, {"targets": args.target or ["pid"]})
@@ -71,12 +111,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     parts = []
     for target in config.targets:
-        ctx = Context(config, target, 0, mesh, lambda s: None)
+        run = Run(config, target, 0, mesh=mesh, log=lambda s: None)
         gains, source = _centre(target, args)
-        centre = ctx.space.encode(gains)
+        centre = run.space.encode(gains)
         try:
             levels = grid_check(
-                ctx, centre, points=args.points, half_width=args.half_width, levels=args.levels
+                run, centre, points=args.points, half_width=args.half_width, levels=args.levels
             )
         except ValueError as exc:
             print(f"judge_grid.py: error: {exc}", file=sys.stderr)
@@ -88,12 +128,12 @@ def main(argv=None) -> int:
                 f"({r['wall_s']:.0f} s)",
                 flush=True,
             )
-        named = {k: v for k, v in ctx.space.gains_dict(centre).items() if k in ctx.space.free}
+        named = {k: v for k, v in run.space.gains_dict(centre).items() if k in run.space.free}
         parts += [f"Centre: {source}.", "", grid_markdown(target, named, levels), ""]
         if args.box:
             try:
                 box = box_bound(
-                    ctx,
+                    run,
                     points=args.box,
                     below=args.below,
                     basins=args.basins,
@@ -113,13 +153,13 @@ def main(argv=None) -> int:
                     with open(pick) as f:
                         tuned = json.load(f)
                     if "judge" in tuned:
-                        theta = ctx.space.encode(tuned["gains"])
+                        theta = run.space.encode(tuned["gains"])
                         sets.append({"score": tuned["judge"]["score"], "theta": theta, "pick": 1})
-                rows = knife_edge(ctx, [s["theta"] for s in sets])
+                rows = knife_edge(run, [s["theta"] for s in sets])
                 for r, s in zip(rows, sets, strict=True):
                     r["score"], r["label"] = s["score"], "the tuner's pick: " if "pick" in s else ""
                 spread = 100 * config.margin.spread
-                n = config.judge.sensitivity_samples
+                n = SENSITIVITY_SAMPLES
                 parts += [
                     f"How the {len(box['judged_below_sets'][: args.knife_edge])} lowest of them"
                     " fare when the model or the plant moves"
@@ -136,14 +176,15 @@ def main(argv=None) -> int:
                         f" The last row is the tuner's pick ({pick})." if "pick" in sets[-1] else ""
                     ),
                     "",
-                    knife_edge_markdown(ctx.space, rows),
+                    knife_edge_markdown(run.space, rows),
                     "",
                 ]
     body = [
         f"Every point of a grid of {args.points} values per free log-gain, {args.half_width:g}"
         " either side of the centre (clipped to the box), runs the benchmark at the judge's"
         " first substep count in float64 with the exact laws. The judged score is the worse"
-        " over the judge's substep counts (and fails on any divergence, the 64-ratio grid's"
+        " over the judge's substep counts (and fails on any divergence, the"
+        f" {config.judge.grid_points}-ratio grid's"
         " included), so the grid's lowest worst IAE there bounds every grid point's judged"
         " score from below. The best few are then judged in full. Each next level is a grid"
         " one step of the previous wide around its best judged point.",
@@ -152,8 +193,9 @@ def main(argv=None) -> int:
             [
                 "With `--box N`, a grid of N points per free log-gain spanning the whole"
                 " tuning box follows, searched by branch and bound (`grid.box_bound`):"
-                " every point runs the varying-mass run alone at the judge's first substep"
-                " count, whose IAE bounds its worst IAE from below, and the points get the"
+                " every point runs the varying-mass run alone (without one: the tracking runs"
+                " at the extreme mass ratios) at the judge's first substep count, whose IAE"
+                " bounds its worst IAE from below, and the points get the"
                 " other runs in increasing order of that bound while it is at most 1.5x the"
                 " lowest worst IAE found or at most `--below`. So the lowest, the points"
                 " within 1.5x of it and those at most `--below` are the grid's exact ones."
@@ -171,8 +213,7 @@ def main(argv=None) -> int:
         *parts,
     ]
     title = "A full grid around the lowest judged gains"
-    argv = argv if argv is not None else sys.argv[1:]
-    write_page(args.doc, "tune-grid", "optimize/judge_grid.py", argv, t0, title, body)
+    write_page(args.doc, "tune-grid", "optimize/studies/judge_grid.py", argv, t0, title, body)
     return 0
 
 

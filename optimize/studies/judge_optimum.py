@@ -1,14 +1,14 @@
 #!/usr/bin/env python
-"""`make tune-optimum`: CMA-ES directly on the SPEC 10 judge, per target, as a reference for
-how low the judge can go (`flexarm_jax.tuning.optimum`); writes docs/tuning_optimum.md.
+"""`make tune-optimum`: CMA-ES directly on the judge, per target, as a reference for how low
+the judge can go (`optimum`); writes docs/tuning_optimum.md.
 
 Start 0 polishes the tuner's pick (``--picks``, default results/tune from ``make tune``) under
-the judge; the other starts come from random points of the box. Each finished target is saved
-in ``--out`` (a rerun skips it if made with the same settings, given gains and code, see
-`flexarm_jax.tuning.run.provenance`; delete the folder to start over).
+the judge (docs/benchmark.md#the-judge); the other starts come from random points of the box.
+Each finished target is saved in ``--out`` (a rerun reuses it if it was made with the same
+settings, given gains and code; delete the folder to start over). What the page shows:
+docs/tuning.md#how-low-can-the-judge-go-make-tune-optimum.
 """
 
-import argparse
 import dataclasses
 import json
 import os
@@ -17,33 +17,54 @@ import time
 
 from flexarm_jax.host import use_all_cores
 
+STUDIES = os.path.dirname(os.path.abspath(__file__))
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="judge_optimum.py", description=__doc__.split("\n")[0])
+
+def parser():
+    from flexarm_jax.cli_common import Parser, add_devices_option, int_at_least, positive_float
+    from flexarm_jax.tuning.targets import target_names
+
+    p = Parser(prog="judge_optimum.py", description=__doc__.split("\n")[0])
     p.add_argument("--config", default=None, metavar="FILE.toml", help="tuning settings")
-    p.add_argument("--target", action="append", default=None, help="only this target")
-    p.add_argument("--starts", type=int, default=None, help="CMA-ES runs per target (3)")
-    p.add_argument("--generations", type=int, default=None, help="per start (120)")
-    p.add_argument("--popsize", type=int, default=None, help="(24)")
-    p.add_argument("--duration", type=float, default=None, help="scenario length, s")
+    p.add_argument(
+        "--target", action="append", default=None, choices=target_names(), help="only this one"
+    )
+    p.add_argument(
+        "--starts", type=int_at_least("--starts", 1), default=None, help="per target (3)"
+    )
+    p.add_argument(
+        "--generations", type=int_at_least("--generations", 1), default=None, help="(120)"
+    )
+    p.add_argument("--popsize", type=int_at_least("--popsize", 2), default=None, help="(24)")
+    p.add_argument(
+        "--duration", type=positive_float("--duration"), default=None, help="scenario length, s"
+    )
     p.add_argument("--picks", default="results/tune", help="folder of tuned_<target>.json")
     p.add_argument("--out", default="results/tune-optimum")
     p.add_argument("--doc", default="docs/tuning_optimum.md")
-    args = p.parse_args(argv)
-    use_all_cores()
+    add_devices_option(p, "XLA CPU devices")
+    return p
+
+
+def main(argv=None) -> int:
+    from flexarm_jax.cli_common import CLIError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = parser().parse_args(argv)
+    except CLIError as exc:
+        print(f"judge_optimum.py: error: {exc}", file=sys.stderr)
+        return 2
+    use_all_cores(args.devices)  # before JAX starts its backend
+
+    from optimum import OptimumSettings, judge_optimum, optimum_markdown, write_page
 
     from flexarm_jax.io import write_json_atomic
     from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning.config import ConfigError, load_config
-    from flexarm_jax.tuning.optimum import (
-        OptimumSettings,
-        judge_optimum,
-        optimum_markdown,
-        write_page,
-    )
-    from flexarm_jax.tuning.provenance import provenance
+    from flexarm_jax.tuning import ConfigError, load_config
+    from flexarm_jax.tuning.provenance import provenance, sources_hash
 
-    over = {"targets": args.target} if args.target else {}
+    over = {"targets": list(dict.fromkeys(args.target))} if args.target else {}
     if args.duration is not None:
         over["benchmark"] = {"duration": args.duration}
     try:
@@ -67,10 +88,11 @@ def main(argv=None) -> int:
         path = os.path.join(args.out, f"optimum_{target}.json")
         # what the result depends on: reused only if all of it is the same (as JSON reads back)
         made_with = {
-            "settings": {k: v for k, v in config.to_dict().items() if k != "targets"},
+            "settings": {k: v for k, v in config.to_dict().items() if k not in ("targets", "seed")},
             "optimum": dataclasses.asdict(settings),
             "given": None if x0 is None else [float(v) for v in x0],
             "provenance": provenance(),
+            "study_sources": sources_hash(STUDIES, ["optimum.py"]),
         }
         made_with = json.loads(json.dumps(made_with))
         res = None
@@ -93,12 +115,14 @@ def main(argv=None) -> int:
             res["made_with"] = made_with
             write_json_atomic(path, res)
         results.append(res)
+    substeps = " and S = ".join(map(str, config.judge.substeps))
     body = [
         f"CMA-ES (popsize {settings.popsize}, {settings.generations} generations per start)"
-        " run directly on the SPEC 10 judge score (float64, exact laws, the worse of S = 50"
-        f" and S = 100 on the benchmark runs); each start's {settings.finalists} best distinct"
-        " gain sets are then judged with the 64-ratio grid, and its result is the best that"
-        " passes. Start *given gains* polishes the tuner's pick"
+        " run directly on the judge's score (float64, exact laws, the worse of"
+        f" S = {substeps} on the benchmark runs); each start's own start and its best"
+        f" distinct visited gain sets, {settings.finalists} in all, are then judged with the"
+        f" {config.judge.grid_points}-ratio grid, and its result is the best judged of"
+        " them (never above its start). Start *given gains* polishes the tuner's pick"
         f" (`{args.picks}`) with a small step; the *random* starts begin anywhere in the box."
         " This is a reference, not a tuning method: it has no margin (its results sit on the"
         " knife edge the margin score keeps the tuner away from) and its evaluations are the"
@@ -110,8 +134,7 @@ def main(argv=None) -> int:
         "",
     ]
     title = "How low can the judge go?"
-    argv = argv if argv is not None else sys.argv[1:]
-    write_page(args.doc, "tune-optimum", "optimize/judge_optimum.py", argv, t0, title, body)
+    write_page(args.doc, "tune-optimum", "optimize/studies/judge_optimum.py", argv, t0, title, body)
     return 0
 
 

@@ -1,17 +1,18 @@
-"""How low can the judge go? CMA-ES directly on the SPEC 10 judge score, as a reference.
+"""How low can the judge go? CMA-ES directly on the judge's score, as a reference.
 
 Not a tuning method: every evaluation is the judge's own float64 runs (the benchmark at each
-of its substep counts, exact laws), far dearer than the margin score the tuner ranks by, and
-it has no margin (it ends on the knife edge the margin keeps away from). What it tells is how
-far a tuner's pick is from the best judged score that a long search on the judge itself
-finds, and whether an absolute target is reachable at all under this judge.
+of its substep counts, exact laws; docs/benchmark.md#the-judge), far dearer than the margin
+score the tuner ranks by, and it has no margin (it ends on the knife edge the margin keeps
+away from). What it tells is how far a tuner's pick is from the best judged score that a long
+search on the judge itself finds, and whether an absolute target is reachable at all under
+this judge (docs/tuning.md#how-low-can-the-judge-go-make-tune-optimum).
 
 Per target, ``starts`` CMA-ES runs (pycma, unit log-box coordinates, like the tuner's):
 start 0 from a given gain set (the tuner's pick, when there is one; else the controller's
-initial gains), the others from uniform random points of the box. Each ends with the best
-distinct gain sets it visited judged in full (the 64-ratio grid included); its result is the
-best that passes. `optimum_markdown` writes the table of ``docs/tuning_optimum.md``
-(``make tune-optimum``).
+initial gains), the others from uniform random points of the box. Each ends with its start
+and the best distinct gain sets it visited judged in full (the mass-ratio grid included), so
+its result is never judged above its start. `optimum_markdown` writes the table of
+``docs/tuning_optimum.md`` (``make tune-optimum``: `judge_optimum.py`).
 
 The exhaustive counterparts (grids around a gain set and over the whole box, and the
 knife-edge checks: ``make tune-grid``) are in `grid`.
@@ -24,15 +25,19 @@ import time
 
 import numpy as np
 
-from .evaluate import Budget, distinct_best
-from .judge import judge, judge_runs
-from .targets import target_label
+from flexarm_jax.tuning import Budget, Run
+from flexarm_jax.tuning.evaluate import distinct_best
+from flexarm_jax.tuning.judge import judge_runs
+from flexarm_jax.tuning.search import new_cma
+from flexarm_jax.tuning.targets import target_label
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimumSettings:
     """starts: CMA-ES runs per target; generations each; popsize; sigma0 (fraction of the
-    box); finalists: best distinct visited gain sets judged with the grid at the end."""
+    box) of the random starts, local_sigma0 of a given start; finalists: gain sets judged
+    with the grid at the end of a start (the start and the best distinct visited ones); seed:
+    of the random starts and of CMA-ES."""
 
     starts: int = 3
     generations: int = 120
@@ -53,44 +58,41 @@ class OptimumSettings:
                 raise ValueError(f"optimum {name} must be in (0, 1]; got {v!r}")
 
 
-def cma_on_judge(ctx, x0, sigma0, settings: OptimumSettings, seed, label, log=print) -> dict:
-    """One CMA-ES run on the judge score (no grid) from log-gains ``x0`` (evaluated first);
-    returns the best finalist under the full judge (passing ones first: a failed score
-    carries the penalty), with the run's evaluations, runs and wall time."""
-    import cma
-
-    space, cfg = ctx.space, ctx.config.judge
-    loop_cfg = dataclasses.replace(cfg, grid_points=0)
-    es = cma.CMAEvolutionStrategy(
-        space.to_unit(x0),
-        sigma0,
-        {"bounds": [0.0, 1.0], "popsize": settings.popsize, "seed": seed + 1, "verbose": -9},
-    )
-    es.inject([es.mean])  # x0 itself is in the first generation: never worse than the start
+def cma_on_judge(run: Run, x0, sigma0, settings: OptimumSettings, seed, label, log=print) -> dict:
+    """One CMA-ES run on the judge score (no grid) from theta ``x0`` (evaluated in the first
+    generation); then ``x0`` and the best distinct visited gain sets, ``settings.finalists``
+    in all, are judged in full and the best of them is returned (passing ones first: a
+    failed score carries the penalty), with the run's evaluations, runs and wall time."""
+    space = run.space
+    x0 = space.clip(np.asarray(x0, float))
+    es = new_cma(space, x0, sigma0, settings.popsize, seed + 1)
+    es.inject([es.mean])  # x0 itself is in the first generation
     budget, t0 = Budget(), time.perf_counter()
     thetas, scores = [], []
     for gen in range(settings.generations):
         xs = np.asarray(es.ask())
         batch = space.from_unit(xs)
-        judged = judge(space, batch, ctx.cases, loop_cfg, budget=budget, **ctx.kw)
-        f = [j["score"] for j in judged]
+        f = [j["score"] for j in run.judge(batch, budget, grid=False)]
         es.tell(list(xs), f)
         thetas += list(batch)
         scores += f
         if gen % 10 == 9 or gen == settings.generations - 1:
             log(
-                f"[{ctx.target}] {label}: generation {gen + 1}, best judged (no grid) "
+                f"[{run.target}] {label}: generation {gen + 1}, best judged (no grid) "
                 f"{min(scores):.5g}, {time.perf_counter() - t0:.0f} s"
             )
-    thetas, scores = np.array(thetas), np.array(scores)
-    pool = distinct_best(thetas, scores, settings.finalists)
-    final = judge(space, thetas[pool], ctx.cases, cfg, budget=budget, **ctx.kw)
+    # the start first (a score below every judged one, which are >= 0), then the best
+    # distinct visited ones
+    thetas = np.concatenate([x0[None], np.array(thetas)])
+    pool = distinct_best(thetas, np.array([-1.0, *scores]), settings.finalists)
+    final = run.judge(thetas[pool], budget)
     best = min(final, key=lambda j: j["score"])
     return {
         "start": label,
         "score": best["score"],
         "passed": best["passed"],
         "gains": best["gains"],
+        "start_score": final[0]["score"],
         "evaluations": len(scores),
         "runs": budget.total,
         "wall_s": time.perf_counter() - t0,
@@ -98,14 +100,13 @@ def cma_on_judge(ctx, x0, sigma0, settings: OptimumSettings, seed, label, log=pr
 
 
 def judge_optimum(config, target, settings: OptimumSettings, *, x0=None, mesh=None, log=print):
-    """``settings.starts`` CMA-ES runs on the judge for ``target`` (start 0 from log-gains
-    ``x0``, default the initial gains, with ``local_sigma0``; the others from random points
-    with ``sigma0``). Returns {"target", "starts": [per-start result], "best": the lowest}."""
-    from .pipeline import Context
-
-    ctx = Context(config, target, settings.seed, mesh, log)
+    """``settings.starts`` CMA-ES runs on the judge for ``target`` (start 0 from theta ``x0``,
+    default the initial gains, with ``local_sigma0``; the others from random points with
+    ``sigma0``). Returns {"target", "starts": [per-start result], "best": the lowest,
+    "given": ``x0`` judged in full (None without ``x0``)}."""
+    run = Run(config, target, settings.seed, mesh=mesh, log=log)
     rng = np.random.default_rng([settings.seed, 4242])
-    space = ctx.space
+    space = run.space
     out = []
     for i in range(settings.starts):
         if i == 0 and x0 is not None:
@@ -113,19 +114,14 @@ def judge_optimum(config, target, settings: OptimumSettings, *, x0=None, mesh=No
         elif i == 0:
             start, label, sigma = space.encode(), "initial gains", settings.sigma0
         else:
-            start, label, sigma = (
-                space.from_unit(rng.random(space.dim)),
-                f"random {i}",
-                settings.sigma0,
-            )
-        out.append(cma_on_judge(ctx, start, sigma, settings, settings.seed + 100 * i, label, log))
+            start, label = space.from_unit(rng.random(space.dim)), f"random {i}"
+            sigma = settings.sigma0
+        out.append(cma_on_judge(run, start, sigma, settings, settings.seed + 100 * i, label, log))
     best = min(out, key=lambda r: r["score"])
     res = {"target": target, "starts": out, "best": best, "given": None}
     if x0 is not None:  # the given gain set itself under the same judge
-        j = judge(
-            space, space.clip(x0)[None], ctx.cases, ctx.config.judge, budget=Budget(), **ctx.kw
-        )
-        res["given"] = {"score": j[0]["score"], "passed": j[0]["passed"], "gains": j[0]["gains"]}
+        (j,) = run.judge(space.clip(x0)[None], Budget())
+        res["given"] = {"score": j["score"], "passed": j["passed"], "gains": j["gains"]}
     return res
 
 
@@ -170,8 +166,8 @@ def optimum_markdown(results: list[dict]) -> str:
 
 def write_page(path, make_target: str, script: str, argv, t0: float, title: str, body: list):
     """Write the Markdown page of ``script`` (run as ``make_target`` with ``argv``, started at
-    ``perf_counter`` time ``t0``): its provenance header, ``title`` and the ``body`` lines."""
-    from ..io import write_text_atomic
+    ``perf_counter`` time ``t0``): its header, ``title`` and the ``body`` lines."""
+    from flexarm_jax.io import write_text_atomic
 
     cmd = f"python {script} " + " ".join(argv)
     text = [
