@@ -55,7 +55,9 @@ def test_random_search_screens_as_many_candidates_as_the_budget_allows(methods):
     assert r["budget"]["runs"]["screen"] == screen_runs(n, CONFIG.screen, run.cases)
     assert r["budget"]["runs"]["margin"] == margin
     thetas = sobol_candidates(run.space, n, stream(0, "random", 0))
-    kept, _ = screen(run.space, thetas, run.cases, CONFIG.screen, budget=Budget(), log=quiet, **run.kw)
+    kept, _ = screen(
+        run.space, thetas, run.cases, CONFIG.screen, budget=Budget(), log=quiet, **run.kw
+    )
     for j in r["pool"]:
         assert np.min(np.max(np.abs(kept - np.array(j["theta"])), axis=1)) == 0.0
 
