@@ -25,7 +25,30 @@ import shlex
 import sys
 import time
 
+import jax
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from baselines import BASELINES
+
+from flexarm_jax.cli_common import CLIError, Parser, add_devices_option, int_at_least
 from flexarm_jax.host import use_all_cores
+from flexarm_jax.io import savefig_atomic, write_json_atomic, write_text_atomic
+from flexarm_jax.sharding import resolve_mesh
+from flexarm_jax.tuning import ConfigError, load_config, tune
+from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
+from flexarm_jax.tuning.pipeline import continues_from
+from flexarm_jax.tuning.provenance import provenance, sources_hash
+from flexarm_jax.tuning.report import (
+    METHOD_LABELS,
+    gains_text,
+    plot_judged_vs_runs,
+    sensitivity_markdown,
+)
+from flexarm_jax.tuning.run import in_dependency_order, reusable
+from flexarm_jax.tuning.targets import target_label, target_names
 
 STUDIES = os.path.dirname(os.path.abspath(__file__))
 METHODS = ("gradient", "random", "cma")
@@ -40,8 +63,6 @@ def result_path(out_dir: str, method: str, target: str, seed: int) -> str:
 
 def study_sources() -> str:
     """Hash of the baselines' code (the tuner's own is in the result's provenance)."""
-    from flexarm_jax.tuning.provenance import sources_hash
-
     return sources_hash(STUDIES, ["baselines.py"])
 
 
@@ -49,8 +70,6 @@ def stored(config, path: str, given_runs: int | None = None):
     """(the result in ``path`` if made with ``config``'s settings by this code and, for a
     baseline (``given_runs``: the gradient pipeline's runs), given that many runs, else None;
     why a result there is not reused, or None)."""
-    from flexarm_jax.tuning.run import reusable
-
     if not os.path.exists(path):
         return None, None
     with open(path) as f:
@@ -69,23 +88,13 @@ def run_method(config, target, method, seed, *, total_runs=None, exact=None, mes
     boundary-layer target, its exact-sign target's result of this seed, or None) or a
     baseline given ``total_runs``."""
     if method == "gradient":
-        from flexarm_jax.tuning import tune
-
         return tune(config, target, seed=seed, mesh=mesh, log=log, exact=exact)
-    from baselines import BASELINES
-
     return BASELINES[method](config, target, seed, total_runs, mesh=mesh, log=log)
 
 
 def run_compare(config, out_dir: str, seeds, *, mesh=None, log=print) -> dict:
     """Every (target, seed, method) of ``config.targets`` x ``seeds`` not already in
     ``out_dir``; returns the current results there (`load_results`)."""
-    from flexarm_jax.io import write_json_atomic
-    from flexarm_jax.tuning.pipeline import continues_from
-    from flexarm_jax.tuning.provenance import provenance
-    from flexarm_jax.tuning.report import METHOD_LABELS
-    from flexarm_jax.tuning.run import in_dependency_order
-
     os.makedirs(out_dir, exist_ok=True)
     made_by, study = provenance(), study_sources()  # the code as it is now, before any work
     grads: dict = {}
@@ -130,8 +139,6 @@ def load_results(config, out_dir: str, seeds) -> dict:
     """{target: {method: [result per seed]}} of the current results in ``out_dir`` of
     ``seeds`` (every target found; made with ``config``'s settings by this code, a baseline
     beside the gradient result whose run count it was given)."""
-    from flexarm_jax.tuning.targets import target_names
-
     found = set()
     for name in os.listdir(out_dir) if os.path.isdir(out_dir) else ():
         m = RESULT.match(name)
@@ -158,15 +165,10 @@ def _scores(rs) -> list[float]:
 
 
 def _median(values) -> float:
-    import numpy as np
-
     return float(np.median(np.asarray(values, float)))
 
 
 def comparison_table(results: dict) -> str:
-    from flexarm_jax.tuning.report import METHOD_LABELS
-    from flexarm_jax.tuning.targets import target_label
-
     rows = [
         "| target | method | seeds | judged worst IAE: median [min, max] (rad s) | "
         "spread (max/min - 1) | passed | runs (median) | wall s (median) |",
@@ -194,9 +196,6 @@ def verdict_table(results: dict) -> str:
     """Per target: is the gradient pipeline's median judged score at most each baseline's,
     and is its spread over the seeds (max / min - 1) at most `SPREAD_GOAL`? A failed seed
     counts with its penalised score."""
-    from flexarm_jax.tuning.report import METHOD_LABELS
-    from flexarm_jax.tuning.targets import target_label
-
     rows = [
         f"| target | gradient median <= {METHOD_LABELS['random']} median | "
         f"<= {METHOD_LABELS['cma']} median | gradient spread <= {SPREAD_GOAL:.0%} |",
@@ -225,9 +224,6 @@ def verdict_table(results: dict) -> str:
 
 
 def gains_table(results: dict) -> str:
-    from flexarm_jax.tuning.report import gains_text
-    from flexarm_jax.tuning.targets import target_label
-
     rows = ["| target | seed | judged worst IAE | gains |", "|---|---|---|---|"]
     for target, by_method in results.items():
         for r in sorted(by_method.get("gradient", []), key=lambda r: r["seed"]):
@@ -240,9 +236,6 @@ def gains_table(results: dict) -> str:
 
 def sensitivity_compare_table(results: dict) -> str:
     """Per target, method and seed: the picked gains' sensitivity to gain errors."""
-    from flexarm_jax.tuning.report import METHOD_LABELS, sensitivity_markdown
-    from flexarm_jax.tuning.targets import target_label
-
     rows = [
         ([target_label(t), METHOD_LABELS[m], str(r["seed"]), f"{r['judge']['score']:.4g}"], r)
         for t, by_method in results.items()
@@ -262,15 +255,6 @@ def figure_path(md_path: str) -> str:
 
 def write_compare_docs(results: dict, md_path: str, command: str, config) -> list[str]:
     """The page and its figure from ``results`` (`load_results`); their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from flexarm_jax.io import savefig_atomic, write_text_atomic
-    from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
-    from flexarm_jax.tuning.report import plot_judged_vs_runs
-
     if not results:
         raise ValueError("no current results to write a page from")
     fig_path = figure_path(md_path)
@@ -342,9 +326,6 @@ def write_compare_docs(results: dict, md_path: str, command: str, config) -> lis
 
 # --------------------------------------------------------------------------- command line
 def parser():
-    from flexarm_jax.cli_common import Parser, add_devices_option, int_at_least
-    from flexarm_jax.tuning.targets import target_names
-
     p = Parser(prog="compare.py", description=__doc__.split("\n")[0])
     p.add_argument("--config", default=None, metavar="FILE.toml", help="settings to override")
     p.add_argument(
@@ -368,20 +349,13 @@ def parser():
 
 
 def main(argv=None) -> int:
-    from flexarm_jax.cli_common import CLIError
-
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args = parser().parse_args(argv)
     except CLIError as exc:
         print(f"compare.py: error: {exc}", file=sys.stderr)
         return 2
-    use_all_cores(args.devices)  # before JAX starts its backend
-    import jax
-
-    from flexarm_jax.sharding import resolve_mesh
-    from flexarm_jax.tuning import ConfigError, load_config
-
+    use_all_cores(args.devices)  # before JAX starts its backend (no import above starts it)
     over = {"targets": list(dict.fromkeys(args.target))} if args.target else {}
     try:
         config = load_config(args.config, over)
