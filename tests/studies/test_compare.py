@@ -195,8 +195,10 @@ def test_the_verdicts_and_the_table_follow_the_medians_and_the_spread():
             "cma": scored(0.5),
         },
         "adrc": {"gradient": scored(1.0, 2.0, 1.5), "random": scored(1.4), "cma": scored(1.6)},
+        "pid-dob": {"gradient": scored(0.5, 0.5), "random": scored(0.4, 0.6), "cma": []},
     }
-    pid, adrc = compare.verdict_table(results).splitlines()[2:]
+    pid, adrc, tie = compare.verdict_table(results).splitlines()[2:]
+    assert tie == "| PID+DOB | yes (0.5 vs 0.5) | - | yes (0.0%) |"  # at most: a tie passes
     assert pid.split("|")[2:5] == [" yes (1.05 vs 2) ", " **no** (1.05 vs 0.5) ", " yes (8.0%) "]
     assert adrc.split("|")[2:5] == [
         " **no** (1.5 vs 1.4) ",
