@@ -32,6 +32,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from baselines import BASELINES
+from flexarm_jax.tuning.report import (
+    METHOD_LABELS,
+    gains_text,
+    plot_judged_vs_runs,
+    sensitivity_markdown,
+)
 
 from flexarm_jax.cli_common import CLIError, Parser, add_devices_option, int_at_least
 from flexarm_jax.host import use_all_cores
@@ -41,12 +47,6 @@ from flexarm_jax.tuning import ConfigError, load_config, tune
 from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
 from flexarm_jax.tuning.pipeline import continues_from
 from flexarm_jax.tuning.provenance import provenance, sources_hash
-from flexarm_jax.tuning.report import (
-    METHOD_LABELS,
-    gains_text,
-    plot_judged_vs_runs,
-    sensitivity_markdown,
-)
 from flexarm_jax.tuning.run import in_dependency_order, reusable
 from flexarm_jax.tuning.targets import target_label, target_names
 
