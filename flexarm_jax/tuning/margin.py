@@ -52,12 +52,13 @@ class MarginObjective:
         """Runs of scoring ``n_sets`` gain sets with ``top`` (no threshold)."""
         return n_sets * len(self.coarse) + min(top, n_sets) * len(self.fine) * len(self.fine_models)
 
-    def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None):
+    def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None, groups=None):
         """Margin scores (P,). With ``threshold`` (scalar or (P,)), the float64 judge runs are
         simulated only for gain sets whose coarse score is below it (racing): the others keep
         their coarse score, a lower bound of their margin score that is already >= threshold,
         so they rank correctly against it. With ``top``, only the ``top`` best by coarse score
-        get the float64 runs (the others keep their lower bound)."""
+        get the float64 runs (the others keep their lower bound). ``groups``: not used (the
+        requirement objective's)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
         kw |= {"metrics": SCORE_METRICS}

@@ -126,9 +126,9 @@ class Run:
     def rng(self, name: str, call: int | None = None) -> np.random.Generator:
         return stream(self.seed, name, call)
 
-    def score(self, state: TuneState, thetas, stage: str, threshold=None, top=None):
-        """Margin scores of ``thetas``, recorded in ``state`` (runs and visited gain sets)."""
-        s = self.objective(thetas, state.budget, stage, threshold, top)
+    def score(self, state: TuneState, thetas, stage: str, threshold=None, top=None, groups=None):
+        """Objective scores of ``thetas``, recorded in ``state`` (runs and visited gain sets)."""
+        s = self.objective(thetas, state.budget, stage, threshold, top, groups)
         state.visited += [[float(v), list(map(float, t))] for v, t in zip(s, thetas, strict=True)]
         return s
 
@@ -215,8 +215,8 @@ def _polish(run: Run, state: TuneState, rng, key: str, cfg: PolishSettings, spac
         polish = init_polish(*state.best(cfg.starts + cfg.queue, spacing), cfg)
     if polish.active(cfg):
 
-        def objective(thetas, stage, threshold):
-            return run.score(state, thetas, stage, threshold=threshold)
+        def objective(thetas, stage, threshold, groups):
+            return run.score(state, thetas, stage, threshold=threshold, groups=groups)
 
         polish = polish_step(
             polish,

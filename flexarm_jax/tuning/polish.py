@@ -168,7 +168,7 @@ ADAM = optax.adam(1.0)
 
 def adam_init(theta) -> dict:
     """A fresh Adam state (JSON-able) for each row of ``theta`` (K, d)."""
-    st = jax.vmap(ADAM.init)(jnp.asarray(theta, jnp.float64))
+    st = jax.vmap(ADAM.init)(jnp.asarray(np.asarray(theta, float)))
     return {k: np.asarray(v).tolist() for k, v in st[0]._asdict().items()}
 
 
@@ -287,7 +287,8 @@ def polish_step(
 ) -> PolishState:
     """One step for every candidate that has not converged (in place); returns the state.
 
-    ``objective(thetas, stage, threshold)`` scores trials (raced against ``threshold``);
+    ``objective(thetas, stage, threshold, groups)`` scores trials (raced against
+    ``threshold``; ``groups``: each trial's candidate);
     ``weights`` (one per case) scale each run's loss and gradient, as in the margin score; the
     runs are counted as ``{stage}-gradient`` and ``{stage}-line-search``."""
     active = np.nonzero(state.radius >= cfg.min_radius)[0]
@@ -325,7 +326,8 @@ def polish_step(
     n_trials = trials.shape[1]
     trials = space.clip(trials.reshape(-1, space.dim))
     current = np.repeat(state.score[active], n_trials)
-    scores = objective(trials, f"{stage}-line-search", threshold=current)
+    groups = np.repeat(active, n_trials)
+    scores = objective(trials, f"{stage}-line-search", threshold=current, groups=groups)
     scores = scores.reshape(active.size, n_trials)
     for i, k in enumerate(active):
         j = int(np.argmin(scores[i]))

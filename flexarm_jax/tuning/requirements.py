@@ -10,9 +10,9 @@ sign patterns) must not make a benchmark run diverge.
 `RequirementObjective` is the score the search stages rank by when requirements are on: the
 nominal worst IAE if every case holds, else `INFEASIBLE` plus the violation (so every gain set
 that holds ranks before every one that does not: the requirements constrain, they are not
-added to what is minimised). The search holds the cases stretched by ``safety`` (10 % beyond
-the stated ones: loop gains in dB, stiffness errors); `deployability` checks the final pick in
-the judge's model on the stated cases and on the gain errors.
+added to what is minimised). The search holds every case with its ratios ``safety`` (10 %)
+inside the stated ones, and the gain errors ``safety`` beyond the stated size;
+`deployability` checks the final pick in the judge's model against the stated ratios.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ from .evaluate import (
     evaluate,
     evaluate_models,
     worst_parts,
-    worst_score,
 )
 
 IAE_RATIO = 3.0  # a case's worst IAE at most this x the nominal worst IAE
@@ -37,10 +36,11 @@ RMS_RATIO = 2.0  # its worst RMS voltage at most this x the nominal worst RMS vo
 INFEASIBLE = DIVERGED_PENALTY  # added to the violation of a gain set that breaks a case
 DIVERGED_CASE = 10.0  # violation of a case with a diverged run
 METRICS = ("iae", "diverged", "rms_voltage")
-# realism option of each item, in the order they are raced (the ones that fail most first)
+# realism option of each item; the cases are raced in this order (the ones that fail most
+# first: the screen's first round races the first two)
 OPTIONS = {
-    "stiffness": "stiffness_scale",
     "loop_delay": "loop_delay",
+    "stiffness": "stiffness_scale",
     "loop_gain": "loop_gain",
     "delay_samples": "delay_samples",
 }
@@ -50,13 +50,16 @@ LABELS = {
     "loop_gain": "loop gain x{:g} at u",
     "delay_samples": "computation delay {:g} sample(s)",
 }
+DELAYS = ("loop_delay", "delay_samples")  # in whole samples
 
 
 class Requirement(NamedTuple):
-    """One requirement case: an item of ``[requirements]`` at one value."""
+    """One requirement case: an item of ``[requirements]`` at one value; ``limit`` scales
+    its IAE and RMS ratios (below 1: a margin)."""
 
     item: str
     value: float
+    limit: float = 1.0
 
     @property
     def label(self) -> str:
@@ -64,47 +67,42 @@ class Requirement(NamedTuple):
 
     @property
     def realism(self) -> tuple:
-        value = int(self.value) if self.item in ("loop_delay", "delay_samples") else self.value
+        value = int(self.value) if self.item in DELAYS else self.value
         return ((OPTIONS[self.item], value),)
 
 
-def stretch(item: str, value: float, safety: float) -> float:
-    """A case ``safety`` beyond ``value``: loop gains in dB, stiffness errors in proportion;
-    delays (whole samples) as they are."""
-    if item == "loop_gain":
-        return float(value ** (1.0 + safety))
-    if item == "stiffness":
-        return float(1.0 + (value - 1.0) * (1.0 + safety))
-    return float(value)
-
-
 def requirement_cases(cfg, safety: float = 0.0) -> tuple[Requirement, ...]:
-    """The cases of a `config.RequirementsConfig`, stretched by ``safety``, in race order."""
-    return tuple(
-        Requirement(item, stretch(item, v, safety)) for item in OPTIONS for v in getattr(cfg, item)
-    )
-
-
-def violation(metrics, nominal_iae, nominal_rms) -> np.ndarray:
-    """(P,) how far each gain set is from holding a case (0: it holds) from the case's
-    metrics (P, R) and the nominal worst IAE and RMS voltage (P,)."""
-    worst, diverged = worst_parts(metrics)
-    rms = np.max(np.where(np.isfinite(metrics.rms_voltage), metrics.rms_voltage, np.inf), axis=-1)
-    tiny = np.finfo(float).tiny
-    iae_excess = np.maximum(worst / np.maximum(IAE_RATIO * nominal_iae, tiny) - 1.0, 0.0)
-    rms_excess = np.maximum(rms / np.maximum(RMS_RATIO * nominal_rms, tiny) - 1.0, 0.0)
-    return np.where(diverged, DIVERGED_CASE, 0.0) + np.minimum(iae_excess + rms_excess, 1e3)
+    """The cases of a `config.RequirementsConfig` in race order, their ratios held with a
+    margin: at most ``1 / (1 + safety)`` of the stated ones."""
+    limit = 1.0 / (1.0 + safety)
+    return tuple(Requirement(item, float(v), limit) for item in OPTIONS for v in getattr(cfg, item))
 
 
 def worst_rms(metrics) -> np.ndarray:
     return np.max(np.where(np.isfinite(metrics.rms_voltage), metrics.rms_voltage, np.inf), axis=-1)
 
 
+def violation(metrics, nominal_iae, nominal_rms, limit: float = 1.0) -> np.ndarray:
+    """(P,) how far each gain set is from holding a case (0: it holds) from the case's
+    metrics (P, R) and the nominal worst IAE and RMS voltage (P,)."""
+    worst, diverged = worst_parts(metrics)
+    tiny = np.finfo(float).tiny
+    iae = worst / np.maximum(limit * IAE_RATIO * nominal_iae, tiny) - 1.0
+    rms = worst_rms(metrics) / np.maximum(limit * RMS_RATIO * nominal_rms, tiny) - 1.0
+    excess = np.maximum(iae, 0.0) + np.maximum(rms, 0.0)
+    return np.where(diverged, DIVERGED_CASE, 0.0) + np.minimum(excess, 1e3)
+
+
 class RequirementObjective:
-    """Callable thetas (P, dim) -> constrained scores (P,), counting runs in ``budget``: the
-    nominal worst IAE of a gain set that holds every (stretched) requirement case at S =
-    ``[margin] substeps`` (float32), never below its judged nominal score (float64 at the
-    judge's substep counts); `INFEASIBLE` + its violation otherwise."""
+    """Callable thetas (P, dim) -> constrained scores (P,), counting runs in ``budget``.
+
+    A gain set's score is its nominal worst IAE if it holds every requirement case (``safety``
+    beyond the stated ones), else `INFEASIBLE` + its violation. Two tiers, each raced case
+    after case over the gain sets still holding every case so far: at S = ``[margin]
+    substeps`` (float32), then, for those below the score to beat, the nominal runs in the
+    judge's model (float64 at its substep counts: the score is never below the judged one)
+    and the cases at the judge's first substep count (float32): near their limits the cases
+    depend on the substeps (a delayed loop rings more at S = 50 than at S = 10)."""
 
     def __init__(self, space, cases, config, *, vmax, duration, mesh):
         self.space, self.mesh, self.duration = space, mesh, duration
@@ -122,21 +120,41 @@ class RequirementObjective:
         )
         self.coarse_model = Model(substeps=config.margin.substeps, vmax=vmax)
         self.fine_models = [Model(substeps=s, x64=True, vmax=vmax) for s in config.judge.substeps]
+        self.fine_case_model = Model(substeps=config.judge.substeps[0], vmax=vmax)
 
     @property
     def runs_per_set(self) -> int:
-        return len(self.coarse) + len(self.fine) * len(self.fine_models)
+        return len(self.coarse) * 2 + len(self.fine) * len(self.fine_models) - len(self.fine)
 
     def stage_runs(self, n_sets: int, top: int = 0) -> int:
-        """Runs of fully scoring ``n_sets`` gain sets, the judge's runs for ``top`` of them."""
-        return n_sets * len(self.coarse) + min(top, n_sets) * len(self.fine) * len(self.fine_models)
+        """Runs of scoring ``n_sets`` gain sets through both tiers, ``top`` of them fine."""
+        fine = len(self.fine) * len(self.fine_models) + len(self.coarse) - len(self.fine)
+        return n_sets * len(self.coarse) + min(top, n_sets) * fine
+
+    def race(self, thetas, iae, rms, alive, model, budget: Budget, stage: str, cases=None):
+        """(P,) the violations of the gain sets ``alive`` (P,), raced over the cases (or
+        ``cases``, a list of case tuples) under ``model``, against their nominal worst IAE and
+        RMS voltage; 0 for every case they hold."""
+        broken = np.zeros(len(thetas))
+        alive = alive.copy()
+        kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
+        pairs = zip(self.requirements, cases or self.cases, strict=False)
+        for r, cs in pairs:
+            todo = np.nonzero(alive)[0]
+            if not todo.size:
+                break
+            m = evaluate(self.space, thetas[todo], cs, model, metrics=METRICS, **kw)
+            v = violation(m, iae[todo], rms[todo], r.limit)
+            broken[todo] += v
+            alive[todo] = v == 0.0
+        return broken
 
     def diverging(self, thetas, cases, model, budget: Budget, stage: str) -> np.ndarray:
-        """(P,) whether some requirement case makes one of ``cases`` diverge (a proof that the
-        gain set breaks it, whatever its other runs), raced case after case."""
+        """(P,) whether the first two requirement cases make one of ``cases`` (the screen's
+        first-round runs) diverge: a proof that the gain set breaks a case."""
         out = np.zeros(len(thetas), bool)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
-        for r in self.requirements:
+        for r in self.requirements[:2]:
             todo = np.nonzero(~out)[0]
             if not todo.size:
                 break
@@ -146,46 +164,51 @@ class RequirementObjective:
         return out
 
     def constrain(self, thetas, nominal, model, budget: Budget, stage: str, threshold=None):
-        """Constrained scores (P,) from the nominal metrics (P, R) under ``model``: the cases
-        raced one after the other over the gain sets still holding every case so far (a gain
-        set whose nominal score is not below ``threshold`` runs none: its nominal score is a
-        lower bound). Returns (scores, holds every case)."""
+        """Constrained scores (P,) from the nominal metrics (P, R) under ``model`` (the cases
+        raced under it; a gain set not below ``threshold`` runs none: its nominal score is a
+        lower bound). Returns (scores, whether each gain set raced every case and holds it)."""
         worst, diverged = worst_parts(nominal)
-        rms = worst_rms(nominal)
         score = worst + DIVERGED_PENALTY * diverged
         alive = ~diverged
         if threshold is not None:
             alive &= score < np.broadcast_to(threshold, score.shape)
-        broken = np.zeros(len(score))
-        kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
-        for cases in self.cases:
-            todo = np.nonzero(alive)[0]
-            if not todo.size:
-                break
-            m = evaluate(self.space, thetas[todo], cases, model, metrics=METRICS, **kw)
-            v = violation(m, worst[todo], rms[todo])
-            broken[todo] += v
-            alive[todo] = v == 0.0
-        holds = (broken == 0.0) & ~diverged
-        return np.where(broken > 0.0, INFEASIBLE + broken, score), holds
+        broken = self.race(thetas, worst, worst_rms(nominal), alive, model, budget, stage)
+        return np.where(broken > 0.0, INFEASIBLE + broken, score), alive & (broken == 0.0)
 
-    def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None):
-        """Constrained scores (P,), raced against ``threshold`` (the judge's runs only for gain
-        sets below it; with ``top``, only for the ``top`` best)."""
+    def __call__(self, thetas, budget: Budget, stage: str, threshold=None, top=None, groups=None):
+        """Constrained scores (P,), raced against ``threshold`` (the second tier only for gain
+        sets below it; with ``top``, only for the ``top`` best; with ``groups`` (P,), only for
+        the best of each group, the others scored as not below their threshold)."""
         thetas = np.atleast_2d(thetas)
         kw = {"duration": self.duration, "mesh": self.mesh, "budget": budget, "stage": stage}
         m = evaluate(self.space, thetas, self.fine, self.coarse_model, metrics=METRICS, **kw)
         score, holds = self.constrain(thetas, m, self.coarse_model, budget, stage, threshold)
         todo = np.nonzero(holds)[0]
-        if threshold is not None:
-            todo = todo[score[todo] < np.broadcast_to(threshold, score.shape)[todo]]
+        if groups is not None and threshold is not None:
+            groups = np.asarray(groups)
+            order = todo[np.lexsort((score[todo], groups[todo]))]  # by group, then score
+            best = order[np.r_[True, groups[order][1:] != groups[order][:-1]]]
+            rest = np.setdiff1d(todo, best)
+            score[rest] = np.maximum(score[rest], np.broadcast_to(threshold, score.shape)[rest])
+            todo = np.setdiff1d(todo, rest)
         if top is not None:
             todo = todo[np.argsort(score[todo], kind="stable")[:top]]
-        if todo.size and self.fine_models:
-            kw["metrics"] = ("iae", "diverged")
-            for m in evaluate_models(self.space, thetas[todo], self.fine, self.fine_models, **kw):
-                score[todo] = np.maximum(score[todo], worst_score(m))
-        return score
+        if not todo.size:
+            return score
+        ms = evaluate_models(
+            self.space, thetas[todo], self.fine, self.fine_models, metrics=METRICS, **kw
+        )
+        worst = np.max([worst_parts(m)[0] for m in ms], axis=0)
+        diverged = np.any([worst_parts(m)[1] for m in ms], axis=0)
+        score[todo] = np.maximum(score[todo], worst + DIVERGED_PENALTY * diverged)
+        alive = np.zeros(len(score), bool)
+        alive[todo] = ~diverged
+        if threshold is not None:
+            alive &= score < np.broadcast_to(threshold, score.shape)
+        iae, rms = np.zeros(len(score)), np.zeros(len(score))
+        iae[todo], rms[todo] = worst, worst_rms(ms[0])
+        broken = self.race(thetas, iae, rms, alive, self.fine_case_model, budget, stage)
+        return np.where(broken > 0.0, INFEASIBLE + broken, score)
 
 
 def gain_error_offsets(space, size: float) -> np.ndarray:

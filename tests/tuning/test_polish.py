@@ -109,7 +109,8 @@ def test_a_step_moves_only_to_a_better_score_and_counts_its_runs():
     theta = np.stack([space.encode({"wc": 3.0, "wo": 30.0, "bhat": 40.0}), space.encode()])
     target = theta[0] + 0.05
 
-    def objective(thetas, stage, threshold):
+    def objective(thetas, stage, threshold, groups):
+        assert groups.tolist() == [0] * 2 * cfg.trials + [1] * 2 * cfg.trials
         budget.add(stage, len(thetas))
         s = np.sum((thetas - target) ** 2, axis=1)
         s[1::4] = np.inf  # some trials never win

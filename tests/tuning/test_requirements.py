@@ -25,23 +25,28 @@ KNIFE_EDGE = {"kp": 24.72, "ki": 27.99, "kd": 0.3311}
 SLOW = {"kp": 3.12, "ki": 0.09067, "kd": 0.01453}  # a deployable PID set
 
 
-def test_the_default_cases_in_race_order_stretched_by_the_safety():
+def test_the_default_cases_in_race_order_with_the_safety_in_their_ratios():
     req = config_from_dict({}).requirements
     stated = [(r.item, r.value) for r in requirement_cases(req)]
     assert stated == [
+        ("loop_delay", 2),
         ("stiffness", 0.9),
         ("stiffness", 1.1),
-        ("loop_delay", 2),
         ("loop_gain", 0.5),
         ("loop_gain", 2.0),
         ("delay_samples", 1),
     ]
-    stretched = {(r.item, round(r.value, 6)) for r in requirement_cases(req, 0.1)}
-    assert ("stiffness", 0.89) in stretched and ("stiffness", 1.11) in stretched
-    assert ("loop_gain", round(2.0**1.1, 6)) in stretched  # 6 dB -> 6.6 dB
-    assert ("loop_gain", round(0.5**1.1, 6)) in stretched and ("loop_delay", 2) in stretched
-    assert requirement_cases(req)[2].realism == (("loop_delay", 2),)
-    assert requirement_cases(req)[0].realism == (("stiffness_scale", 0.9),)
+    assert all(r.limit == 1.0 for r in requirement_cases(req))
+    stretched = {
+        (r.item, round(r.value, 6), round(r.limit, 6)) for r in requirement_cases(req, 0.1)
+    }
+    assert ("stiffness", 0.89, 1.0) in stretched and ("stiffness", 1.11, 1.0) in stretched
+    assert ("loop_gain", round(2.0**1.1, 6), 1.0) in stretched  # 6 dB -> 6.6 dB
+    assert ("loop_gain", round(0.5**1.1, 6), 1.0) in stretched
+    # a delay is whole samples: its margin is in its ratios instead
+    assert ("loop_delay", 2, round(1 / 1.1, 6)) in stretched
+    assert requirement_cases(req)[0].realism == (("loop_delay", 2),)
+    assert requirement_cases(req)[1].realism == (("stiffness_scale", 0.9),)
 
 
 def test_the_ladder_of_requirement_levels():
