@@ -48,6 +48,13 @@ def add_arguments(p: argparse.ArgumentParser):
         help="default: tune deployable gains (the [requirements] of the settings); none: the "
         "ideal-model optimum, every requirement off",
     )
+    p.add_argument(
+        "--ideal",
+        default=None,
+        metavar="DIR",
+        help="results of --requirements none to show beside the tuned gains in the report "
+        "(the price of robustness; default results/tune-ideal when it exists)",
+    )
     p.add_argument("--seed", type=int_at_least("--seed", 0), default=None)
     p.add_argument("--duration", type=float, default=None, help="scenario length, s")
     p.add_argument(
@@ -131,12 +138,29 @@ def run(args, prog="flexarm tune") -> int:
     except TuningFailed as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
-    files = write_tune_report(out, results)
+    files = write_tune_report(out, results, load_ideal(args.ideal, out, results))
     print("\njudged (float64, exact laws, the worse of the judge's substep counts, mass grid):")
     print(tune_table(results))
     written = ", ".join(os.path.join(out, f) for f in files)
     print(f"\nwrote {written}, {out}/tuned_<target>.json ({time.perf_counter() - t0:.0f} s)")
     return 0
+
+
+def load_ideal(path, out, results) -> dict:
+    """{target: result} of the ideal-model results in ``path`` (default results/tune-ideal)
+    for the targets of ``results`` (none when it is ``out`` itself or holds none)."""
+    import json
+
+    path = path or "results/tune-ideal"
+    if not os.path.isdir(path) or os.path.abspath(path) == os.path.abspath(out):
+        return {}
+    ideal = {}
+    for target in results:
+        file = os.path.join(path, f"tuned_{target}.json")
+        if os.path.exists(file):
+            with open(file) as f:
+                ideal[target] = json.load(f)
+    return ideal
 
 
 def main(argv=None, prog="tune_gains.py") -> int:

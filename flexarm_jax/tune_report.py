@@ -131,7 +131,71 @@ def plot_judged_vs_runs(runs_by_method: dict, target: str, ax):
     ax.grid(True, which="both", alpha=0.3)
 
 
-def write_tune_report(out_dir: str, results: dict) -> list[str]:
+def _ratio(c) -> str:
+    if c["diverged"]:
+        return "diverges"
+    return f"x{c['iae_ratio']:.2f} / x{c['rms_ratio']:.2f}"
+
+
+def requirements_table(results: dict) -> str:
+    """Per target and requirement case: its worst IAE / RMS voltage over the nominal ones
+    (the limits: x3 / x2), whether it holds, the gain errors, and whether the set is
+    deployable (docs/benchmark.md#deployability-requirements)."""
+    checked = {t: r.get("requirements") for t, r in results.items()}
+    first = next((q for q in checked.values() if q), None)
+    if first is None:
+        return ""
+    labels = [c["requirement"] for c in first["cases"]]
+    head = ["target", "deployable", *labels, "gain errors (diverged / patterns)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t, q in checked.items():
+        if q is None:
+            lines.append(
+                f"| {target_label(t)} | no gain set of the pool is |" + " |" * (len(head) - 2)
+            )
+            continue
+        by = {c["requirement"]: c for c in q["cases"]}
+        cells = [
+            (_ratio(by[lb]) + ("" if by[lb]["holds"] else " **breaks**")) if lb in by else "-"
+            for lb in labels
+        ]
+        errs = ", ".join(
+            f"{100 * g['size']:.3g} %: {g['diverged']} / {g['patterns']}"
+            for g in q.get("gain_errors", [])
+        )
+        dep = "**yes**" if q["deployable"] else "no"
+        lines.append(f"| {target_label(t)} | {dep} | " + " | ".join(cells) + f" | {errs or '-'} |")
+    return "\n".join(lines)
+
+
+def price_table(results: dict, ideal: dict) -> str:
+    """Per target in both: the ideal model's judged optimum (``--requirements none``) beside
+    the deployable one: the price of robustness."""
+    rows = [
+        "| target | ideal model: judged worst IAE (rad s) | deployable? | deployable gains: "
+        "judged worst IAE (rad s) | price (x) |",
+        "|---|---|---|---|---|",
+    ]
+    for t, r in results.items():
+        if t not in ideal:
+            continue
+        i = ideal[t]
+        q = i.get("requirements") or {}
+        broken = [c["requirement"] for c in q.get("cases", []) if not c["holds"]]
+        errs = [g for g in q.get("gain_errors", []) if g["diverged"]]
+        why = ", ".join(broken + [f"{100 * g['size']:.3g} % gain errors" for g in errs[:1]])
+        verdict = "yes" if q.get("deployable") else f"no ({why or 'fails the judge'})"
+        price = r["judge"]["score"] / i["judge"]["score"] if i["judge"]["passed"] else float("nan")
+        rows.append(
+            f"| {target_label(t)} | {_cell(i['judge'])} | {verdict} | {_cell(r['judge'])} | "
+            f"{price:.3g} |"
+        )
+    return "\n".join(rows) if len(rows) > 2 else ""
+
+
+def write_tune_report(out_dir: str, results: dict, ideal: dict | None = None) -> list[str]:
+    """``report.md`` and its figure; with ``ideal`` ({target: result} of ``--requirements
+    none``), the price of robustness beside the tuned gains."""
     plot_iae_vs_mass(results, os.path.join(out_dir, "iae_vs_mass.png"))
     text = [
         "# Tuning report (`make tune`: gradient pipeline, one seed)",
@@ -146,6 +210,29 @@ def write_tune_report(out_dir: str, results: dict) -> list[str]:
         "![IAE vs mass ratio](iae_vs_mass.png)",
         "",
     ]
+    req = requirements_table(results)
+    if req:
+        text += [
+            "## Requirements (docs/benchmark.md#deployability-requirements)",
+            "",
+            "Each case's worst IAE and worst RMS voltage over the nominal ones (a case holds at",
+            "x3 / x2 at most, without a diverged run), in the judge's model; gain errors: every",
+            "free gain x (1 +- size), every sign pattern.",
+            "",
+            req,
+            "",
+        ]
+    price = price_table(results, ideal or {})
+    if price:
+        text += [
+            "## The price of robustness",
+            "",
+            "The ideal model's optimum (`--requirements none`) beside the deployable gains, and",
+            "which requirements the ideal optimum breaks.",
+            "",
+            price,
+            "",
+        ]
     sens = sensitivity_table(results)
     if sens:
         text += [

@@ -99,10 +99,10 @@ class RequirementObjective:
     A gain set's score is its nominal worst IAE if it holds every requirement case (``safety``
     beyond the stated ones), else `INFEASIBLE` + its violation. Two tiers, each raced case
     after case over the gain sets still holding every case so far: at S = ``[margin]
-    substeps`` (float32), then, for those below the score to beat, the nominal runs in the
-    judge's model (float64 at its substep counts: the score is never below the judged one)
-    and the cases at the judge's first substep count (float32): near their limits the cases
-    depend on the substeps (a delayed loop rings more at S = 50 than at S = 10)."""
+    substeps`` (float32), then, for those below the score to beat, the nominal runs and the
+    cases at the judge's first substep count (float64 and float32): near their limits the
+    cases depend on the substeps (a delayed loop rings more at S = 50 than at S = 10). The
+    final pick is judged at every substep count of the judge."""
 
     def __init__(self, space, cases, config, *, vmax, duration, mesh):
         self.space, self.mesh, self.duration = space, mesh, duration
@@ -119,8 +119,9 @@ class RequirementObjective:
             [1.0] * len(cases) + [1.0 / IAE_RATIO] * (len(self.coarse) - len(cases))
         )
         self.coarse_model = Model(substeps=config.margin.substeps, vmax=vmax)
-        self.fine_models = [Model(substeps=s, x64=True, vmax=vmax) for s in config.judge.substeps]
-        self.fine_case_model = Model(substeps=config.judge.substeps[0], vmax=vmax)
+        first = config.judge.substeps[0]
+        self.fine_models = [Model(substeps=first, x64=True, vmax=vmax)]
+        self.fine_case_model = Model(substeps=first, vmax=vmax)
 
     @property
     def runs_per_set(self) -> int:
@@ -184,7 +185,7 @@ class RequirementObjective:
         m = evaluate(self.space, thetas, self.fine, self.coarse_model, metrics=METRICS, **kw)
         score, holds = self.constrain(thetas, m, self.coarse_model, budget, stage, threshold)
         todo = np.nonzero(holds)[0]
-        if groups is not None and threshold is not None:
+        if groups is not None and threshold is not None and todo.size:
             groups = np.asarray(groups)
             order = todo[np.lexsort((score[todo], groups[todo]))]  # by group, then score
             best = order[np.r_[True, groups[order][1:] != groups[order][:-1]]]

@@ -32,17 +32,17 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from baselines import BASELINES
-from flexarm_jax.tuning.report import (
-    METHOD_LABELS,
-    gains_text,
-    plot_judged_vs_runs,
-    sensitivity_markdown,
-)
 
 from flexarm_jax.cli_common import CLIError, Parser, add_devices_option, int_at_least
 from flexarm_jax.host import use_all_cores
 from flexarm_jax.io import savefig_atomic, write_json_atomic, write_text_atomic
 from flexarm_jax.sharding import resolve_mesh
+from flexarm_jax.tune_report import (
+    METHOD_LABELS,
+    gains_text,
+    plot_judged_vs_runs,
+    sensitivity_markdown,
+)
 from flexarm_jax.tuning import ConfigError, load_config, tune
 from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
 from flexarm_jax.tuning.pipeline import continues_from
