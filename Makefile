@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEV_STAMP := $(VENV)/.installed-dev
 
-.PHONY: venv test lint format tune tune-compare tune-optimum tune-grid tune-rig reproduce bench clean
+.PHONY: venv test lint format tune tune-compare tune-pareto tune-optimum tune-grid tune-rig reproduce bench clean
 
 # The package and its runtime dependencies (what `make tune` needs); the test and dev tools on
 # top for `make test`, the notebooks and the benchmarks. --no-compile: pip would byte-compile
@@ -49,6 +49,9 @@ tune: $(STAMP)
 
 tune-compare: $(STAMP)
 	$(PY) optimize/studies/compare.py --seed 3 --seeds 3 --out results/tune-compare --doc docs/tuning_results.md
+
+tune-pareto: $(STAMP)
+	$(PY) optimize/studies/pareto.py
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/studies/judge_optimum.py
