@@ -112,7 +112,7 @@ def run(args, prog="flexarm tune") -> int:
         print(s, flush=True)
 
     from .tune_report import tune_table, write_tune_report
-    from .tuning.run import StopFlag, TuningFailed, TuningInterrupted, run_tuning
+    from .tune_runner import StopFlag, TuningFailed, TuningInterrupted, run_tuning
 
     out = args.out or "results/tune"
     stop = StopFlag().install()

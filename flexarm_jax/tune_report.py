@@ -50,42 +50,6 @@ def tune_table(results: dict) -> str:
     return "\n".join(rows)
 
 
-def sensitivity_cell(entries: list, size: float) -> str:
-    """ "d % diverge, median m" of one result's sensitivity entry at ``size`` ("-": none)."""
-    e = next((e for e in entries or [] if abs(e["size"] - size) < 1e-12), None)
-    if e is None:
-        return "-"
-    med = "-" if e["median"] is None else f"{e['median']:.3g}"
-    return f"{100 * e['diverged_fraction']:.0f} % diverge, median {med}"
-
-
-def sensitivity_sizes(results) -> list:
-    return sorted({e["size"] for r in results for e in r.get("sensitivity") or []})
-
-
-def sensitivity_markdown(head: list, rows: list) -> str:
-    """A table of ``rows`` = [(leading cells, result)], the ``head`` cells first, then one
-    column per sensitivity size ("" when no result has a sensitivity report)."""
-    sizes = sensitivity_sizes(r for _, r in rows)
-    if not sizes:
-        return ""
-    lines = [
-        "| " + " | ".join([*head, *(f"gains off by ~{100 * z:g} %" for z in sizes)]) + " |",
-        "|" + "---|" * (len(head) + len(sizes)),
-    ]
-    for cells, r in rows:
-        more = [sensitivity_cell(r.get("sensitivity"), z) for z in sizes]
-        lines.append("| " + " | ".join([*cells, *more]) + " |")
-    return "\n".join(lines)
-
-
-def sensitivity_table(results: dict) -> str:
-    """Per target: the picked gains' judged score when every free gain is off by a random
-    relative error (log-gain N(0, size^2)), from the result's ``sensitivity`` entries."""
-    rows = [([target_label(t), _cell(r["judge"])], r) for t, r in results.items()]
-    return sensitivity_markdown(["target", "judged worst IAE"], rows)
-
-
 def plot_iae_vs_mass(results: dict, path: str):
     fig, ax = plt.subplots(figsize=(7, 4))
     for t, r in results.items():
@@ -233,17 +197,27 @@ def write_tune_report(out_dir: str, results: dict, ideal: dict | None = None) ->
             price,
             "",
         ]
-    sens = sensitivity_table(results)
-    if sens:
+    req = requirements_table(results)
+    if req:
         text += [
-            "## Sensitivity of the tuned gains to gain errors",
+            "## Requirements (docs/benchmark.md#deployability-requirements)",
             "",
-            "Each picked gain set again under the judge (benchmark runs, no grid; not part of",
-            "the pick), with every free log-gain off by N(0, size^2): the fraction of the",
-            "perturbed copies with a diverged run, and the median judged worst IAE of the",
-            "others.",
+            "Each case's worst IAE and worst RMS voltage over the nominal ones (a case holds at",
+            "x3 / x2 at most, without a diverged run), in the judge's model; gain errors: every",
+            "free gain x (1 +- size), every sign pattern.",
             "",
-            sens,
+            req,
+            "",
+        ]
+    price = price_table(results, ideal or {})
+    if price:
+        text += [
+            "## The price of robustness",
+            "",
+            "The ideal model's optimum (`--requirements none`) beside the deployable gains, and",
+            "which requirements the ideal optimum breaks.",
+            "",
+            price,
             "",
         ]
     write_text_atomic(os.path.join(out_dir, "report.md"), "\n".join(text))

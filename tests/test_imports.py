@@ -6,7 +6,7 @@ import os
 import pathlib
 
 import flexarm_jax
-from flexarm_jax.tuning.provenance import imported_files
+from flexarm_jax.provenance import imported_files
 
 PACKAGE = pathlib.Path(flexarm_jax.__file__).parent
 TESTS = pathlib.Path(__file__).parent

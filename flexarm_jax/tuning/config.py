@@ -18,77 +18,67 @@ from typing import Any
 from ..controllers import GAIN_RANGES
 from ..plant import PLANTS
 from ..realism import EFFECTS as REALISM_EFFECTS
+from ..settings import ConfigError, check_value, section, setting
 from .targets import EPS, GainSpace, split_target, target_names
 
 REALISM_CHOICES = (*REALISM_EFFECTS, "rig")
-
-
-class ConfigError(ValueError):
-    """A bad setting: the message names the key and the allowed range."""
-
-
-def _f(kind="float", lo=None, hi=None, *, lo_open=False, choices=None):
-    """A setting's type and range (its default is in default.toml)."""
-    return dataclasses.field(
-        metadata={"kind": kind, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
-    )
 
 
 @dataclasses.dataclass(frozen=True)
 class BenchmarkConfig:
     """The runs a gain set is scored on: `tracking` at each mass ratio, plus `varying-mass`."""
 
-    duration: float = _f("float", 0.0, 600.0, lo_open=True)
-    mass_ratios: tuple = _f("floats", 1e-3, 1e3, lo_open=True)
-    varying_mass: bool = _f("bool")
-    vmax: float = _f("float", 0.0, 1e6, lo_open=True)
-    realism: tuple = _f("strs", choices=REALISM_CHOICES)
-    realism_seeds: int = _f("int", 1, 64)
-    plant: str = _f("str", choices=lambda: tuple(PLANTS))  # plants registered later count
+    duration: float = setting("float", 0.0, 600.0, lo_open=True)
+    mass_ratios: tuple = setting("floats", 1e-3, 1e3, lo_open=True)
+    varying_mass: bool = setting("bool")
+    vmax: float = setting("float", 0.0, 1e6, lo_open=True)
+    realism: tuple = setting("strs", choices=REALISM_CHOICES)
+    realism_seeds: int = setting("int", 1, 64)
+    plant: str = setting("str", choices=lambda: tuple(PLANTS))  # plants registered later count
 
 
 @dataclasses.dataclass(frozen=True)
 class ScreenConfig:
-    candidates: int = _f("int", 1, 10**7)
-    substeps: int = _f("int", 1, 1000)
-    second_round: float = _f("float", 0.0, 1.0, lo_open=True)
-    keep: int = _f("int", 1, 100000)
+    candidates: int = setting("int", 1, 10**7)
+    substeps: int = setting("int", 1, 1000)
+    second_round: float = setting("float", 0.0, 1.0, lo_open=True)
+    keep: int = setting("int", 1, 100000)
 
 
 @dataclasses.dataclass(frozen=True)
 class MarginConfig:
-    copies: int = _f("int", 0, 1000)
-    spread: float = _f("float", 0.0, 0.9)
-    substeps: int = _f("int", 1, 1000)
+    copies: int = setting("int", 0, 1000)
+    spread: float = setting("float", 0.0, 0.9)
+    substeps: int = setting("int", 1, 1000)
 
 
 @dataclasses.dataclass(frozen=True)
 class PolishConfig:
-    starts: int = _f("int", 1, 4096)
-    steps: int = _f("int", 0, 100000)
-    copies: int = _f("int", 1, 4096)
-    sigma: float = _f("float", 0.0, 2.0)
-    eps: float = _f("float", 0.0, 10.0, lo_open=True)
-    radius: float = _f("float", 0.0, 5.0, lo_open=True)
+    starts: int = setting("int", 1, 4096)
+    steps: int = setting("int", 0, 100000)
+    copies: int = setting("int", 1, 4096)
+    sigma: float = setting("float", 0.0, 2.0)
+    eps: float = setting("float", 0.0, 10.0, lo_open=True)
+    radius: float = setting("float", 0.0, 5.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
 class SearchConfig:
-    runs: int = _f("int", 0, 10**9)
-    starts: int = _f("int", 1, 64)
-    popsize: int = _f("int", 2, 4096)
-    sigma0: float = _f("float", 0.0, 10.0, lo_open=True)
+    runs: int = setting("int", 0, 10**9)
+    starts: int = setting("int", 1, 64)
+    popsize: int = setting("int", 2, 4096)
+    sigma0: float = setting("float", 0.0, 10.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    steps: int = _f("int", 0, 100000)
-    radius: float = _f("float", 0.0, 5.0, lo_open=True)
+    steps: int = setting("int", 0, 100000)
+    radius: float = setting("float", 0.0, 5.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
 class ContinuationConfig:
-    eps: tuple = _f("floats", 0.0, 10.0, lo_open=True)
+    eps: tuple = setting("floats", 0.0, 10.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,12 +86,12 @@ class RequirementsConfig:
     """What a deployable gain set holds (docs/benchmark.md#deployability-requirements); an
     empty list (or gain_error = 0) turns an item off."""
 
-    loop_gain: tuple = _f("floats", 0.0, 100.0, lo_open=True)
-    loop_delay: tuple = _f("ints", 1, 100)
-    delay_samples: tuple = _f("ints", 1, 100)
-    stiffness: tuple = _f("floats", 0.0, 10.0, lo_open=True)
-    gain_error: float = _f("float", 0.0, 0.5)
-    safety: float = _f("float", 0.0, 1.0)
+    loop_gain: tuple = setting("floats", 0.0, 100.0, lo_open=True)
+    loop_delay: tuple = setting("ints", 1, 100)
+    delay_samples: tuple = setting("ints", 1, 100)
+    stiffness: tuple = setting("floats", 0.0, 10.0, lo_open=True)
+    gain_error: float = setting("float", 0.0, 0.5)
+    safety: float = setting("float", 0.0, 1.0)
 
     @property
     def active(self) -> bool:
@@ -114,10 +104,9 @@ class RequirementsConfig:
 
 @dataclasses.dataclass(frozen=True)
 class JudgeConfig:
-    pool: int = _f("int", 1, 4096)
-    substeps: tuple = _f("ints", 1, 10000)
-    grid_points: int = _f("int", 0, 100000)
-    sensitivity: tuple = _f("floats", 0.0, 1.0, lo_open=True)
+    pool: int = setting("int", 1, 4096)
+    substeps: tuple = setting("ints", 1, 10000)
+    grid_points: int = setting("int", 0, 100000)
 
 
 SECTIONS = {
@@ -200,60 +189,6 @@ class TuneConfig:
             }
         out["gains"] = {t: g.to_dict() for t, g in self.gains.items()}
         return out
-
-
-# ------------------------------------------------------------------------------ validation
-def check_value(where: str, key: str, value, meta: dict):
-    """``value`` checked against a setting's ``meta`` (kind, range, choices), normalised
-    (lists become tuples, ints of float settings floats); ConfigError otherwise."""
-    kind, choices = meta["kind"], meta["choices"]
-    choices = choices() if callable(choices) else choices
-    lo, hi, lo_open = meta["lo"], meta["hi"], meta["lo_open"]
-    integer = kind in ("int", "ints")
-    show = (lambda x: f"{x:d}") if integer else (lambda x: f"{x:g}")
-    rng = "" if lo is None else f" in {'(' if lo_open else '['}{show(lo)}, {show(hi)}]"
-
-    def number(v):
-        ok = isinstance(v, int) if integer else isinstance(v, int | float)
-        ok = ok and not isinstance(v, bool) and math.isfinite(v)
-        if ok and lo is not None:
-            ok = lo <= v <= hi and not (lo_open and v == lo)
-        if not ok:
-            what = "an integer" if integer else "a finite number"
-            raise ConfigError(f"{where} {key} must be {what}{rng}; got {v!r}")
-        return int(v) if integer else float(v)
-
-    if kind in ("float", "int"):
-        return number(value)
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} {key} must be true or false; got {value!r}")
-        return value
-    if kind == "str":
-        if value not in choices:
-            raise ConfigError(f"{where} {key} must be one of {', '.join(choices)}; got {value!r}")
-        return value
-    if not isinstance(value, list | tuple):
-        what = f"from {', '.join(choices)}" if kind == "strs" else f"of numbers{rng}"
-        raise ConfigError(f"{where} {key} must be a list {what}; got {value!r}")
-    if kind in ("floats", "ints"):
-        return tuple(number(v) for v in value)
-    for v in value:
-        if v not in choices:
-            raise ConfigError(f"{where} {key}: each must be one of {', '.join(choices)}; got {v!r}")
-    if len(set(value)) != len(value):
-        raise ConfigError(f"{where} {key} must not repeat an entry; got {list(value)!r}")
-    return tuple(value)
-
-
-def _section(cls, data: dict, where: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where} must be a table; got {data!r}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; allowed: {', '.join(fields)}")
-    return cls(**{k: check_value(where, k, v, fields[k].metadata) for k, v in data.items()})
 
 
 def gain_space(target: str, data: dict | None = None) -> GainSpace:
@@ -346,7 +281,7 @@ def config_from_dict(data: dict[str, Any]) -> TuneConfig:
         else:
             merged[key] = value
     kwargs = {k: check_value("config", k, merged[k], meta) for k, meta in TOP_LEVEL.items()}
-    kwargs |= {k: _section(cls, merged[k], f"[{k}]") for k, cls in SECTIONS.items()}
+    kwargs |= {k: section(cls, merged[k], f"[{k}]") for k, cls in SECTIONS.items()}
     gains = merged.get("gains", {})
     if not isinstance(gains, dict):
         raise ConfigError(f"[gains] must be a table of targets; got {gains!r}")

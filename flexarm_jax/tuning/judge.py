@@ -5,13 +5,9 @@ friction; the score of a gain set is the worse of its worst benchmark IAE at S =
 S = 100 substeps; it passes only if no benchmark run diverges at either and no `tracking` run
 on the 64-ratio grid in [0.1, 18] diverges at S = 50.
 
-`gain_sensitivity` reports (it selects nothing) how the judged score of a picked gain set
-moves when its gains are off by a small relative error, as an implemented controller's are.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 
@@ -24,8 +20,6 @@ from .evaluate import (
     evaluate_models,
     grid_cases,
 )
-
-SENSITIVITY_SAMPLES = 32  # perturbed copies of the picked gains per error size
 
 
 def judge(
@@ -85,34 +79,3 @@ def judge(
 def judge_runs(n_sets: int, cfg, n_cases: int) -> int:
     """Runs `judge` simulates for ``n_sets`` gain sets on ``n_cases`` benchmark runs."""
     return n_sets * (n_cases * len(cfg.substeps) + cfg.grid_points)
-
-
-def gain_sensitivity(space, theta, cases, cfg, rng, *, vmax, duration, mesh, budget=None):
-    """`judge` (without the grid) of `SENSITIVITY_SAMPLES` copies of ``theta`` whose free
-    log-gains are each off by N(0, size^2), for each size in ``cfg.sensitivity`` (0.01: about
-    1 % gain error). Per size: the judged worst IAE's quantiles over the passing copies and
-    the fraction that failed. The draws come from ``rng``."""
-    n = SENSITIVITY_SAMPLES
-    if not cfg.sensitivity:
-        return []
-    no_grid = dataclasses.replace(cfg, grid_points=0)
-    kw = {"vmax": vmax, "duration": duration, "mesh": mesh, "stage": "sensitivity"}
-    kw |= {"grid_range": (1.0, 1.0)}
-    out = []
-    for size in cfg.sensitivity:
-        errors = size * rng.standard_normal((n, space.dim))  # of the log-gains, not of theta
-        thetas = space.clip(np.asarray(theta, float) + space.from_log_gains(errors))
-        judged = judge(space, thetas, cases, no_grid, budget=budget or Budget(), **kw)
-        ok = np.array([j["worst_iae"] for j in judged if j["passed"]])
-        q = np.quantile(ok, [0.1, 0.5, 0.9]).tolist() if ok.size else [None] * 3
-        out.append(
-            {
-                "size": float(size),
-                "samples": n,
-                "diverged_fraction": 1.0 - ok.size / n,
-                "p10": q[0],
-                "median": q[1],
-                "p90": q[2],
-            }
-        )
-    return out

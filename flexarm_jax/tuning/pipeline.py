@@ -1,22 +1,15 @@
 """The gradient pipeline of one target: explicit stages driven by one loop that checkpoints.
 
-A stage is a function ``stage(run, state, rng) -> state``: ``run`` (a `Run`) is what it reads
-(the settings, the gain box, the benchmark runs, the margin objective, the devices, the log),
-``state`` (a `TuneState`, JSON-able) everything done so far, and ``rng`` its random stream. A
-stage that is not finished leaves its name out of ``state.done`` and is called again (the
-polish takes one step a call). `run_stages` calls the stages in order and checkpoints the
-state after every call, so a stopped run resumes to the same result.
+A stage is ``stage(run, state, rng) -> state``: `Run` holds what it reads (settings, gain box,
+runs, objective, devices, log), `TuneState` everything done so far (JSON-able), ``rng`` its
+stream: call i of stage s draws ``SeedSequence(seed, spawn_key=(s, i))`` (`stream`). A stage
+that is not finished leaves its name out of ``state.done`` and is called again; `run_stages`
+checkpoints after every call, so a stopped run resumes to the same result.
 
-Random streams come from the run's one seed: call i of stage s draws
-``SeedSequence(seed, spawn_key=(s, i))`` (`stream`), which is
-``SeedSequence(seed).spawn(...)[s].spawn(...)[i]``.
-
-`PIPELINE`: screen -> margin -> polish -> search (CMA-ES from the best distinct gain sets,
-the polished best first) -> refine (small gradient steps). A boundary-layer target
-(`continues_from`) runs `CONTINUATION`: its exact-sign target's whole pipeline (whose runs
-and wall time count) -> lift (that target's best judged gain sets, each with every layer width
-of ``[continuation] eps``) -> refine under the tanh law, eps free. `finish` then judges the
-``[judge] pool`` best distinct gain sets by margin score; the best judged one is the result.
+`PIPELINE`: screen, margin, polish, search, refine. A boundary-layer target runs
+`CONTINUATION`: its exact-sign target's pipeline (its runs and wall time count), the lift (that
+target's judged pool with every ``[continuation] eps``), refine. `finish` judges the ``[judge]
+pool`` best distinct gain sets and picks the best one (deployable, with requirements).
 """
 
 from __future__ import annotations
@@ -28,7 +21,7 @@ import numpy as np
 
 from .config import config_from_dict
 from .evaluate import Budget, benchmark_cases, distinct_best, fmt, realism_cases
-from .judge import gain_sensitivity, judge
+from .judge import judge
 from .margin import MARGIN_TOP, MarginObjective
 from .polish import PolishSettings, PolishState, init_polish, polish_step
 from .requirements import RequirementObjective, deployability
@@ -366,8 +359,7 @@ def pick_deployable(run: Run, judged: list, budget: Budget):
 
 
 def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
-    """The result (JSON-able): the best judged of the ``[judge] pool`` best distinct gain sets,
-    and, outside the method's budget, how its judged score moves when its gains are off."""
+    """The result (JSON-able): the pick of the ``[judge] pool`` best distinct gain sets."""
     if not state.curve or state.curve[-1]["runs"] != state.budget.total:
         run.monitor(state, "done")
     thetas, _ = state.best(run.config.judge.pool, 0.01)
@@ -381,25 +373,6 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
         f"[{run.target}] {method}: judged worst IAE {fmt(pick['score'])} "
         f"({'passed' if pick['passed'] else 'FAILED'}), {state.budget.total} runs, {wall:.0f} s"
     )
-    extra = Budget()
-    sens = gain_sensitivity(
-        run.space,
-        pick["theta"],
-        run.cases,
-        run.config.judge,
-        run.rng("sensitivity"),
-        budget=extra,
-        **run.kw,
-    )
-    if sens:
-        run.log(
-            f"[{run.target}] gain errors: "
-            + ", ".join(
-                f"{100 * e['size']:g} %: {100 * e['diverged_fraction']:.0f} % diverge, "
-                f"median {fmt(e['median']) if e['median'] is not None else '-'}"
-                for e in sens
-            )
-        )
     return {
         "target": run.target,
         "method": method,
@@ -411,8 +384,6 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
         "budget": state.budget.to_dict(),
         "runs": state.budget.total,
         "wall_s": wall,
-        "sensitivity": sens,
-        "sensitivity_runs": extra.total,
         "curve": state.curve,
         "polish_history": state.polish.history if state.polish else [],
         "refine_history": state.refine.history if state.refine else [],

@@ -1,31 +1,16 @@
 """Gradient stage: polish the best candidates with smoothed, minimax-aware, line-searched steps.
 
-Per step and candidate k:
-
-1. Randomized smoothing: ``copies`` perturbed copies of theta_k (log-gains jittered by
-   ``sigma``), all in one batch, on the coarse runs of the margin score (benchmark + jittered
-   plant copies). Each run's loss is the bounded IAE of the gradient model (switching law as
-   tanh of width ``eps``, exact friction, the margin's substeps); its gradient w.r.t. theta is
-   taken in forward mode (one `jax.jvp` of the whole batch per free gain, no stored
-   trajectory). Averaging over the copies gives a per-run loss L_r and gradient g_r.
-2. Minimax directions: the gradient of T log sum exp(L_r / T), i.e. sum_r softmax(L / T)_r g_r,
-   with T = tau mean(L) and tau annealed geometrically from ``temperature_start`` to
-   ``temperature_end`` (early steps lower every bad run, late steps the worst one), fed to
-   Adam (`optax.adam`, one state per candidate: its momentum and scaling over the steps give
-   the direction); and the LP step below, which handles a worst run that switches.
-3. Line search on the exact objective: for ``trials`` step lengths rho = radius x 2^(1-j), the
-   step that minimises the linearised worst case max_r L_r + g_r . step in the trust region
-   |step_i| <= rho (a small LP over the per-run gradients), and the Adam step scaled to
-   length rho (max norm); all candidates and trials scored as one batch by the objective
-   (exact laws, raced). The best trial is accepted if it beats the current score
-   (radius: 1.5 x its length), otherwise the candidate stays and its radius shrinks (x
-   ``shrink``); a candidate whose radius falls under ``min_radius`` has converged and the
-   next start of the queue takes its place.
-4. Successive halving (``halve_every``): after every ``halve_every`` steps the worse half of
-   the candidates still being polished stops, so the later steps go to the best basins.
-
-The state is plain NumPy (`PolishState`, JSON-able); each step's random numbers come from the
-generator it is given (the pipeline draws it from the run's seed and the step's index).
+Per step and candidate: the bounded IAE of every run and its gradient (forward mode, one
+`jax.jvp` of the batch per free gain; switching law as tanh(s / eps)), averaged over
+``copies`` perturbed copies (randomized smoothing). Trials at ``trials`` lengths rho = radius
+x 2^(1-j) (max norm): the LP step minimising the linearised worst run max_r L_r + g_r . step in
+the trust region, and Adam's direction (`optax.adam`, one state per candidate) for the
+gradient of T log sum exp(L_r / T) (T = tau mean(L), tau annealed from ``temperature_start``
+to ``temperature_end``: early steps lower every bad run, late steps the worst one). All trials
+are scored as one batch on the exact objective (raced); the best is taken if it beats the
+candidate (radius x1.5), else the radius shrinks; a converged candidate (radius under
+``min_radius``) makes room for the next start of the queue, and every ``halve_every`` steps the
+worse half stops. The state (`PolishState`) is plain JSON-able NumPy.
 """
 
 from __future__ import annotations

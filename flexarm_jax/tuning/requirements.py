@@ -1,18 +1,12 @@
 """Deployability requirements (docs/benchmark.md#deployability-requirements) as constraints.
 
-A requirement case is the benchmark run again with one realism option set: a loop gain K or
-a loop delay of D periods at the controller's output u, a computation delay on the voltage, or
-a stiffer or softer true link. A case **holds** for a gain set when none of its runs diverges,
+A requirement case is the benchmark again with one realism option set (a loop gain or loop
+delay at u, a computation delay, a stiffer or softer link). It **holds** when no run diverges,
 its worst IAE is at most `IAE_RATIO` x the nominal worst IAE and its worst RMS voltage at most
-`RMS_RATIO` x the nominal one. With gain errors, every free gain scaled by 1 +- gain_error (all
-sign patterns) must not make a benchmark run diverge.
-
-`RequirementObjective` is the score the search stages rank by when requirements are on: the
-nominal worst IAE if every case holds, else `INFEASIBLE` plus the violation (so every gain set
-that holds ranks before every one that does not: the requirements constrain, they are not
-added to what is minimised). The search holds every case with its ratios ``safety`` (10 %)
-inside the stated ones, and the gain errors ``safety`` beyond the stated size;
-`deployability` checks the final pick in the judge's model against the stated ratios.
+`RMS_RATIO` x the nominal one. Gain errors: every free gain x (1 +- size), all sign patterns,
+no benchmark run diverging. `RequirementObjective` ranks by the nominal worst IAE of the gain
+sets that hold every case (their ratios ``safety`` inside the limits), and puts every other
+after them (`INFEASIBLE` + its violation); `deployability` checks the pick in the judge's model.
 """
 
 from __future__ import annotations

@@ -36,18 +36,17 @@ from baselines import BASELINES
 from flexarm_jax.cli_common import CLIError, Parser, add_devices_option, int_at_least
 from flexarm_jax.host import use_all_cores
 from flexarm_jax.io import savefig_atomic, write_json_atomic, write_text_atomic
+from flexarm_jax.provenance import provenance, sources_hash
 from flexarm_jax.sharding import resolve_mesh
 from flexarm_jax.tune_report import (
     METHOD_LABELS,
     gains_text,
     plot_judged_vs_runs,
-    sensitivity_markdown,
 )
+from flexarm_jax.tune_runner import in_dependency_order, reusable
 from flexarm_jax.tuning import ConfigError, load_config, tune
 from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
 from flexarm_jax.tuning.pipeline import continues_from
-from flexarm_jax.tuning.provenance import provenance, sources_hash
-from flexarm_jax.tuning.run import in_dependency_order, reusable
 from flexarm_jax.tuning.targets import target_label, target_names
 
 STUDIES = os.path.dirname(os.path.abspath(__file__))
@@ -234,17 +233,6 @@ def gains_table(results: dict) -> str:
     return "\n".join(rows)
 
 
-def sensitivity_compare_table(results: dict) -> str:
-    """Per target, method and seed: the picked gains' sensitivity to gain errors."""
-    rows = [
-        ([target_label(t), METHOD_LABELS[m], str(r["seed"]), f"{r['judge']['score']:.4g}"], r)
-        for t, by_method in results.items()
-        for m in METHODS
-        for r in sorted(by_method.get(m, []), key=lambda r: r["seed"])
-    ]
-    return sensitivity_markdown(["target", "method", "seed", "judged worst IAE"], rows)
-
-
 def figure_path(md_path: str) -> str:
     """The page's figure: ``figures/<stem>_judged_vs_runs.png`` beside it (``tuning`` for
     ``tuning_results.md``)."""
@@ -307,19 +295,6 @@ def write_compare_docs(results: dict, md_path: str, command: str, config) -> lis
         gains_table(results),
         "",
     ]
-    sens = sensitivity_compare_table(results)
-    if sens:
-        text += [
-            "## How the picked gains fare when they are slightly off",
-            "",
-            "Every picked gain set again under the judge (benchmark runs, no grid; after the",
-            "pick, outside the budget), with every free log-gain off by N(0, size^2), the",
-            "same draws for every method of a seed: the fraction of the perturbed copies with",
-            "a diverged run, and the median judged worst IAE of the others.",
-            "",
-            sens,
-            "",
-        ]
     write_text_atomic(md_path, "\n".join(text))
     return [md_path, fig_path]
 

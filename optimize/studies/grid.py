@@ -18,19 +18,52 @@ import time
 
 import numpy as np
 
-from flexarm_jax.tuning import Budget, Model, Run, evaluate, worst_score
+from flexarm_jax.tuning import Budget, Model, Run, evaluate, judge, worst_score
 from flexarm_jax.tuning.evaluate import (
     DIVERGED_PENALTY,
     SCORE_METRICS,
     distinct_best,
     worst_parts,
 )
-from flexarm_jax.tuning.judge import gain_sensitivity
 from flexarm_jax.tuning.screen import first_round_cases
 from flexarm_jax.tuning.targets import target_label
 
 MAX_GRID = 10**6  # points of a grid around a gain set at most
 MAX_BOX = 10**7  # points of the whole-box grid at most
+
+
+SAMPLES = 32  # perturbed copies of a gain set per error size (`gain_sensitivity`)
+
+
+def gain_sensitivity(space, theta, cases, cfg, rng, sizes, *, vmax, duration, mesh, budget=None):
+    """`judge` (without the grid) of `SAMPLES` copies of ``theta`` whose free
+    log-gains are each off by N(0, size^2), for each of ``sizes`` (0.01: about
+    1 % gain error). Per size: the judged worst IAE's quantiles over the passing copies and
+    the fraction that failed. The draws come from ``rng``."""
+    n = SAMPLES
+    if not sizes:
+        return []
+    no_grid = dataclasses.replace(cfg, grid_points=0)
+    kw = {"vmax": vmax, "duration": duration, "mesh": mesh, "stage": "sensitivity"}
+    kw |= {"grid_range": (1.0, 1.0)}
+    out = []
+    for size in sizes:
+        errors = size * rng.standard_normal((n, space.dim))  # of the log-gains, not of theta
+        thetas = space.clip(np.asarray(theta, float) + space.from_log_gains(errors))
+        judged = judge(space, thetas, cases, no_grid, budget=budget or Budget(), **kw)
+        ok = np.array([j["worst_iae"] for j in judged if j["passed"]])
+        q = np.quantile(ok, [0.1, 0.5, 0.9]).tolist() if ok.size else [None] * 3
+        out.append(
+            {
+                "size": float(size),
+                "samples": n,
+                "diverged_fraction": 1.0 - ok.size / n,
+                "p10": q[0],
+                "median": q[1],
+                "p90": q[2],
+            }
+        )
+    return out
 
 
 def grid_check(run: Run, center, *, points: int, half_width: float, levels: int = 2, finalists=5):
@@ -255,7 +288,7 @@ def knife_edge(run: Run, thetas, *, copy_seeds: int = 6, gain_error: float = 0.0
     it diverges, at the judge's first count in float64; for how many of those seeds the
     margin score passes it (no diverged run: the tuner could rank it); and
     the fraction of gain sets whose free log-gains are off by N(0, ``gain_error``^2) that fail
-    the judge (`judge.gain_sensitivity`, without the grid)."""
+    the judge (`gain_sensitivity`, without the grid)."""
     cfg, kw0, space = run.config, run.kw, run.space
     thetas = np.atleast_2d(np.asarray(thetas, float))
     first = cfg.judge.substeps[0]
@@ -280,12 +313,12 @@ def knife_edge(run: Run, thetas, *, copy_seeds: int = 6, gain_error: float = 0.0
     margin_ok = np.zeros(len(thetas), int)
     for objective in objectives:
         margin_ok += objective(thetas, Budget(), "knife-edge") < DIVERGED_PENALTY
-    sens_cfg = dataclasses.replace(cfg.judge, sensitivity=(gain_error,))
+    sens_cfg = cfg.judge
     for i, o in enumerate(out):
         o["copy_seeds"], o["copy_seeds_diverged"] = copy_seeds, int(per_seed[i].sum())
         o["margin_passed_seeds"] = int(margin_ok[i])
         (sens,) = gain_sensitivity(
-            space, thetas[i], run.cases, sens_cfg, run.rng("sensitivity"), **kw0
+            space, thetas[i], run.cases, sens_cfg, run.rng("sensitivity"), (gain_error,), **kw0
         )  # the same draws for every gain set
         o["gain_error"], o["gain_error_failed"] = gain_error, sens["diverged_fraction"]
     return out

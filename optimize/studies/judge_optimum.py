@@ -60,9 +60,9 @@ def main(argv=None) -> int:
     from optimum import OptimumSettings, judge_optimum, optimum_markdown, write_page
 
     from flexarm_jax.io import write_json_atomic
+    from flexarm_jax.provenance import provenance, sources_hash
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning import ConfigError, load_config
-    from flexarm_jax.tuning.provenance import provenance, sources_hash
 
     over = {"targets": list(dict.fromkeys(args.target))} if args.target else {}
     if args.duration is not None:

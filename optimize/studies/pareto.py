@@ -29,10 +29,10 @@ from flexarm_jax.host import use_all_cores
 from flexarm_jax.io import savefig_atomic, write_text_atomic
 from flexarm_jax.sharding import resolve_mesh
 from flexarm_jax.style import controller_color
+from flexarm_jax.tune_runner import run_tuning
 from flexarm_jax.tuning import ConfigError, load_config
 from flexarm_jax.tuning.config import requirements_at_level
 from flexarm_jax.tuning.requirements import IAE_RATIO, RMS_RATIO
-from flexarm_jax.tuning.run import run_tuning
 from flexarm_jax.tuning.targets import split_target, target_label
 
 LEVELS = (0.0, 0.25, 0.5, 1.0, 1.5)

@@ -21,7 +21,7 @@ TINY = {
     "search": {"runs": 60, "starts": 2, "popsize": 4},
     "refine": {"steps": 1},
     "continuation": {"eps": [1e-3, 1e-2], "starts": 2},
-    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "sensitivity": [0.01]},
+    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3},
 }
 # the same as a TOML file, for the scripts
 TINY_TOML = """
@@ -53,7 +53,6 @@ starts = 2
 pool = 2
 substeps = [4, 8]
 grid_points = 3
-sensitivity = [0.01]
 """
 # runs of one fully margin-scored gain set: the benchmark (3 runs) and one jittered copy at
 # S = 2, and the benchmark at the judge's S = 4 and S = 8

@@ -10,7 +10,7 @@ from flexarm_jax.tuning import Budget, Run, stream, tune
 from flexarm_jax.tuning.screen import screen, screen_runs, sobol_candidates
 
 CONFIG = tiny(targets=["pid"])
-BARE = tiny(targets=["pid"], judge={"sensitivity": []})  # no gain-error report after the pick
+BARE = tiny(targets=["pid"])
 JUDGE_RUNS = 2 * (3 * 2 + 3)  # pool x (benchmark runs x the judge's S counts + grid points)
 
 
@@ -33,7 +33,7 @@ def test_the_baselines_spend_the_pipeline_s_runs_to_within_one_gain_set(methods)
         assert r["judge"]["score"] == min(j["score"] for j in r["pool"])  # the best judged
         assert len(r["pool"]) == CONFIG.judge.pool
         assert r["curve"][-1]["label"] == "final pick" and r["curve"][-1]["runs"] == r["runs"]
-        assert r["sensitivity"] and r["sensitivity_runs"] > 0  # outside the budget
+        assert "requirements" in r  # its deployability, checked after the pick
     assert set(others["random"]["budget"]["runs"]) == {"screen", "margin", "judge"}
     assert set(others["cma"]["budget"]["runs"]) == {"cma", "judge"}
 

@@ -9,7 +9,7 @@ import compare
 import pytest
 from conftest import PER_SET, TINY_TOML, quiet, tiny
 
-from flexarm_jax.tuning.provenance import provenance
+from flexarm_jax.provenance import provenance
 
 
 def run_main(argv) -> tuple[int, str]:

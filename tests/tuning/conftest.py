@@ -16,7 +16,7 @@ TINY = {
     "search": {"runs": 60, "starts": 2, "popsize": 4},
     "refine": {"steps": 1},
     "continuation": {"eps": [1e-3, 1e-2]},
-    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3, "sensitivity": [0.01]},
+    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3},
     "requirements": NO_REQUIREMENTS,  # the ideal-model pipeline (test_requirements: with them)
 }
 # runs of one fully margin-scored gain set: the benchmark (3 runs) and one jittered copy at

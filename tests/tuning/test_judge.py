@@ -7,7 +7,6 @@ import flexarm_jax as fj
 from flexarm_jax.params import SimConfig
 from flexarm_jax.tuning import Budget, Case, GainSpace, Model, config_from_dict, evaluate, judge
 from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
-from flexarm_jax.tuning.judge import SENSITIVITY_SAMPLES, gain_sensitivity
 
 KW = {"vmax": 10.0, "mesh": None, "grid_range": (0.5, 4.0)}
 
@@ -57,25 +56,3 @@ def test_judge_rejects_a_gain_set_stable_at_10_substeps_but_not_at_50():
     out = judge(space, theta, cases, cfg, duration=3.0, budget=Budget(), **KW)[0]
     assert not out["passed"] and out["score"] >= DIVERGED_PENALTY
     assert any("S=50" in d for d in out["diverged"])
-
-
-def test_gain_sensitivity_is_the_judge_on_perturbed_copies():
-    """The report of the picked gains under gain errors, against `judge` on the same copies."""
-    space = GainSpace.default("pid")
-    theta = space.encode({"kp": 30.07, "ki": 18.34, "kd": 0.2169})
-    cases = (Case("tracking", 0.5), Case("tracking", 4.0))
-    over = {"substeps": [4, 8], "grid_points": 0, "sensitivity": [1e-9, 0.3]}
-    cfg = config_from_dict({"judge": over}).judge
-    kw = {"vmax": 10.0, "duration": 2.5, "mesh": None}
-    tiny, wide = gain_sensitivity(space, theta, cases, cfg, np.random.default_rng(3), **kw)
-    ref = judge(space, theta[None], cases, cfg, budget=Budget(), grid_range=(1, 1), **kw)[0]
-    assert tiny["diverged_fraction"] == 0.0 and tiny["samples"] == SENSITIVITY_SAMPLES
-    np.testing.assert_allclose(tiny["median"], ref["worst_iae"], rtol=1e-6)
-    rng = np.random.default_rng(3)
-    rng.standard_normal((SENSITIVITY_SAMPLES, space.dim))  # the first size's draws
-    copies = space.clip(theta + 0.3 * rng.standard_normal((SENSITIVITY_SAMPLES, space.dim)))
-    judged = judge(space, copies, cases, cfg, budget=Budget(), grid_range=(1, 1), **kw)
-    ok = [j["worst_iae"] for j in judged if j["passed"]]
-    assert wide["diverged_fraction"] == pytest.approx(1.0 - len(ok) / SENSITIVITY_SAMPLES)
-    np.testing.assert_allclose(wide["median"], np.median(ok), rtol=1e-12)
-    assert wide["p10"] < wide["p90"]

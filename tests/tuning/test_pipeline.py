@@ -44,7 +44,7 @@ def test_the_run_accounting_adds_up_stage_by_stage(continued):
     assert exact["curve"][-1]["label"] == "final pick"
     assert set(exact["gains"]) == {"wc", "wo", "bhat", "eta", "lam", "lam2", "kappa0"}
     assert exact["judge"]["score"] == min(j["score"] for j in exact["pool"])
-    assert len(exact["polish_history"]) == 2 and len(exact["sensitivity"]) == 1
+    assert len(exact["polish_history"]) == 2 and "requirements" in exact
 
 
 def test_the_boundary_layer_target_continues_the_exact_sign_pipeline(continued):

@@ -3,7 +3,7 @@
 import os
 
 import flexarm_jax as fj
-from flexarm_jax.tuning.provenance import sources_hash, tuner_sources
+from flexarm_jax.provenance import sources_hash, tuner_sources
 
 
 def test_the_sources_hash_follows_the_python_files_only(tmp_path):

@@ -12,10 +12,9 @@ import jax
 import pytest
 from conftest import quiet, tiny
 
+from flexarm_jax import tune_runner as runner
 from flexarm_jax.tune_report import write_tune_report
-from flexarm_jax.tuning import ConfigError, config_from_dict
-from flexarm_jax.tuning import run as runner
-from flexarm_jax.tuning.run import (
+from flexarm_jax.tune_runner import (
     TuningFailed,
     TuningInterrupted,
     checkpoint_name,
@@ -25,6 +24,7 @@ from flexarm_jax.tuning.run import (
     same_settings,
     settings_of,
 )
+from flexarm_jax.tuning import ConfigError, config_from_dict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 TWO = tiny(targets=["pid", "sm-adrc-bl"])

@@ -1,6 +1,6 @@
 """What made a tuning result besides its settings: the package sources the tuner runs and the
 versions of the libraries that compute it (`provenance`). A stored result or checkpoint of
-another provenance is not reused (`tuning.run.reusable`).
+another provenance is not reused (`tune_runner.reusable`).
 
 Only the sources a result can depend on count (`tuner_sources`): the ``tuning`` subpackage,
 every package module it imports (transitively), the package's ``__init__`` and the
@@ -18,7 +18,8 @@ import os
 import pathlib
 
 PACKAGE = "flexarm_jax"
-ENTRY_POINTS = ("__init__.py", "tune_cli.py")  # counted themselves, not what they import
+# counted themselves, not what they import (the tuner's command line and runner)
+ENTRY_POINTS = ("__init__.py", "tune_cli.py", "tune_runner.py")
 _VERSIONED = ("jax", "jaxlib", "numpy", "cma")  # libraries whose version can change a result
 
 

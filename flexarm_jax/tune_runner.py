@@ -24,12 +24,12 @@ import sys
 import time
 from collections.abc import Callable
 
-from ..io import write_json_atomic
-from ..sharding import mesh_size
-from .config import ConfigError, TuneConfig
-from .pipeline import TuneState, continues_from, tune
+from .io import write_json_atomic
 from .provenance import provenance, provenance_change
-from .targets import split_target
+from .sharding import mesh_size
+from .tuning.config import ConfigError, TuneConfig
+from .tuning.pipeline import TuneState, continues_from, tune
+from .tuning.targets import split_target
 
 EXIT_INTERRUPTED = 130  # a worker stopped on request, its checkpoint written
 
@@ -265,7 +265,7 @@ def run_worker(config, target, out_dir, resume, jax_options, devices, mesh_devic
     (``ready`` is set once it is installed); it stops too if the parent is gone."""
     import jax
 
-    from ..sharding import resolve_mesh
+    from .sharding import resolve_mesh
 
     stop = StopFlag(announce=False).install()  # the parent announces the stop
     ready.set()
