@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from flexarm_jax.tuning import config_from_dict
+from flexarm_jax.tuning.config import NO_REQUIREMENTS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 STUDIES = os.path.join(ROOT, "optimize", "studies")
@@ -20,8 +21,9 @@ TINY = {
     "polish": {"starts": 2, "steps": 2, "copies": 2},
     "search": {"runs": 60, "starts": 2, "popsize": 4},
     "refine": {"steps": 1},
-    "continuation": {"eps": [1e-3, 1e-2], "starts": 2},
+    "continuation": {"eps": [1e-3, 1e-2]},
     "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3},
+    "requirements": NO_REQUIREMENTS,  # the ideal model: every stage in seconds
 }
 # the same as a TOML file, for the scripts
 TINY_TOML = """
@@ -48,11 +50,16 @@ popsize = 4
 steps = 1
 [continuation]
 eps = [1e-3, 1e-2]
-starts = 2
 [judge]
 pool = 2
 substeps = [4, 8]
 grid_points = 3
+[requirements]
+loop_gain = []
+loop_delay = []
+delay_samples = []
+stiffness = []
+gain_error = 0.0
 """
 # runs of one fully margin-scored gain set: the benchmark (3 runs) and one jittered copy at
 # S = 2, and the benchmark at the judge's S = 4 and S = 8

@@ -1,7 +1,6 @@
 """The judge (`tuning.judge`): float64 at both substep counts, the grid, gain errors."""
 
 import numpy as np
-import pytest
 
 import flexarm_jax as fj
 from flexarm_jax.params import SimConfig
