@@ -91,11 +91,13 @@ class RequirementsConfig:
     delay_samples: tuple = setting("ints", 1, 100)
     stiffness: tuple = setting("floats", 0.0, 10.0, lo_open=True)
     gain_error: float = setting("float", 0.0, 0.5)
+    modal: tuple = setting("floats", 0.0, 10.0)
     safety: float = setting("float", 0.0, 1.0)
 
     @property
     def active(self) -> bool:
-        return bool(self.loop_gain or self.loop_delay or self.delay_samples or self.stiffness)
+        cases = self.loop_gain or self.loop_delay or self.delay_samples or self.stiffness
+        return bool(cases or self.modal)
 
     @property
     def any(self) -> bool:
@@ -153,6 +155,12 @@ class TuneConfig:
             )
         if not self.judge.substeps:
             raise ConfigError("[judge] substeps must list at least one substep count")
+        modal = self.requirements.modal
+        if modal and not (len(modal) == 2 and modal[0] > 0 and modal[1] in (1, 2, 3, 4)):
+            raise ConfigError(
+                "[requirements] modal must be [] (off) or [beam mass > 0 kg, modes 1-4]; "
+                f"got {list(modal)!r}"
+            )
         if not self.continuation.eps:
             raise ConfigError("[continuation] eps must list at least one layer width")
         if self.benchmark.plant != "flexible-link" and self.requirements.active:
@@ -300,6 +308,7 @@ NO_REQUIREMENTS = {
     "delay_samples": [],
     "stiffness": [],
     "gain_error": 0.0,
+    "modal": [],
 }
 
 

@@ -52,6 +52,7 @@ class Case(NamedTuple):
     realism_label: str = ""
     plant: str = PlantParams.name
     gain_offset: tuple = ()
+    plant_options: tuple = ()  # sorted (parameter, value) pairs of the plant (e.g. beam_mass)
 
     @property
     def label(self) -> str:
@@ -61,7 +62,7 @@ class Case(NamedTuple):
         scales = (self.stiffness, self.inertia, self.friction)
         if scales != (1.0, 1.0, 1.0):
             base += " (c x{:.3g}, J x{:.3g}, Fc x{:.3g})".format(*scales)
-        if self.realism:
+        if self.realism or self.plant_options:
             base += f" [{self.realism_label or 'realism'}]"
         if any(self.gain_offset):
             base += f" (gains x{np.exp(np.max(np.abs(self.gain_offset))):.3g} at most)"
@@ -70,7 +71,8 @@ class Case(NamedTuple):
     @property
     def nominal(self) -> bool:
         """The article's plant, unscaled, without realism (compiled in as a constant)."""
-        return self[2:5] == (1.0, 1.0, 1.0) and not self.realism and self.plant == PlantParams.name
+        plain = not self.realism and not self.plant_options
+        return self[2:5] == (1.0, 1.0, 1.0) and plain and self.plant == PlantParams.name
 
 
 def benchmark_cases(
@@ -159,13 +161,6 @@ class Model:
             divergence_check="state",
         )
 
-    @property
-    def label(self) -> str:
-        return (
-            f"{self.law} law, {self.friction} friction, S={self.substeps}, "
-            f"{'float64' if self.x64 else 'float32'}"
-        )
-
 
 class Budget:
     """Runs simulated, per stage, and wall time per stage."""
@@ -188,14 +183,17 @@ class Budget:
 
 def case_arrays(cases, duration: float):
     """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: the
-    registered plant the cases name, at its defaults, with c, J and Coulomb friction scaled
-    where it has them, or, if any case has realism, a stacked `realism.RealisticPlant` around
-    the article's plant."""
-    names = {c.plant for c in cases}
+    registered plant the cases name with their ``plant_options``, c, J and Coulomb friction
+    scaled where it has them, or with realism a stacked `realism.RealisticPlant` around it."""
+    names = {(c.plant, c.plant_options) for c in cases}
     if len(names) != 1:
         raise ValueError(f"cases of one batch must share one plant; got {sorted(names)}")
-    name = names.pop()
-    plant = PAPER_PLANT if name == PlantParams.name else make_plant(name)
+    name, options = names.pop()
+    plant = (
+        PAPER_PLANT
+        if (name, options) == (PlantParams.name, ())
+        else make_plant(name, **dict(options))
+    )
     scen = stack_scenarios([c.scenario for c in cases], duration)
     ratios = np.array([c.mass_ratio for c in cases], float)
     scale = {

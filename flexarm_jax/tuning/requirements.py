@@ -39,6 +39,7 @@ OPTIONS = {
     "delay_samples": "delay_samples",
 }
 LABELS = {
+    "modal": "modal link, beam {:g} kg",
     "stiffness": "true link stiffness x{:g}",
     "loop_delay": "loop delay {:g} samples at u",
     "loop_gain": "loop gain x{:g} at u",
@@ -54,22 +55,30 @@ class Requirement(NamedTuple):
     item: str
     value: float
     limit: float = 1.0
+    modes: int = 0  # the modal link's modes (item "modal")
 
     @property
     def label(self) -> str:
-        return LABELS[self.item].format(self.value)
+        label = LABELS[self.item].format(self.value)
+        return label + f", {self.modes} modes" if self.item == "modal" else label
 
-    @property
-    def realism(self) -> tuple:
+    def apply(self, case):
+        """``case`` under this requirement."""
+        if self.item == "modal":
+            options = (("beam_mass", self.value), ("modes", self.modes))
+            return case._replace(plant="modal", plant_options=options, realism_label=self.label)
         value = int(self.value) if self.item in DELAYS else self.value
-        return ((OPTIONS[self.item], value),)
+        return case._replace(realism=((OPTIONS[self.item], value),), realism_label=self.label)
 
 
 def requirement_cases(cfg, safety: float = 0.0) -> tuple[Requirement, ...]:
     """The cases of a `config.RequirementsConfig` in race order, their ratios held with a
     margin: at most ``1 / (1 + safety)`` of the stated ones."""
     limit = 1.0 / (1.0 + safety)
-    return tuple(Requirement(item, float(v), limit) for item in OPTIONS for v in getattr(cfg, item))
+    out = [Requirement(item, float(v), limit) for item in OPTIONS for v in getattr(cfg, item)]
+    if cfg.modal:  # last: the slowest plant
+        out.append(Requirement("modal", float(cfg.modal[0]), limit, int(cfg.modal[1])))
+    return tuple(out)
 
 
 def worst_rms(metrics) -> np.ndarray:
@@ -102,13 +111,15 @@ class RequirementObjective:
         self.space, self.mesh, self.duration = space, mesh, duration
         self.requirements = requirement_cases(config.requirements, config.requirements.safety)
         self.fine = tuple(cases)
-        self.cases = [
-            tuple(c._replace(realism=r.realism, realism_label=r.label) for c in cases)
-            for r in self.requirements
-        ]
-        # the polish's gradient runs: the benchmark, and every case's runs weighted so that
-        # a case at its IAE limit counts as much as the nominal worst run
-        self.coarse = self.fine + tuple(c for cs in self.cases for c in cs)
+        self.cases = [tuple(r.apply(c) for c in cases) for r in self.requirements]
+        # the polish's gradient runs: the benchmark, and every case's runs on the article's
+        # plant weighted so that a case at its IAE limit counts as much as the worst nominal run
+        self.coarse = self.fine + tuple(
+            c
+            for r, cs in zip(self.requirements, self.cases, strict=True)
+            for c in cs
+            if r.item != "modal"
+        )
         self.weights = np.array(
             [1.0] * len(cases) + [1.0 / IAE_RATIO] * (len(self.coarse) - len(cases))
         )
@@ -119,12 +130,13 @@ class RequirementObjective:
 
     @property
     def runs_per_set(self) -> int:
-        return len(self.coarse) * 2 + len(self.fine) * len(self.fine_models) - len(self.fine)
+        return self.stage_runs(1, 1)
 
     def stage_runs(self, n_sets: int, top: int = 0) -> int:
         """Runs of scoring ``n_sets`` gain sets through both tiers, ``top`` of them fine."""
-        fine = len(self.fine) * len(self.fine_models) + len(self.coarse) - len(self.fine)
-        return n_sets * len(self.coarse) + min(top, n_sets) * fine
+        cases = sum(len(cs) for cs in self.cases)
+        fine = len(self.fine) * len(self.fine_models) + cases
+        return n_sets * (len(self.fine) + cases) + min(top, n_sets) * fine
 
     def race(self, thetas, iae, rms, alive, model, budget: Budget, stage: str, cases=None):
         """(P,) the violations of the gain sets ``alive`` (P,), raced over the cases (or
@@ -153,7 +165,7 @@ class RequirementObjective:
             todo = np.nonzero(~out)[0]
             if not todo.size:
                 break
-            cs = tuple(c._replace(realism=r.realism, realism_label=r.label) for c in cases)
+            cs = tuple(r.apply(c) for c in cases)
             m = evaluate(self.space, thetas[todo], cs, model, metrics=("iae", "diverged"), **kw)
             out[todo] = m.diverged.any(axis=1)
         return out
@@ -231,7 +243,7 @@ def deployability(space, theta, cases, config, judged, *, vmax, duration, mesh, 
         "deployable": judged["passed"],
     }
     for r in requirement_cases(req):
-        cs = tuple(c._replace(realism=r.realism, realism_label=r.label) for c in cases)
+        cs = tuple(r.apply(c) for c in cases)
         ms = evaluate_models(space, theta, cs, models, metrics=METRICS, **kw)
         v = max(float(violation(m, np.array([n_iae]), np.array([n_rms]))[0]) for m in ms)
         worst = max(float(np.max(np.where(m.diverged, np.inf, m.iae))) for m in ms)

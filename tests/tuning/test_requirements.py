@@ -37,16 +37,14 @@ def test_the_default_cases_in_race_order_with_the_safety_in_their_ratios():
         ("delay_samples", 1),
     ]
     assert all(r.limit == 1.0 for r in requirement_cases(req))
-    stretched = {
-        (r.item, round(r.value, 6), round(r.limit, 6)) for r in requirement_cases(req, 0.1)
-    }
-    assert ("stiffness", 0.89, 1.0) in stretched and ("stiffness", 1.11, 1.0) in stretched
-    assert ("loop_gain", round(2.0**1.1, 6), 1.0) in stretched  # 6 dB -> 6.6 dB
-    assert ("loop_gain", round(0.5**1.1, 6), 1.0) in stretched
-    # a delay is whole samples: its margin is in its ratios instead
-    assert ("loop_delay", 2, round(1 / 1.1, 6)) in stretched
-    assert requirement_cases(req)[0].realism == (("loop_delay", 2),)
-    assert requirement_cases(req)[1].realism == (("stiffness_scale", 0.9),)
+    margin = requirement_cases(req, 0.1)
+    assert [(r.item, r.value) for r in margin] == stated
+    assert all(r.limit == pytest.approx(1 / 1.1) for r in margin)
+    case = requirement_cases(req)[0].apply(BENCH[0])
+    assert (
+        case.realism == (("loop_delay", 2),) and case.realism_label == "loop delay 2 samples at u"
+    )
+    assert requirement_cases(req)[1].apply(BENCH[0]).realism == (("stiffness_scale", 0.9),)
 
 
 def test_the_ladder_of_requirement_levels():
@@ -157,3 +155,33 @@ def test_the_pipeline_tunes_under_the_requirements_and_records_them():
     assert len(req["cases"]) == 6 and all(c["holds"] for c in req["cases"])
     assert r["budget"]["runs"]["requirements"] > 0
     assert r["runs"] == sum(r["budget"]["runs"].values())
+
+
+def test_the_modal_link_as_an_optional_requirement():
+    """``[requirements] modal = [beam mass, modes]``: the benchmark again on the modal link,
+    raced last, scored as the other cases; off by default; bad values name the key."""
+    assert not config_from_dict({}).requirements.modal
+    config = config_from_dict(
+        {
+            "requirements": {**requirements_at_level(0), "modal": [0.05, 2]},
+            "margin": {"substeps": 2},
+            "judge": {"substeps": [4]},
+        }
+    )
+    (r,) = requirement_cases(config.requirements)
+    assert (r.item, r.value, r.modes) == ("modal", 0.05, 2) and "modal link" in r.label
+    case = r.apply(BENCH[0])
+    assert case.plant == "modal" and dict(case.plant_options) == {"beam_mass": 0.05, "modes": 2}
+    space = GainSpace.default("pid")
+    obj = RequirementObjective(space, BENCH, config, **KW)
+    assert obj.coarse == BENCH  # the modal runs are no gradient runs (another plant)
+    theta = space.encode(SLOW)[None]
+    score = obj(theta, Budget(), "x")
+    model = Model(substeps=2, vmax=10.0)
+    nominal = evaluate(space, theta, BENCH, model, metrics=METRICS, duration=SHORT)
+    modal = evaluate(space, theta, obj.cases[0], model, metrics=METRICS, duration=SHORT)
+    v = violation(modal, worst_parts(nominal)[0], np.array([nominal.rms_voltage.max()]), r.limit)
+    assert (score[0] >= INFEASIBLE) == (v[0] > 0)
+    for bad in ([0.05], [0.05, 7], [-1.0, 2]):
+        with pytest.raises(ConfigError, match=r"\[requirements\] modal must be"):
+            config_from_dict({"requirements": {"modal": bad}})
