@@ -47,11 +47,15 @@ clean:
 tune: $(STAMP)
 	$(PY) optimize/tune_gains.py
 
+# the three seeds side by side, each in its own process; then the page from their results
+COMPARE := $(PY) optimize/studies/compare.py --config optimize/studies/compare.toml --out results/tune-compare
 tune-compare: $(STAMP)
-	$(PY) optimize/studies/compare.py --seed 3 --seeds 3 --out results/tune-compare --doc docs/tuning_results.md
+	mkdir -p results/tune-compare
+	for s in 0 1 2; do $(COMPARE) --seed $$s --seeds 1 --doc results/tune-compare/seed$$s.md > results/tune-compare/seed$$s.log 2>&1 & done; wait
+	$(COMPARE) --seed 0 --seeds 3 --doc docs/tuning_results.md
 
 tune-pareto: $(STAMP)
-	$(PY) optimize/studies/pareto.py
+	$(PY) optimize/studies/pareto.py --config optimize/studies/pareto.toml
 
 tune-optimum: $(STAMP)
 	$(PY) optimize/studies/judge_optimum.py
