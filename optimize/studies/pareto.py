@@ -161,8 +161,8 @@ def write_page(results: dict, md_path: str, command: str) -> list[str]:
         "link mode ring more: only slower loops hold both, and the faster the ideal loop, the",
         "higher its price.",
         "",
-        f"Settings: the defaults of `flexarm_jax/tuning/default.toml` but `[requirements]`, seed "
-        f"{first['seed']}; runs per target and level: "
+        "Settings: `flexarm_jax/tuning/default.toml`, overridden by the command's `--config` "
+        f"and, per level, `[requirements]`; seed {first['seed']}; runs per target and level: "
         + ", ".join(
             f"{lv:g}: {int(np.median([r['runs'] for r in results[lv].values()]))}" for lv in levels
         )
