@@ -197,28 +197,5 @@ def write_tune_report(out_dir: str, results: dict, ideal: dict | None = None) ->
             price,
             "",
         ]
-    req = requirements_table(results)
-    if req:
-        text += [
-            "## Requirements (docs/benchmark.md#deployability-requirements)",
-            "",
-            "Each case's worst IAE and worst RMS voltage over the nominal ones (a case holds at",
-            "x3 / x2 at most, without a diverged run), in the judge's model; gain errors: every",
-            "free gain x (1 +- size), every sign pattern.",
-            "",
-            req,
-            "",
-        ]
-    price = price_table(results, ideal or {})
-    if price:
-        text += [
-            "## The price of robustness",
-            "",
-            "The ideal model's optimum (`--requirements none`) beside the deployable gains, and",
-            "which requirements the ideal optimum breaks.",
-            "",
-            price,
-            "",
-        ]
     write_text_atomic(os.path.join(out_dir, "report.md"), "\n".join(text))
     return ["report.md", "iae_vs_mass.png"]

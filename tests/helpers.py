@@ -65,3 +65,35 @@ jax.monitoring.register_event_duration_secs_listener(_count_compile)
 def compilations() -> int:
     """How many XLA programs this process has compiled so far."""
     return _COMPILES[0]
+
+
+# A tiny tuner configuration in which every stage runs in seconds (a 2.5 s benchmark of two
+# mass ratios and the varying-mass run, a judge at S = 4 and 8 with a 3-ratio grid), the ideal
+# model unless a test asks for requirements.
+TINY_TUNING = {
+    "benchmark": {"duration": 2.5, "mass_ratios": [0.5, 4.0]},
+    "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
+    "margin": {"copies": 1, "substeps": 2},
+    "polish": {"starts": 2, "steps": 2, "copies": 2},
+    "search": {"runs": 60, "starts": 2, "popsize": 4},
+    "refine": {"steps": 1},
+    "continuation": {"eps": [1e-3, 1e-2]},
+    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3},
+    "requirements": {
+        "loop_gain": [],
+        "loop_delay": [],
+        "delay_samples": [],
+        "stiffness": [],
+        "gain_error": 0.0,
+    },
+}
+
+
+def tiny_tuning(**over):
+    """The tiny configuration with some sections or keys replaced."""
+    from flexarm_jax.tuning import config_from_dict
+
+    data = dict(TINY_TUNING)
+    for key, value in over.items():
+        data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value
+    return config_from_dict(data)

@@ -6,25 +6,13 @@ import os
 import sys
 
 import pytest
-
-from flexarm_jax.tuning import config_from_dict
-from flexarm_jax.tuning.config import NO_REQUIREMENTS
+from helpers import TINY_TUNING, tiny_tuning
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 STUDIES = os.path.join(ROOT, "optimize", "studies")
 sys.path.insert(0, STUDIES)
 
-TINY = {
-    "benchmark": {"duration": 2.5, "mass_ratios": [0.5, 4.0]},
-    "screen": {"candidates": 40, "keep": 6, "second_round": 0.5, "substeps": 1},
-    "margin": {"copies": 1, "substeps": 2},
-    "polish": {"starts": 2, "steps": 2, "copies": 2},
-    "search": {"runs": 60, "starts": 2, "popsize": 4},
-    "refine": {"steps": 1},
-    "continuation": {"eps": [1e-3, 1e-2]},
-    "judge": {"pool": 2, "substeps": [4, 8], "grid_points": 3},
-    "requirements": NO_REQUIREMENTS,  # the ideal model: every stage in seconds
-}
+TINY = TINY_TUNING
 # the same as a TOML file, for the scripts
 TINY_TOML = """
 [benchmark]
@@ -70,12 +58,7 @@ def quiet(message):
     pass
 
 
-def tiny(**over):
-    """The tiny configuration with some sections or keys replaced."""
-    data = dict(TINY)
-    for key, value in over.items():
-        data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value
-    return config_from_dict(data)
+tiny = tiny_tuning
 
 
 @pytest.fixture

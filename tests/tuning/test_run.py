@@ -79,19 +79,21 @@ def test_a_stopped_run_resumes_to_the_same_result(two_targets, tmp_path, stop_at
 
 def test_targets_side_by_side_give_the_results_of_one_after_the_other(two_targets, tmp_path):
     """``jobs`` = 2: each target in its own spawned process computes what the in-process run
-    computes, to the bit; sm-adrc-bl listed after sm-adrc waits for and continues its result."""
+    computes, to the bit; sm-adrc-bl, listed before sm-adrc, waits for that target's worker
+    and continues its result (the same runs as its in-process run of sm-adrc's pipeline)."""
     _, whole = two_targets
-    res = run_tuning(TWO, str(tmp_path), log=quiet, jobs=2)
+    both = tiny(targets=["pid", "sm-adrc-bl", "sm-adrc"])
+    res = run_tuning(both, str(tmp_path), log=quiet, jobs=2)
     for target in whole:
         assert res[target]["gains"] == whole[target]["gains"]
         assert res[target]["judge"]["worst_iae"] == whole[target]["judge"]["worst_iae"]
         assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
-    # listed first, sm-adrc-bl waits for sm-adrc's worker and continues its result
-    both = tiny(targets=["sm-adrc-bl", "sm-adrc"])
-    res = run_tuning(both, str(tmp_path / "b"), log=quiet, jobs=2)
-    assert res["sm-adrc-bl"]["budget"]["runs"] == whole["sm-adrc-bl"]["budget"]["runs"]
-    assert os.path.getmtime(tmp_path / "b" / "tuned_sm-adrc.json") <= os.path.getmtime(
-        tmp_path / "b" / "tuned_sm-adrc-bl.json"
+    exact = {
+        k.removeprefix("sm-adrc "): v for k, v in whole["sm-adrc-bl"]["budget"]["runs"].items()
+    }
+    assert all(exact[k] == v for k, v in res["sm-adrc"]["budget"]["runs"].items())
+    assert os.path.getmtime(tmp_path / "tuned_sm-adrc.json") <= os.path.getmtime(
+        tmp_path / "tuned_sm-adrc-bl.json"
     )
 
 
