@@ -104,7 +104,7 @@ def provenance() -> dict:
     (`tuner_sources`) and the versions of the libraries that compute it. A result or
     checkpoint saved with another provenance (other code, a local edit, another JAX) is not
     reused: the same settings need not give the same numbers then."""
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.abspath(__file__))  # the package
     out = {"sources": sources_hash(root, tuner_sources(root))}
     for lib in _VERSIONED:
         try:
