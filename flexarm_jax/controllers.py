@@ -227,7 +227,7 @@ def _check_derivative_filter(wd):
         )
 
 
-def _eso_update(gains, z: ESOState, y, u, ts):
+def eso_update(gains, z: ESOState, y, u, ts):
     """One forward-Euler step of the linear ESO (eq. 15), b = (3 wo, 3 wo^2, wo^3)."""
     wo = gains.wo
     ep = y - z.z1
@@ -339,7 +339,7 @@ class ADRC(Controller):
     def step(self, gains, state, y, reference, ts):
         u0 = _adrc_u0(gains, state, reference)
         u = (u0 - state.z3) / gains.bhat
-        return u, _eso_update(gains, state, y, u, ts), {"kappa": jnp.zeros_like(u), "u0": u0}
+        return u, eso_update(gains, state, y, u, ts), {"kappa": jnp.zeros_like(u), "u0": u0}
 
 
 @jax.tree_util.register_dataclass
@@ -420,7 +420,7 @@ class SMADRC(Controller):
             smooth = jnp.tanh(s / self.eps)
             sgn = jax.lax.stop_gradient(jnp.sign(s) - smooth) + smooth
         u = (u0 - state.z3 - kappa * sgn) / gains.bhat
-        return u, _eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
+        return u, eso_update(gains, state, y, u, ts), {"kappa": kappa, "u0": u0, "s": s}
 
 
 CONTROLLERS = {"pid": PID, "pid-dob": PIDDOB, "adrc": ADRC, "sm-adrc": SMADRC}

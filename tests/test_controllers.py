@@ -7,7 +7,7 @@ import pytest
 from helpers import continuous_poles, one_period_jacobian
 
 import flexarm_jax as fj
-from flexarm_jax.controllers import ESOState, _eso_update
+from flexarm_jax.controllers import ESOState, eso_update
 from flexarm_jax.scenarios import ConstantSignal, FunctionReference, Scenario
 
 
@@ -18,7 +18,7 @@ def test_eso_poles_at_minus_wo(wo):
     gains = fj.ADRCGains(wo=wo)
 
     def f(z):
-        new = _eso_update(gains, ESOState(*z), 0.0, 0.0, ts)
+        new = eso_update(gains, ESOState(*z), 0.0, 0.0, ts)
         return jnp.stack(new)
 
     a_cont = (np.asarray(jax.jacfwd(f)(jnp.zeros(3))) - np.eye(3)) / ts
