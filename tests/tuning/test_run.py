@@ -88,10 +88,9 @@ def test_targets_side_by_side_give_the_results_of_one_after_the_other(two_target
         assert res[target]["gains"] == whole[target]["gains"]
         assert res[target]["judge"]["worst_iae"] == whole[target]["judge"]["worst_iae"]
         assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
-    exact = {
-        k.removeprefix("sm-adrc "): v for k, v in whole["sm-adrc-bl"]["budget"]["runs"].items()
-    }
-    assert all(exact[k] == v for k, v in res["sm-adrc"]["budget"]["runs"].items())
+    runs = whole["sm-adrc-bl"]["budget"]["runs"]
+    exact = {k.removeprefix("sm-adrc "): v for k, v in runs.items() if k.startswith("sm-adrc ")}
+    assert exact == res["sm-adrc"]["budget"]["runs"]
     assert os.path.getmtime(tmp_path / "tuned_sm-adrc.json") <= os.path.getmtime(
         tmp_path / "tuned_sm-adrc-bl.json"
     )
