@@ -211,7 +211,8 @@ def controller_options(name: str, args) -> dict:
 
 def build_plant(args):
     """The `Plant` named by ``--plant`` with its declared options (e.g. --gear-ratio), wrapped
-    in a `realism.RealisticPlant` when a realism option (SPEC 11) is not neutral."""
+    in a `realism.RealisticPlant` when a realism option (docs/benchmark.md#realism-options) is
+    not neutral."""
     from .plant import make_plant
 
     name = getattr(args, "plant", "flexible-link")
@@ -359,16 +360,19 @@ def realism_options(args) -> dict:
 
 
 def wrap_plant(plant, args):
-    """``plant`` itself when every realism option is neutral (the article's model), else a
-    `RealisticPlant` around it (which must then be the article's `PlantParams`)."""
-    from .plant import PlantParams
+    """``plant`` itself when every realism option is neutral (ideal sensors, no delay, the
+    nominal plant), else a `RealisticPlant` around it (the article's plant or the modal link:
+    any plant `realism.check_base` accepts)."""
+    from .realism import check_base
 
     options = realism_options(args)
     if is_neutral(**options):
         return plant
-    if not isinstance(plant, PlantParams):
-        raise ValidationError(
-            f"the realism options ({', '.join(option_name(f) for f in OPTIONS)}) need "
-            f"--plant flexible-link; got --plant {plant.name}"
-        )
+    try:
+        check_base(plant)
+    except ValidationError as exc:
+        raise CLIError(
+            f"the realism options ({', '.join(option_name(f) for f in OPTIONS)}) cannot wrap "
+            f"--plant {plant.name}: {exc}"
+        ) from None
     return realistic_plant(plant, seed=getattr(args, "seed", 0), **options)

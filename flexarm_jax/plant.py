@@ -159,6 +159,10 @@ class PlantParams(Plant):
         z = float_zero()
         return InnerLoopState(z, z)
 
+    def coupling_torque(self, state: PlantState):
+        """Gamma_coup = c (thm / n - tht), N m (link side): what the strain gauge measures."""
+        return coupling_torque(self, state)
+
     def measure(self, state: PlantState) -> Measurement:
         return measure(self, state)
 

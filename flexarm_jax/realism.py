@@ -1,18 +1,22 @@
 """Beyond the article: sensor quantisation and noise, computation delay, plant mismatch
 ([realism options](../docs/benchmark.md#realism-options)) and a loop gain and delay at the
 outer command u ([deployability requirements](../docs/benchmark.md#deployability-requirements)),
-as a `Plant` wrapper around the article's arm.
+as a `Plant` wrapper around the article's arm or the modal link (docs/modal.md).
 
-`RealisticPlant` wraps a nominal `PlantParams` (what the controllers and the inner loop know):
+`RealisticPlant` wraps a nominal plant (what the controllers and the inner loop know): any
+`Plant` with the article's motor and link fields (``motor_inertia``, ``coulomb_friction``,
+``link_stiffness``, ``gear_ratio``; a state with the motor angle ``thm`` and speed ``wm``) and a
+``coupling_torque(state)`` method (N m): `plant.PlantParams` and `modal.ModalLink`.
 
 - mismatch: the true plant that is integrated is the nominal one with its link stiffness c,
   motor inertia J and Coulomb friction Gamma_coul scaled (``stiffness_scale``,
-  ``inertia_scale``, ``friction_scale``); the inner loop keeps the nominal values;
+  ``inertia_scale``, ``friction_scale``; on the modal link c scales EI = c L / 3, so every
+  omega_i^2 and the root moment); the inner loop keeps the nominal values;
 - sensors (`measure`): the motor encoder quantises the motor angle to multiples of
   2 pi / ``encoder_counts`` (0 = ideal) and the motor speed becomes the backward difference
   of the quantised angle; white Gaussian noise of standard deviation ``gauge_noise`` (N m) is
-  added to the strain-gauge coupling torque, which the true stiffness produces and the nominal
-  one converts back into the tip angle;
+  added to the strain-gauge coupling torque, which the true plant produces
+  (``true_plant().coupling_torque``) and the nominal c converts back into the tip angle;
 - delay (`actuate`): the voltage computed from the samples at t_k is applied over
   [t_{k+D}, t_{k+D+1}) with D = ``delay_samples`` (0 V before), through a ring buffer of
   ``max_delay + 1`` entries kept in the actuator state;
@@ -46,10 +50,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ValidationError
-from .plant import PAPER_PLANT, Measurement, Plant, PlantParams, float_zero
+from .plant import PAPER_PLANT, Measurement, Plant, float_zero
 
 MAX_DELAY = 100  # samples: the largest delay_samples accepted (buffer length per run)
 SEED_LIMIT = 2**32
+# what a wrapped plant must have: the fields the mismatch scales or the sensors read
+BASE_FIELDS = ("motor_inertia", "coulomb_friction", "link_stiffness", "gear_ratio")
 
 
 class Effect(NamedTuple):
@@ -213,11 +219,13 @@ def ring_delay(buffers: tuple, pos, values: tuple, delay, size: int):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class RealisticPlant(Plant):
-    """The article's arm with realistic sensors, delay, plant mismatch and a loop gain and
-    delay at u (docs/benchmark.md#realism-options, docs/benchmark.md#deployability-requirements).
+    """A plant (the article's arm or the modal link) with realistic sensors, delay, plant
+    mismatch and a loop gain and delay at u (docs/benchmark.md#realism-options,
+    docs/benchmark.md#deployability-requirements).
 
     Attributes:
-      base: the nominal plant (what the controllers and the inner loop know).
+      base: the nominal plant (what the controllers and the inner loop know), any plant that
+        `check_base` accepts.
       encoder_counts: counts per motor revolution N; 0 = ideal encoder.
       gauge_noise: standard deviation of the strain-gauge noise, N m (0 = none).
       delay_samples: computation delay D in samples (0 .. max_delay), on the voltage.
@@ -230,7 +238,7 @@ class RealisticPlant(Plant):
       max_loop_delay: static length - 1 of the loop-delay buffer (0: no buffer at all).
     """
 
-    base: PlantParams = PAPER_PLANT
+    base: Plant = PAPER_PLANT
     encoder_counts: Any = 0
     gauge_noise: Any = 0.0
     delay_samples: Any = 0
@@ -248,8 +256,9 @@ class RealisticPlant(Plant):
     cli_options: ClassVar[tuple[str, ...]] = ()
 
     # --------------------------------------------------------------------------- helpers
-    def true_plant(self) -> PlantParams:
-        """The plant that is integrated: the nominal one with c, J and Gamma_coul scaled."""
+    def true_plant(self) -> Plant:
+        """The plant that is integrated: the nominal one (same class) with c, J and
+        Gamma_coul scaled."""
         b = self.base
         return dataclasses.replace(
             b,
@@ -275,7 +284,10 @@ class RealisticPlant(Plant):
         return jnp.where(on, delta * jnp.round(thm / delta), thm)
 
     def check(self):
-        """Raise ValidationError for concrete option values outside their allowed ranges."""
+        """Raise ValidationError for a base plant that cannot be wrapped, for its own bad
+        parameters and for concrete option values outside their allowed ranges."""
+        check_base(self.base)
+        self.base.check()
         check_realism(**{f: getattr(self, f) for f in (*OPTIONS, "seed", "stream")})
         for field, size in (("delay_samples", "max_delay"), ("loop_delay", "max_loop_delay")):
             value = getattr(self, field)
@@ -289,7 +301,7 @@ class RealisticPlant(Plant):
 
     # --------------------------------------------------------------------------- protocol
     def init(self) -> RealState:
-        return RealState(self.base.init(), jnp.zeros((), jnp.int32), float_zero())
+        return RealState(self.true_plant().init(), jnp.zeros((), jnp.int32), float_zero())
 
     def init_inner(self) -> RealInner:
         base = self.base.init_inner()
@@ -303,7 +315,7 @@ class RealisticPlant(Plant):
         ps = state.plant
         n = self.base.gear_ratio
         thm_q = self.quantise(ps.thm)
-        coup_true = self.true_plant().link_stiffness * (ps.thm / n - ps.tht)
+        coup_true = self.true_plant().coupling_torque(ps)
         coup = coup_true + self.gauge_noise * self.gauge_noise_sample(state.sample)
         tip = thm_q / n - coup / self.base.link_stiffness  # reconstructed with the nominal c
         return RealMeasurement(thm_q, ps.wm, coup, tip, thm_q - state.thm_prev, state.sample)
@@ -336,10 +348,33 @@ class RealisticPlant(Plant):
         return RealState(ps, hold.sample, hold.thm_prev)
 
     def tip_angle(self, state: RealState):
-        return state.plant.tht
+        """The true plant's tip angle (rad) on its state."""
+        return self.true_plant().tip_angle(state.plant)
 
     def motor_angle(self, state: RealState):
-        return state.plant.thm / self.base.gear_ratio
+        """The true plant's gearbox angle (rad, link side) on its state."""
+        return self.true_plant().motor_angle(state.plant)
+
+
+def check_base(base) -> None:
+    """Raise ValidationError unless ``base`` is a plant the realism options can wrap: a `Plant`
+    (not itself a `RealisticPlant`) with the fields of `BASE_FIELDS` and a
+    ``coupling_torque(state)`` method (e.g. `plant.PlantParams`, `modal.ModalLink`)."""
+    if isinstance(base, RealisticPlant):
+        raise ValidationError(
+            "base must be a plant without realism options; got a RealisticPlant (set every "
+            "option on one RealisticPlant instead)"
+        )
+    missing = [f for f in BASE_FIELDS if not hasattr(base, f)]
+    if not callable(getattr(base, "coupling_torque", None)):
+        missing.append("coupling_torque(state)")
+    if not isinstance(base, Plant) or missing:
+        lacks = "it is no Plant" if not isinstance(base, Plant) else "lacks " + ", ".join(missing)
+        raise ValidationError(
+            "the realism options wrap a Plant with the article's motor and link fields "
+            f"({', '.join(BASE_FIELDS)}) and a coupling_torque(state) method; "
+            f"{type(base).__name__} {lacks}"
+        )
 
 
 # ----------------------------------------------------------------------------- validation
@@ -400,7 +435,7 @@ def check_realism(**options):
 
 
 def realistic_plant(
-    base: PlantParams | None = None,
+    base: Plant | None = None,
     *,
     encoder_counts=0,
     gauge_noise=0.0,
@@ -415,7 +450,8 @@ def realistic_plant(
     max_delay: int | None = None,
     max_loop_delay: int | None = None,
 ) -> RealisticPlant:
-    """A validated `RealisticPlant` around ``base`` (default: the article's arm).
+    """A validated `RealisticPlant` around ``base`` (default: the article's arm; any plant
+    `check_base` accepts, e.g. a `modal.ModalLink`).
 
     ``max_delay`` and ``max_loop_delay`` (static buffer lengths - 1) default to the largest
     ``delay_samples`` and ``loop_delay``; give larger ones to share a compiled program between
@@ -454,7 +490,9 @@ def realistic_plant(
         else np.asarray(v, dtype)
         for k, v in options.items()
     }
-    plant = RealisticPlant(base=PlantParams() if base is None else base, **sizes, **leaves)
+    base = PAPER_PLANT if base is None else base
+    check_base(base)
+    plant = RealisticPlant(base=base, **sizes, **leaves)
     plant.check()
     return plant
 
@@ -469,12 +507,21 @@ def is_neutral(**options) -> bool:
 
 def stack_plants(plants: Sequence[RealisticPlant]) -> RealisticPlant:
     """One `RealisticPlant` whose leaves have a leading axis (one entry per plant), for a
-    vmapped batch; the delay buffers are sized for the largest delays of all of them."""
+    vmapped batch; the delay buffers are sized for the largest delays of all of them. Their
+    base plants must be of one class with equal static fields (e.g. a modal link's modes)."""
     plants = list(plants)
     if not plants:
         raise ValidationError("stack_plants needs at least one plant")
     sizes = {k: max(getattr(p, k) for p in plants) for k in ("max_delay", "max_loop_delay")}
     plants = [dataclasses.replace(p, **sizes) for p in plants]
+    first = jax.tree.structure(plants[0])
+    for p in plants[1:]:
+        if jax.tree.structure(p) != first:
+            raise ValidationError(
+                "stack_plants needs base plants of one class with equal static fields; got "
+                f"{type(plants[0].base).__name__} and {type(p.base).__name__} "
+                "(a modal link's modes must match too)"
+            )
     dtype = np.dtype(jax.dtypes.canonicalize_dtype(np.float64))
 
     def stack(*xs):
@@ -531,7 +578,7 @@ def realism_plants(
     seeds: Sequence[int] = (0,),
     *,
     runs: int = 1,
-    base: PlantParams | None = None,
+    base: Plant | None = None,
     nominal: bool = True,
 ):
     """For the tuner (`[benchmark] realism = [...]`): every realism variant x seed x run as

@@ -190,7 +190,7 @@ def case_arrays(cases, duration: float):
     """(scenario pytree (R,), mass ratios (R,), plant with leaves (R,)) as NumPy: the
     registered plant the cases name, at its defaults, with c, J and Coulomb friction scaled
     where it has them, or, if any case has realism, a stacked `realism.RealisticPlant` around
-    the article's plant."""
+    that plant."""
     names = {c.plant for c in cases}
     if len(names) != 1:
         raise ValueError(f"cases of one batch must share one plant; got {sorted(names)}")
@@ -209,10 +209,9 @@ def case_arrays(cases, duration: float):
     )
     if not any(c.realism for c in cases):
         return scen, ratios, stacked
-    from ..realism import realistic_plant, stack_plants
+    from ..realism import check_base, realistic_plant, stack_plants
 
-    if not isinstance(plant, PlantParams):
-        raise ValueError(f"realism wraps the article's plant; got {type(plant).__name__}")
+    check_base(plant)  # any plant with the article's motor and link fields
     plants = [
         realistic_plant(jax.tree.map(lambda v, i=i: float(v[i]), stacked), **dict(c.realism))
         for i, c in enumerate(cases)
