@@ -1,14 +1,16 @@
-"""`flexarm stress`: which gains survive realistic sensors, delay and plant mismatch
-(docs/benchmark.md#realism-options).
+"""`flexarm stress`: which gains survive realistic sensors, delay, plant mismatch and the real
+link (docs/benchmark.md#realism-options, docs/modal.md).
 
 For each controller and gain set (the paper gains and the tuned gains of ``results/tune``), the
 worst IAE over the robust benchmark (docs/benchmark.md#the-robust-benchmark: `tracking` at mass
 ratios 0.1, 0.3, 1, 4, 18 and `varying-mass`; 10 V, exact friction, exact sign, float64; the
-worse of S = 50 and S = 100) under each realism effect alone at each of its stress levels and
-under the combined realistic rig (`realism.RIG`), plus the nominal model for reference. All
-the runs of one controller and substep count are one batched, device-sharded simulation (the
-plant, its noise key, the scenario, the mass ratio and the gains are all per-run leaves),
-computed in fixed-size chunks with a progress line after each.
+worse of S = 50 and S = 100) under each realism effect alone at each of its stress levels, under
+the combined realistic rig (`realism.RIG`) and on the modal link ("modal": the link with its own
+mass, `MODAL_BEAM_MASSES`, `MODAL_MODES` modes, no damping, ideal sensors), plus the nominal
+model for reference. All the runs of one controller, substep count and plant class (the
+article's, the modal link) are one batched, device-sharded simulation (the plant, its noise key,
+the scenario, the mass ratio and the gains are all per-run leaves), computed in fixed-size
+chunks with a progress line after each.
 
 Noise: run r of the benchmark with seed s draws stream r of seed s, the same for every
 controller and gain set (common random numbers); with ``seeds`` > 1 the worst seed counts.
@@ -33,6 +35,7 @@ from . import sharding
 from .batch import batched_runs
 from .controllers import CONTROLLERS, make_controller
 from .errors import ValidationError
+from .modal import modal_link, stack_modal_links
 from .params import SimConfig
 from .realism import EFFECTS, RIG, Variant, realism_variants, realistic_plant, stack_plants
 from .scenarios import stack_scenarios
@@ -49,6 +52,13 @@ DOC_MARKERS = (
     "<!-- END GENERATED -->",
 )
 CHUNK = 128  # runs per compiled chunk (a multiple of 16 and of the device count)
+# the modal link's stress levels: beam masses, kg (docs/model.md#the-modal-link: an aluminium
+# strip of the link's EI and L weighs about 0.05 kg, steel 0.11 kg), with two modes, no damping
+MODAL_BEAM_MASSES = (0.015, 0.05, 0.11)
+MODAL_MODES = 2
+MODAL_DAMPING = 0.0
+STRESS_EFFECTS = (*EFFECTS, "rig", "modal")  # every --effects name, the default set
+ARTICLE_PLANT = "flexible-link"
 
 
 class GainSet(NamedTuple):
@@ -68,6 +78,43 @@ class BenchmarkRun(NamedTuple):
         if self.scenario == "tracking":
             return f"tracking m={self.mass_ratio:g}"
         return self.scenario
+
+
+class ModalVariant(NamedTuple):
+    """The modal link with beam mass ``level`` (kg), `MODAL_MODES` modes and `MODAL_DAMPING`,
+    ideal sensors and no delay (``options``: no realism options)."""
+
+    effect: str
+    level: float
+    options: dict
+
+    @property
+    def label(self) -> str:
+        return f"modal link, beam mass {self.level:g} kg ({MODAL_MODES} modes)"
+
+    @property
+    def plant_options(self) -> dict:
+        return {"beam_mass": self.level, "modes": MODAL_MODES, "modal_damping": MODAL_DAMPING}
+
+    def plant(self):
+        return modal_link(**self.plant_options)
+
+
+def stress_variants(effects: Sequence[str] = STRESS_EFFECTS) -> list:
+    """The nominal setting, then per name of ``effects`` (in their order) its settings: each
+    level of a realism effect (`realism.realism_variants`), "rig", or "modal": one
+    `ModalVariant` per beam mass of `MODAL_BEAM_MASSES`."""
+    out = [Variant("nominal", None, {})]
+    for effect in effects:
+        if effect == "modal":
+            out.extend(ModalVariant("modal", b, {}) for b in MODAL_BEAM_MASSES)
+        elif effect in (*EFFECTS, "rig"):
+            out.extend(realism_variants((effect,), nominal=False))
+        else:
+            raise ValidationError(
+                f"effect must be one of {', '.join(STRESS_EFFECTS)} (--effects); got {effect!r}"
+            )
+    return out
 
 
 def benchmark_runs() -> list[BenchmarkRun]:
@@ -152,16 +199,23 @@ def _has_noise(variant: Variant) -> bool:
     return float(variant.options.get("gauge_noise", 0.0)) > 0
 
 
-def _plan(variants, seeds, runs):
-    """(plant entries, index): one plant per (variant, seed, run); deterministic variants
-    need only the first seed."""
-    plants, index = [], []
+def _plan(variants, seeds, runs) -> dict:
+    """Per plant class (`ARTICLE_PLANT`, "modal"): (stacked plant entries, index): one plant
+    per (variant, seed, run), index entry (variant, seed, run); deterministic variants need
+    only the first seed."""
+    plans: dict[str, tuple[list, list]] = {}
     for vi, v in enumerate(variants):
+        kind = "modal" if isinstance(v, ModalVariant) else ARTICLE_PLANT
+        plants, index = plans.setdefault(kind, ([], []))
         for s in seeds if _has_noise(v) else seeds[:1]:
             for ri, _ in enumerate(runs):
-                plants.append(realistic_plant(seed=s, stream=ri, **v.options))
+                if kind == "modal":
+                    plants.append(v.plant())
+                else:
+                    plants.append(realistic_plant(seed=s, stream=ri, **v.options))
                 index.append((vi, s, ri))
-    return plants, index
+    stack = {ARTICLE_PLANT: stack_plants, "modal": stack_modal_links}
+    return {k: (stack[k](plants), index) for k, (plants, index) in plans.items()}
 
 
 @functools.lru_cache(maxsize=16)
@@ -211,7 +265,7 @@ def _evaluate(controller, gains_rows, scen, ratios, plants, config, mesh, log, l
 def run_stress(
     gain_sets: Sequence[GainSet],
     *,
-    effects: Sequence[str] = (*EFFECTS, "rig"),
+    effects: Sequence[str] = STRESS_EFFECTS,
     seeds: Sequence[int] = (0,),
     substeps: Sequence[int] = JUDGE_SUBSTEPS,
     duration: float = 15.0,
@@ -222,13 +276,14 @@ def run_stress(
 ) -> dict:
     """The stress result (plain JSON-able dict): settings, and one row per controller, gain
     set, effect and level with its worst IAE (over the benchmark runs, seeds and substep
-    counts), whether any run diverged, and which."""
+    counts), whether any run diverged, and which. ``effects``: names of `STRESS_EFFECTS`
+    ("modal": the modal link's column)."""
     if not gain_sets:
         raise ValidationError("stress needs at least one controller")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValidationError("stress needs at least one seed")
-    variants = realism_variants(effects)
+    variants = stress_variants(effects)
     runs = benchmark_runs()
     t_start = time.perf_counter()
     ctx = jax.enable_x64(True) if float64 else _nullcontext()
@@ -236,8 +291,7 @@ def run_stress(
     n_runs = 0
     with ctx:
         mesh = sharding.resolve_mesh(mesh)
-        plants, index = _plan(variants, seeds, runs)
-        stacked = stack_plants(plants)
+        plans = _plan(variants, seeds, runs)
         scen_all = stack_scenarios([r.scenario for r in runs], duration)
         groups: dict[tuple, list[GainSet]] = {}
         for gs in gain_sets:
@@ -246,28 +300,32 @@ def run_stress(
         for (name, options), sets in groups.items():
             controller = make_controller(name, **dict(options))
             controller.check_gains(controller.default_gains(), 1e-3)
-            n_p = len(plants)
-            # run layout: gain set-major, then plant entry (variant, seed, run)
-            set_idx = np.repeat(np.arange(len(sets)), n_p)
-            plant_idx = np.tile(np.arange(n_p), len(sets))
-            run_idx = np.array([index[p][2] for p in plant_idx], int)
-            gains_rows = {
-                k: np.array([sets[i].gains[k] for i in set_idx], float)
-                for k in controller.gain_names
-            }
-            gains_rows = controller.gains_type(**gains_rows)
-            scen = jax.tree.map(lambda x, r=run_idx: np.asarray(x)[r], scen_all)
-            ratios = np.array([runs[r].mass_ratio for r in run_idx], float)
-            plant_rows = jax.tree.map(lambda x, p=plant_idx: np.asarray(x)[p], stacked)
-            per_s = {}
-            for s in substeps:
-                config = SimConfig(substeps=s, friction="exact", vmax=BENCHMARK_VMAX)
-                label = f"{name}{''.join(f' {k}={v:g}' for k, v in options)} S={s}"
-                per_s[s] = _evaluate(
-                    controller, gains_rows, scen, ratios, plant_rows, config, mesh, log, label
-                )
-                n_runs += len(ratios)
-            rows.extend(_rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s))
+            results = {}
+            for kind, (stacked, index) in plans.items():
+                n_p = len(index)
+                # run layout: gain set-major, then plant entry (variant, seed, run)
+                set_idx = np.repeat(np.arange(len(sets)), n_p)
+                plant_idx = np.tile(np.arange(n_p), len(sets))
+                run_idx = np.array([index[p][2] for p in plant_idx], int)
+                gains_rows = {
+                    k: np.array([sets[i].gains[k] for i in set_idx], float)
+                    for k in controller.gain_names
+                }
+                gains_rows = controller.gains_type(**gains_rows)
+                scen = jax.tree.map(lambda x, r=run_idx: np.asarray(x)[r], scen_all)
+                ratios = np.array([runs[r].mass_ratio for r in run_idx], float)
+                plant_rows = jax.tree.map(lambda x, p=plant_idx: np.asarray(x)[p], stacked)
+                per_s = {}
+                for s in substeps:
+                    config = SimConfig(substeps=s, friction="exact", vmax=BENCHMARK_VMAX)
+                    label = f"{name}{''.join(f' {k}={v:g}' for k, v in options)} S={s}"
+                    label += " (modal link)" if kind == "modal" else ""
+                    per_s[s] = _evaluate(
+                        controller, gains_rows, scen, ratios, plant_rows, config, mesh, log, label
+                    )
+                    n_runs += len(ratios)
+                results[kind] = (index, set_idx, plant_idx, per_s)
+            rows.extend(_rows(name, sets, variants, runs, results))
     wall = time.perf_counter() - t_start
     return {
         "settings": {
@@ -281,6 +339,13 @@ def run_stress(
             "seeds": seeds,
             "effects": list(effects),
             "rig": dict(RIG),
+            "modal": {
+                "beam_masses": list(MODAL_BEAM_MASSES),
+                "modes": MODAL_MODES,
+                "modal_damping": MODAL_DAMPING,
+            }
+            if "modal" in effects
+            else None,
             "tuned_dir": tuned_dir,
             "gain_sets": [{**gs._asdict(), "options": dict(gs.options)} for gs in gain_sets],
             "judge": bool(float64 and tuple(substeps) == JUDGE_SUBSTEPS and duration == 15.0),
@@ -300,10 +365,14 @@ class _nullcontext:
         return False
 
 
-def _rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s):
+def _rows(name, sets, variants, runs, results):
+    """One row per gain set and variant; ``results``: per plant class, (index, set_idx,
+    plant_idx, per substep count (iae, diverged))."""
     rows = []
     for si, gs in enumerate(sets):
         for vi, v in enumerate(variants):
+            modal = isinstance(v, ModalVariant)
+            index, set_idx, plant_idx, per_s = results["modal" if modal else ARTICLE_PLANT]
             sel = np.flatnonzero((set_idx == si) & np.array([index[p][0] == vi for p in plant_idx]))
             worst_per_s, bad, total = {}, [], 0
             for s, (iae, div) in per_s.items():
@@ -320,6 +389,8 @@ def _rows(name, sets, variants, index, runs, set_idx, plant_idx, per_s):
                     "level": v.level,
                     "label": v.label,
                     "options": {k: float(x) for k, x in v.options.items()},
+                    "plant": "modal" if modal else ARTICLE_PLANT,
+                    "plant_options": v.plant_options if modal else {},
                     "worst_iae": max(worst_per_s.values()),
                     "worst_iae_per_substeps": worst_per_s,
                     "diverged": bool(bad),
@@ -353,6 +424,8 @@ def _short(effect, level) -> str:
         return "nominal"
     if effect == "rig":
         return "rig"
+    if effect == "modal":
+        return f"modal {level:g}"
     names = {
         "encoder_counts": "enc",
         "gauge_noise": "noise",
@@ -378,14 +451,17 @@ def stress_table(result) -> str:
 
 
 def survival(result) -> dict:
-    """Per (controller, gain set): the settings it diverges under, and whether it survives
-    every single effect at every level and the rig."""
+    """Per (controller, gain set): the settings it diverges under, whether it survives every
+    single effect at every level and the rig, and ``modal``: whether no run diverges on the
+    modal link at any beam mass (None: not run)."""
     out = {}
     for r in result["rows"]:
         key = f"{r['controller']}/{r['gain_set']}"
-        entry = out.setdefault(key, {"failed": [], "rig": None, "nominal": None})
+        entry = out.setdefault(key, {"failed": [], "rig": None, "nominal": None, "modal": None})
         if r["effect"] == "rig":
             entry["rig"] = not r["diverged"]
+        if r["effect"] == "modal":
+            entry["modal"] = (entry["modal"] is not False) and not r["diverged"]
         if r["effect"] == "nominal":
             entry["nominal"] = r["worst_iae"]
         if r["diverged"]:
@@ -411,7 +487,10 @@ def survival_text(result) -> str:
             continue
         ok = ", ".join(kept[key]) if kept[key] else "none"
         rig = "yes" if s["rig"] else "no" if s["rig"] is not None else "-"
-        lines.append(f"- {who}: no run diverges under: {ok}. Survives the realistic rig: {rig}.")
+        line = f"- {who}: no run diverges under: {ok}. Survives the realistic rig: {rig}."
+        if s["modal"] is not None:
+            line += f" Survives the modal link: {'yes' if s['modal'] else 'no'}."
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -454,9 +533,10 @@ def breaking_table(result) -> str:
     """Markdown: per gain set, the levels of each effect (mildest first) that make more
     benchmark runs diverge than the nominal model does ("-": no stress level does)."""
     levels = breaking_levels(result)
-    effects = [e for e in (*EFFECTS, "rig") if any(e in v for v in levels.values())]
+    effects = [e for e in STRESS_EFFECTS if any(e in v for v in levels.values())]
+    names = {"rig": "realistic rig", "modal": "modal link (beam mass, kg)"}
     head = "| controller | gains | nominal diverged | " + " | ".join(
-        EFFECTS[e].label if e in EFFECTS else "realistic rig" for e in effects
+        EFFECTS[e].label if e in EFFECTS else names[e] for e in effects
     )
     lines = [head + " |", "|---|---|---:|" + "---:|" * len(effects)]
     nominal = {

@@ -10,7 +10,6 @@ import sys
 from .cli_common import SEED_HELP, add_devices_option, int_at_least, parse_number, positive_float
 from .errors import ValidationError
 from .io import write_json_atomic
-from .realism import EFFECTS
 
 
 def cmd_stress(args):
@@ -67,16 +66,25 @@ def cmd_stress(args):
 
 def register(sub):
     from .controllers import CONTROLLERS
-    from .stress import DEFAULT_TUNED_DIR, STRESS_CONTROLLERS
+    from .stress import (
+        DEFAULT_TUNED_DIR,
+        MODAL_BEAM_MASSES,
+        MODAL_MODES,
+        STRESS_CONTROLLERS,
+        STRESS_EFFECTS,
+    )
 
     p = sub.add_parser(
         "stress",
-        help="worst-case benchmark IAE of paper and tuned gains under each realism effect",
+        help="worst-case benchmark IAE of paper and tuned gains under each realism effect and "
+        "on the modal link",
         description="For the paper gains and the tuned gains (--tuned DIR, default "
         f"{DEFAULT_TUNED_DIR} when present) of each controller: the worst IAE over the robust "
         "benchmark (tracking at 5 mass ratios + varying-mass, 10 V, exact laws, float64; the "
         "worse of S = 50 and S = 100) under each realism effect alone at its stress "
-        "levels and under the combined realistic rig. Prints a table, writes JSON and a figure.",
+        "levels, under the combined realistic rig and on the modal link (beam masses "
+        f"{', '.join(f'{b:g}' for b in MODAL_BEAM_MASSES)} kg, {MODAL_MODES} modes, no "
+        "damping). Prints a table, writes JSON and a figure.",
     )
     p.add_argument("--out", required=True, metavar="FILE.json")
     p.add_argument(
@@ -93,8 +101,9 @@ def register(sub):
     )
     p.add_argument(
         "--effects",
-        default=",".join((*EFFECTS, "rig")),
-        help="comma-separated, of " + ", ".join((*EFFECTS, "rig")),
+        default=",".join(STRESS_EFFECTS),
+        help="comma-separated, of " + ", ".join(STRESS_EFFECTS) + " (modal: the modal link's "
+        "column, docs/modal.md); default: all",
     )
     p.add_argument(
         "--substeps",

@@ -14,7 +14,7 @@ import numpy as np
 
 from .io import savefig_atomic, write_text_atomic
 from .realism import EFFECTS
-from .stress import DOC_MARKERS, breaking_table, stress_table, survival_text
+from .stress import DOC_MARKERS, MODAL_BEAM_MASSES, breaking_table, stress_table, survival_text
 from .style import controller_color, controller_label
 
 BEGIN, END = DOC_MARKERS
@@ -34,19 +34,23 @@ def _panel_rows(by_effect, effect):
     if effect == "rig":
         rows = nominal + by_effect.get("rig", [])
         return rows, np.arange(len(rows), dtype=float)
+    if effect == "modal":  # the nominal (massless) link at beam mass 0
+        rows = nominal + by_effect.get("modal", [])
+        return rows, np.array([0.0] + [r["level"] for r in rows[len(nominal) :]], float)
     rows = by_effect.get(effect, [])
     return rows, np.array([r["level"] for r in rows], float)
 
 
 def plot_stress(result, path):
-    """One column per effect (and one for nominal vs the rig), one line per controller and gain
-    set (solid: paper gains, dashed: tuned; dotted / dash-dotted: the same with the derivative
-    filter). Top: worst-case IAE vs level over the settings where no run diverged (a diverged
-    setting's IAE is only up to the divergence, so not a score: a cross in its line's colour at
-    the top of the panel marks it). Bottom: the share of benchmark runs that diverged."""
+    """One column per effect (one for nominal vs the rig, and one for the modal link's beam
+    masses with the nominal massless link at 0), one line per controller and gain set (solid:
+    paper gains, dashed: tuned; dotted / dash-dotted: the same with the derivative filter).
+    Top: worst-case IAE vs level over the settings where no run diverged (a diverged setting's
+    IAE is only up to the divergence, so not a score: a cross in its line's colour at the top of
+    the panel marks it). Bottom: the share of benchmark runs that diverged."""
     series = _series(result)
     effects = [e for e in EFFECTS if any(e in s for s in series.values())]
-    panels = [*effects, "rig"] if any("rig" in s for s in series.values()) else effects
+    panels = effects + [p for p in ("rig", "modal") if any(p in s for s in series.values())]
     ncols = len(panels)
     fig, axes = plt.subplots(
         2, ncols, figsize=(3.1 * ncols, 6.2), squeeze=False, height_ratios=(3, 2), sharex="col"
@@ -87,6 +91,10 @@ def plot_stress(result, path):
         if effect == "rig":
             ax.set_title("nominal vs realistic rig", fontsize=9)
             ax_div.set_xticks([0, 1], ["nominal", "rig"])
+        elif effect == "modal":
+            modes = result["settings"]["modal"]["modes"]
+            ax.set_title(f"modal link ({modes} modes)", fontsize=9)
+            ax_div.set_xlabel("beam mass (kg; 0: the article's link)", fontsize=8)
         else:
             e = EFFECTS[effect]
             ax.set_title(e.label, fontsize=9)
@@ -120,7 +128,7 @@ def plot_stress(result, path):
     return path
 
 
-def _levels_text() -> str:
+def _levels_text(result=None) -> str:
     lines = ["| column | effect | levels |", "|---|---|---|"]
     short = {
         "encoder_counts": "enc N",
@@ -133,6 +141,14 @@ def _levels_text() -> str:
     for f, e in EFFECTS.items():
         lv = ", ".join(f"{v:g}" for v in e.levels)
         lines.append(f"| {short[f]} | {e.label} (`{e.option}`, {e.unit}) | {lv} |")
+    modal = (result or {}).get("settings", {}).get("modal")
+    if modal:
+        masses = ", ".join(f"{b:g}" for b in modal.get("beam_masses", MODAL_BEAM_MASSES))
+        lines.append(
+            f"| modal m_b | the modal link (`--plant modal --modes {modal['modes']} "
+            f"--modal-damping {modal['modal_damping']:g}`, ideal sensors; `--beam-mass`, kg) "
+            f"| {masses} |"
+        )
     return "\n".join(lines)
 
 
@@ -145,6 +161,15 @@ def generated_section(result, plot, command, doc_dir) -> str:
         "tuned gains from " + ", ".join(dict.fromkeys(f"`{gs['source']}`" for gs in tuned))
         if tuned
         else "no tuned gain files found (paper gains only)"
+    )
+    modal = s.get("modal")
+    modal_text = (
+        f" Modal link (columns `modal m_b`, [modal.md](modal.md)): {modal['modes']} modes, "
+        f"damping {modal['modal_damping']:g}, beam masses "
+        + ", ".join(f"{b:g}" for b in modal["beam_masses"])
+        + " kg, ideal sensors, the same benchmark and gains."
+        if modal
+        else ""
     )
     judge = (
         "the judge's model (docs/benchmark.md#the-judge)"
@@ -162,7 +187,7 @@ def generated_section(result, plot, command, doc_dir) -> str:
         f"{s['vmax']:g} V, S = {', '.join(map(str, s['substeps']))} (the worst counts), "
         f"{s['duration']:g} s; benchmark runs: {', '.join(s['benchmark'])}; noise seeds "
         f"{s['seeds']} (the worst counts; common random numbers across gain sets). "
-        f"Realistic rig: {rig}. Gains: paper (the article) and {tuned_text}.",
+        f"Realistic rig: {rig}.{modal_text} Gains: paper (the article) and {tuned_text}.",
         "",
         "Each cell: the worst IAE (rad s) over the benchmark runs, seeds and substep counts; "
         "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite); a diverged "
@@ -170,7 +195,7 @@ def generated_section(result, plot, command, doc_dir) -> str:
         "",
         stress_table(result),
         "",
-        _levels_text(),
+        _levels_text(result),
         "",
         f"![worst-case IAE vs stress level]({rel})",
         "",

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 import flexarm_jax as fj
-from flexarm_jax import cli, stress
+from flexarm_jax import cli, stress, stress_report
 from flexarm_jax.errors import ValidationError
+from flexarm_jax.modal import ModalLink
 from flexarm_jax.realism import realistic_plant
 
 DURATION = 1.5  # s: the start of the move
@@ -105,6 +106,78 @@ def test_stress_rows_equal_independent_simulations(tmp_path):
         assert s["survives_all"] == (not failed)
 
 
+def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_path):
+    """Paper SM-ADRC over 1.8 s: the nominal runs hold, the modal link's diverge at 0.1 m0
+    (beams 0.015 and 0.05 kg, at about 1.6-1.8 s); a slower tuned set (wc 3) too."""
+    duration = 1.8
+    slow = {"wc": 3.0, "wo": 40.0, "bhat": 56.94}
+    (tmp_path / "tuned_sm-adrc.json").write_text(json.dumps({"gains": slow}))
+    sets = stress.load_gain_sets(["sm-adrc"], str(tmp_path))
+    lines = []
+    result = stress.run_stress(
+        sets, effects=("modal",), substeps=(1, 2), duration=duration, log=lines.append, mesh=None
+    )
+    assert any(line.startswith("stress: sm-adrc S=1 (modal link)") for line in lines)
+    assert result["settings"]["modal"] == {
+        "beam_masses": [0.015, 0.05, 0.11],
+        "modes": 2,
+        "modal_damping": 0.0,
+    }
+    rows = result["rows"]
+    assert [(r["gain_set"], r["effect"], r["level"]) for r in rows] == [
+        (g, e, lv)
+        for g in ("paper", "tuned")
+        for e, lv in [("nominal", None)] + [("modal", b) for b in (0.015, 0.05, 0.11)]
+    ]
+    for row in rows:
+        gains = sets[0].gains if row["gain_set"] == "paper" else sets[1].gains
+        if row["effect"] == "modal":
+            assert row["plant"] == "modal" and row["options"] == {}
+            assert row["plant_options"] == {
+                "beam_mass": row["level"],
+                "modes": 2,
+                "modal_damping": 0,
+            }
+            plant = ModalLink(beam_mass=row["level"], modes=2, modal_damping=0.0)
+        else:
+            assert row["plant"] == "flexible-link"
+            plant = fj.PAPER_PLANT
+        worst, diverged = -np.inf, []
+        for s in (1, 2):
+            config = fj.SimConfig(substeps=s, vmax=stress.BENCHMARK_VMAX, friction="exact")
+            for run in stress.benchmark_runs():
+                scenario = fj.make_scenario(run.scenario, duration=duration)
+                m = fj.simulate(
+                    "sm-adrc", gains, scenario, run.mass_ratio, plant=plant, config=config
+                )
+                worst = max(worst, float(m.metrics.iae))
+                if bool(m.metrics.diverged):
+                    diverged.append(f"{run.label} (S={s}, seed 0)")
+        assert row["worst_iae"] == pytest.approx(worst, rel=1e-9), row["label"]
+        assert row["diverged_runs"] == diverged, row["label"]
+    paper = {r["level"]: r for r in rows[:4]}
+    assert not paper[None]["diverged"] and paper[0.015]["diverged"] and paper[0.05]["diverged"]
+    assert paper[0.05]["diverged_runs"] == [
+        "tracking m=0.1 (S=1, seed 0)",
+        "tracking m=0.1 (S=2, seed 0)",
+    ]
+    summary = stress.survival(result)
+    assert summary["sm-adrc/paper"]["modal"] is False
+    assert summary["sm-adrc/paper"]["failed"] == ["modal 0.015", "modal 0.05"]
+    table = stress.stress_table(result)
+    assert table.splitlines()[0].endswith("| nominal | modal 0.015 | modal 0.05 | modal 0.11 |")
+    assert "Survives the modal link: no." in stress.survival_text(result).splitlines()[0]
+    breaking = stress.breaking_table(result)
+    assert "| modal link (beam mass, kg) |" in breaking.splitlines()[0]
+    assert "| SM-ADRC | paper | 0/12 | 0.015, 0.05 |" in breaking
+    plot = tmp_path / "modal.png"
+    stress_report.plot_stress(result, str(plot))
+    assert plot.stat().st_size > 1000
+    section = stress_report.generated_section(result, str(plot), "flexarm stress", str(tmp_path))
+    assert "| modal m_b | the modal link (`--plant modal --modes 2" in section
+    assert "beam masses 0.015, 0.05, 0.11 kg" in section and table in section
+
+
 def test_stress_cli_writes_json_figure_and_doc(tmp_path, capsys):
     out, doc = tmp_path / "s.json", tmp_path / "realism.md"
     doc.write_text(
@@ -152,7 +225,7 @@ def test_stress_bad_input():
         stress.load_gain_sets(["lqr"], None)
     with pytest.raises(ValidationError, match="--substeps"):
         stress.parse_substeps("50,x")
-    with pytest.raises(ValidationError, match="effect must be one of"):
+    with pytest.raises(ValidationError, match=r"effect must be one of .*rig, modal"):
         stress.run_stress(stress.load_gain_sets(["pid"], None), effects=("wind",))
     assert cli.main(["stress", "--out", "x.txt"]) == 2
     with pytest.raises(ValidationError, match="--derivative-filter"):
