@@ -162,9 +162,19 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
     )
     p.add_argument("--friction", choices=FRICTION_MODES, default="exact")
     p.add_argument("--substeps", type=positive_int("--substeps"), default=1)
+    add_plant_options(p)
+    p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
+    p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
+    p.add_argument("--x64", action="store_true", help="simulate in float64")
+    add_realism_options(p)
+
+
+def add_plant_options(p: argparse.ArgumentParser):
+    """--plant and the plants' options: --gear-ratio, and --beam-mass, --modes and
+    --modal-damping of --plant modal (docs/modal.md; None: the plant's default), read by
+    `build_plant`."""
     p.add_argument("--gear-ratio", type=positive_float("--gear-ratio"), default=50.0)
     p.add_argument("--plant", choices=tuple(PLANTS), default="flexible-link")
-    # --plant modal (docs/modal.md); None: the plant's default
     p.add_argument(
         "--beam-mass", type=positive_float("--beam-mass"), default=None, help="modal: link mass, kg"
     )
@@ -177,10 +187,15 @@ def add_model_options(p: argparse.ArgumentParser, *, scenario=True):
         default=None,
         help="modal: damping ratio of every mode, 0 <= zeta < 1",
     )
-    p.add_argument("--duration", type=positive_float("--duration"), default=15.0, help="s")
-    p.add_argument("--gains", type=str, default="", help="name=value,... (others: paper gains)")
-    p.add_argument("--x64", action="store_true", help="simulate in float64")
-    add_realism_options(p)
+
+
+def plant_description(plant) -> dict:
+    """{"name": the --plant name, and the values of its command-line fields} (JSON-able)."""
+    fields = PLANTS[plant.name].cli_options
+    return {
+        "name": plant.name,
+        **{f: v if isinstance(v := getattr(plant, f), int) else float(v) for f in fields},
+    }
 
 
 def add_mass_ratio_options(p: argparse.ArgumentParser):

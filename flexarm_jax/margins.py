@@ -118,10 +118,16 @@ _matrices_batch = jax.jit(
 
 
 def state_names(controller, gains, plant=PAPER_PLANT) -> list[str]:
-    """The names of the flat loop-state entries (plant, controller, inner loop fields)."""
+    """The names of the flat loop-state entries (plant, controller, inner loop fields), in the
+    order of `jax.flatten_util.ravel_pytree`; an array field of n entries (e.g. the modal
+    link's ``deflection``) gives ``name[0]`` .. ``name[n-1]``."""
     loop = initial_loop_state(controller, gains, plant)
-    paths = jax.tree_util.tree_flatten_with_path(loop)[0]
-    return [jax.tree_util.keystr(p).replace(".", "", 1) for p, _ in paths]
+    names = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(loop)[0]:
+        name = jax.tree_util.keystr(path).replace(".", "", 1)
+        size = int(np.size(leaf))
+        names.extend([name] if np.ndim(leaf) == 0 else [f"{name}[{i}]" for i in range(size)])
+    return names
 
 
 def _influencing_states(a, c) -> np.ndarray:
@@ -151,15 +157,17 @@ def loop_models(
 
     The model is friction off, no voltage limit, the smooth sign
     (`stability.linearization_model`) and ``substeps`` plant substeps per control period of
-    ``ts`` s; ``plant`` has ideal sensors. States that influence neither u nor a state that
-    does (`_influencing_states`) are dropped: they cannot change L or the loop, and the unused
-    derivative-filter state of PID (no filter) has the eigenvalue 1 exactly, bounded but not
-    "asymptotically stable". Their eigenvalues are kept as ``inert_poles``; one outside the
-    unit circle still makes the loop unstable.
+    ``ts`` s; ``plant`` has ideal sensors: the article's `PlantParams` or the modal link
+    (`modal.ModalLink`, with its modal parameters at each mass ratio). States that influence
+    neither u nor a state that does (`_influencing_states`) are dropped: they cannot change L
+    or the loop, and the unused derivative-filter state of PID (no filter) has the eigenvalue 1
+    exactly, bounded but not "asymptotically stable". Their eigenvalues are kept as
+    ``inert_poles``; one outside the unit circle still makes the loop unstable.
     """
     if isinstance(plant, RealisticPlant):
         raise ValidationError(
-            "plant must have ideal sensors and no delay buffers (e.g. the article's PlantParams): "
+            "plant must have ideal sensors and no delay buffers (the article's PlantParams or a "
+            "ModalLink): "
             "a RealisticPlant's sample counter and ring buffers are no time-invariant linear map"
         )
     if isinstance(controller, str):

@@ -1,7 +1,8 @@
 """`flexarm margins`: linear stability margins of the loop broken at u (docs/margins.md).
 
-Prints one JSON object: ``controller``, ``gains``, ``substeps``, ``ts``, ``dtype``, ``margins``
-(one entry per mass ratio, the fields of `margins.loop_margins`) and, for SM-ADRC, a
+Prints one JSON object: ``controller``, ``gains``, ``plant`` (its ``--plant`` name and options:
+the article's link or the modal link, docs/modal.md), ``substeps``, ``ts``, ``dtype``,
+``margins`` (one entry per mass ratio, the fields of `margins.loop_margins`) and, for SM-ADRC, a
 ``note``. Bad input: one line naming the option and its range, exit status 2.
 """
 
@@ -13,9 +14,12 @@ import numpy as np
 
 from .cli_common import (
     CLIError,
+    add_plant_options,
+    build_plant,
     controller_options,
     gains_dict,
     parse_gains,
+    plant_description,
     positive_float,
     positive_int,
 )
@@ -26,7 +30,8 @@ DESCRIPTION = (
     "sign) as one control period, broken at the outer controller's output u: the plant is the "
     "inner loop plus the arm. Reports, per mass ratio, whether the loop is stable and its gain "
     "(upper and lower), phase, delay and symmetric disk margins and the peaks Ms and Mt of the "
-    "sensitivities (docs/margins.md). An infinite margin is null."
+    "sensitivities (docs/margins.md). An infinite margin is null. --plant modal: the loop on "
+    "the modal link (docs/modal.md), its modal parameters at each mass ratio."
 )
 
 
@@ -59,11 +64,13 @@ def cmd_margins(args):
     ratios = mass_ratios(args)
     controller = make_controller(args.controller, **controller_options(args.controller, args))
     gains = controller.make_gains(parse_gains(args.gains))
-    models = loop_models(controller, gains, ratios, substeps=args.substeps)
+    plant = build_plant(args)
+    models = loop_models(controller, gains, ratios, plant=plant, substeps=args.substeps)
     rows = [loop_margins(m) for m in models]
     out = {
         "controller": args.controller,
         "gains": gains_dict(gains),
+        "plant": plant_description(plant),
         "substeps": args.substeps,
         "ts": models[0].ts,
         "dtype": str(jax.dtypes.canonicalize_dtype(np.float64)),
@@ -110,6 +117,7 @@ def register(sub):
         default=None,
         help="COUNT log-spaced mass ratios from LO to HI",
     )
+    add_plant_options(p)
     p.add_argument(
         "--substeps",
         type=positive_int("--substeps"),

@@ -23,6 +23,7 @@ from flexarm_jax.margins import (
     loop_models,
     loop_transfer,
 )
+from flexarm_jax.modal import ModalLink
 from flexarm_jax.realism import realistic_plant
 from flexarm_jax.scenarios import ConstantSignal
 from flexarm_jax.stability import RestReference, closed_loop_jacobian
@@ -151,7 +152,10 @@ def test_margins_agree_with_python_control_on_the_same_matrices(key, models, row
     """python-control's frequency response of ss(A, B, -C, -D, Ts) on its own grid (an FRD: its
     polynomial method is numerically unreliable for these loops, and its default grid misses
     the link resonance), its stability_margins(returnall=True) and disk_margins."""
-    model, mine = models[key], rows[key]
+    _agrees_with_python_control(models[key], rows[key])
+
+
+def _agrees_with_python_control(model, mine):
     loop = control.ss(model.a, model.b[:, None], -model.c[None, :], [[-model.d]], model.ts)
     omega = _control_grid(loop)
     with warnings.catch_warnings():
@@ -162,7 +166,10 @@ def test_margins_agree_with_python_control_on_the_same_matrices(key, models, row
     np.testing.assert_allclose(np.array(mine["phase_crossovers_rad_s"])[inside], w180, rtol=1e-3)
     np.testing.assert_allclose(mine["gain_crossovers_rad_s"], wc, rtol=1e-3)
     assert mine["gain_margin_upper"] == pytest.approx(np.min(gm[gm > 1]), rel=0.01)
-    assert mine["gain_margin_lower"] == pytest.approx(np.max(gm[gm < 1]), rel=0.01)
+    if mine["gain_margin_lower"] is None:
+        assert not np.any(gm < 1)
+    else:
+        assert mine["gain_margin_lower"] == pytest.approx(np.max(gm[gm < 1]), rel=0.01)
     worst = np.argmin(np.abs(pm))
     assert mine["phase_margin_deg"] == pytest.approx(pm[worst], rel=0.01)
     assert mine["phase_margin_at_rad_s"] == pytest.approx(wc[worst], rel=0.01)
@@ -184,14 +191,15 @@ def test_sm_adrc_margins_are_those_of_its_linear_part(models, rows):
 
 
 # ------------------------------------------------- the simulator's own one-period map
-def _growth_rates(name, mass_ratio, loop_gain=1.0):
+def _growth_rates(name, mass_ratio, loop_gain=1.0, gains=None, base=None):
     """ln |eigenvalue| / Ts (1/s, decreasing) of the simulator's closed-loop one-period map
-    (`stability`'s Jacobian at rest, friction off, S = 50) with the loop gain K at u; states
-    that influence no other (the first-sample flags, the unused derivative-filter state) left
-    out. (A loop delay's ring buffer is not time-invariant: its Jacobian is not the loop's.)"""
-    plant = realistic_plant(loop_gain=loop_gain)
+    (`stability`'s Jacobian at rest, friction off, S = 50) with the loop gain K at u on the
+    plant ``base`` (default: the article's); states that influence no other (the first-sample
+    flags, the unused derivative-filter state, the modal link's root-torque gains) left out.
+    (A loop delay's ring buffer is not time-invariant: its Jacobian is not the loop's.)"""
+    plant = realistic_plant(base, loop_gain=loop_gain)
     config = fj.SimConfig(substeps=50)
-    jac = np.asarray(closed_loop_jacobian(name, None, mass_ratio, plant=plant, config=config)[0])
+    jac = np.asarray(closed_loop_jacobian(name, gains, mass_ratio, plant=plant, config=config)[0])
     keep = np.ones(len(jac), bool)
     while True:
         off = np.abs(jac[np.ix_(keep, keep)]) * (1 - np.eye(keep.sum()))
@@ -238,6 +246,108 @@ def test_margins_bound_the_simulated_loop_with_a_loop_gain(key, models, rows):
     assert _delayed_loop_growth_rate(model, 0) == pytest.approx(rates[0], rel=1e-6)
     assert _delayed_loop_growth_rate(model, math.floor(dm)) < 0
     assert _delayed_loop_growth_rate(model, math.ceil(dm)) > 0
+
+
+# ---------------------------------------------------------------------- the modal link
+# slow PID gains whose loop is stable on the two-mode link with 2 % modal damping (linearised
+# at rest, friction off); the paper gains are not (docs/modal.md)
+MODAL_GAINS = {"kp": 0.2, "ki": 0.1, "kd": 0.0}
+MODAL_PLANT = ModalLink(beam_mass=0.05, modes=2, modal_damping=0.02)
+
+
+@pytest.fixture(scope="module")
+def modal_models():
+    return loop_models("pid", MODAL_GAINS, [1.0, 0.1], plant=MODAL_PLANT)
+
+
+def test_modal_margins_tend_to_the_article_s_as_the_beam_mass_vanishes(rows):
+    """One mode: every margin's difference to the article's loop falls in proportion to the
+    beam mass (1e-6 -> 1e-8 kg), the upper gain margin's most (it sits at 590 rad/s, where the
+    gauge's g_1 - 1 = O(m_b / m) leak of the hub angle weighs most: 1 % at 1e-6 kg)."""
+    fields = ("gain_margin_upper", "phase_margin_deg", "delay_margin_samples")
+    fields += ("disk_margin_alpha", "ms", "mt", "gain_margin_lower")
+    diffs = {}
+    for beam in (1e-6, 1e-8):
+        models = loop_models("pid", None, [1.0, 0.1], plant=ModalLink(beam_mass=beam, modes=1))
+        assert models[0].states[:4] == (
+            "plant.thm",
+            "plant.wm",
+            "plant.deflection[0]",
+            "plant.rate[0]",
+        )
+        for m in models:
+            r, ref = loop_margins(m), rows[("pid", m.mass_ratio)]
+            assert r["stable"]
+            diffs[beam, m.mass_ratio] = np.array([abs(r[f] / ref[f] - 1) for f in fields])
+    for ratio in (1.0, 0.1):
+        small, tiny = diffs[1e-6, ratio], diffs[1e-8, ratio]
+        assert 3e-3 < small[0] < 3e-2
+        assert np.all(tiny < 2e-4) and tiny[0] == pytest.approx(small[0] / 100, rel=0.05)
+        assert np.all(tiny <= small / 30 + 1e-9)
+
+
+def test_modal_state_names_cover_every_mode():
+    models = loop_models("pid", MODAL_GAINS, [1.0], plant=ModalLink(modes=3, modal_damping=0.02))
+    assert {f"plant.deflection[{i}]" for i in range(3)} <= set(models[0].states)
+    assert {f"plant.rate[{i}]" for i in range(3)} <= set(models[0].states)
+    assert not any("root_gain" in s for s in models[0].states)  # constant at a fixed mass
+
+
+@pytest.mark.parametrize("index", [0, 1])
+def test_modal_margins_agree_with_python_control_on_the_same_matrices(modal_models, index):
+    model = modal_models[index]
+    mine = loop_margins(model)
+    # five gain crossovers: the loop rises through 1 at both modes' resonances
+    assert mine["stable"] and len(mine["gain_crossovers_rad_s"]) == 5
+    _agrees_with_python_control(model, mine)
+
+
+def test_modal_margins_bound_the_simulator_s_own_loop_on_the_modal_link(modal_models):
+    """The simulator's closed-loop map on the modal link with `realistic_plant(modal link,
+    loop_gain=K)`: its poles at K = 1 contain those of the broken loop closed; stable at 0.998
+    x the upper gain margin and unstable at 1.002 x."""
+    model = modal_models[0]
+    r = loop_margins(model)
+    kw = {"gains": MODAL_GAINS, "base": MODAL_PLANT}
+    rates, eig = _growth_rates("pid", 1.0, **kw)
+    assert rates[0] < 0
+    assert all(np.min(np.abs(eig - p)) < 1e-9 for p in closed_loop_poles(model))
+    gm = r["gain_margin_upper"]
+    assert 1.0 < gm < 100.0
+    below, above = (
+        _growth_rates("pid", 1.0, 0.998 * gm, **kw),
+        _growth_rates("pid", 1.0, 1.002 * gm, **kw),
+    )
+    assert below[0][0] < 0 < above[0][0]
+    # the paper PID is unstable on this link (two real poles outside the unit circle)
+    paper = loop_margins(loop_models("pid", None, [1.0], plant=MODAL_PLANT)[0])
+    assert paper == {"mass_ratio": 1.0, "stable": False, "unstable_poles": 2}
+
+
+def test_cli_margins_on_the_modal_link(capsys, modal_models):
+    argv = ["margins", "--controller", "pid", "--gains", "kp=0.2,ki=0.1,kd=0", "--plant", "modal"]
+    argv += ["--beam-mass", "0.05", "--modes", "2", "--modal-damping", "0.02", "--x64"]
+    assert cli.main([*argv, "--mass-ratio", "1", "--mass-ratio", "0.1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["plant"] == {
+        "name": "modal",
+        "gear_ratio": 50.0,
+        "beam_mass": 0.05,
+        "modes": 2,
+        "modal_damping": 0.02,
+    }
+    for entry, model in zip(out["margins"], modal_models, strict=True):
+        assert set(entry) == ENTRY_FIELDS
+        _assert_same(entry, json.loads(json.dumps(loop_margins(model))))
+    for bad, words in (
+        (["--plant", "flexible-link", "--beam-mass", "0.05"], ("--beam-mass", "--plant modal")),
+        (["--plant", "modal", "--modes", "5"], ("--modes", "1 .. 4")),
+        (["--plant", "modal", "--beam-mass", "0"], ("--beam-mass", "> 0")),
+        (["--plant", "modal", "--modal-damping", "1"], ("--modal-damping", "[0, 1)")),
+    ):
+        assert cli.main(["margins", *bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and all(w in err for w in words), err
 
 
 def test_an_unstable_loop_is_reported_with_its_unstable_poles(rows):
@@ -318,7 +428,8 @@ def test_cli_prints_one_json_object_and_writes_the_plots(capsys, tmp_path, rows)
     argv = ["margins", "--controller", "pid", "--mass-ratio", "1", "--mass-ratio", "0.1"]
     assert cli.main([*argv, "--bode", str(bode), "--nyquist", str(nyquist)]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"controller", "gains", "substeps", "ts", "dtype", "margins"}
+    assert set(out) == {"controller", "gains", "plant", "substeps", "ts", "dtype", "margins"}
+    assert out["plant"] == {"name": "flexible-link", "gear_ratio": 50.0}
     assert out["controller"] == "pid" and out["substeps"] == 50 and out["ts"] == TS
     assert out["gains"] == {"kp": 1.3, "ki": 6.02, "kd": 0.26} and out["dtype"] == "float64"
     assert [e["mass_ratio"] for e in out["margins"]] == [1.0, 0.1]
