@@ -58,6 +58,9 @@ MODAL_BEAM_MASSES = (0.015, 0.05, 0.11)
 MODAL_MODES = 2
 MODAL_DAMPING = 0.0
 STRESS_EFFECTS = (*EFFECTS, "rig", "modal")  # every --effects name, the default set
+# a setting whose worst RMS voltage exceeds this share of the voltage limit, with no run
+# diverged, is marked "lim" in the table: a limit cycle at the limit, not a result
+LIMIT_CYCLE_RMS_SHARE = 0.5
 ARTICLE_PLANT = "flexible-link"
 
 
@@ -229,14 +232,15 @@ def _chunk_fn(config: SimConfig, mesh):
 
 
 def _evaluate(controller, gains_rows, scen, ratios, plants, config, mesh, log, label):
-    """Metrics (iae, diverged; NumPy, shape (N,)) of N runs, in chunks of `CHUNK`."""
+    """Metrics (iae, diverged, rms_voltage; NumPy, shape (N,)) of N runs, in chunks of
+    `CHUNK`."""
     n = len(ratios)
     n_dev = sharding.mesh_size(mesh)
     size = sharding.round_up(min(CHUNK, n), 16 * n_dev)
     fn = _chunk_fn(config, mesh)
     dtype = jax.dtypes.canonicalize_dtype(jnp.float64)
     shared = sharding.put_replicated(sharding.host_leaves((controller,)), mesh)
-    iae, diverged = np.empty(n), np.empty(n, bool)
+    iae, diverged, rms = np.empty(n), np.empty(n, bool), np.empty(n)
     t0 = time.perf_counter()
     for start in range(0, n, size):
         stop = min(start + size, n)
@@ -256,10 +260,11 @@ def _evaluate(controller, gains_rows, scen, ratios, plants, config, mesh, log, l
         out = sharding.to_host(fn(shared, sharding.put_batched(batched, mesh)))
         iae[start:stop] = out.iae[: stop - start]
         diverged[start:stop] = out.diverged[: stop - start]
+        rms[start:stop] = out.rms_voltage[: stop - start]
         elapsed = time.perf_counter() - t0
         eta = elapsed / stop * (n - stop)
         log(f"stress: {label}: {stop}/{n} runs, {elapsed:.0f} s, ETA {eta:.0f} s")
-    return iae, diverged
+    return iae, diverged, rms
 
 
 def run_stress(
@@ -374,10 +379,12 @@ def _rows(name, sets, variants, runs, results):
             modal = isinstance(v, ModalVariant)
             index, set_idx, plant_idx, per_s = results["modal" if modal else ARTICLE_PLANT]
             sel = np.flatnonzero((set_idx == si) & np.array([index[p][0] == vi for p in plant_idx]))
-            worst_per_s, bad, total = {}, [], 0
-            for s, (iae, div) in per_s.items():
+            worst_per_s, bad, total, rms_worst = {}, [], 0, 0.0
+            for s, (iae, div, rms) in per_s.items():
                 total += sel.size
                 worst_per_s[str(s)] = float(np.max(iae[sel]))
+                finite_rms = rms[sel][np.isfinite(rms[sel])]
+                rms_worst = max([rms_worst, *finite_rms.tolist()])
                 for j in sel[div[sel]]:
                     _, seed, r = index[plant_idx[j]]
                     bad.append(f"{runs[r].label} (S={s}, seed {seed})")
@@ -394,6 +401,8 @@ def _rows(name, sets, variants, runs, results):
                     "worst_iae": max(worst_per_s.values()),
                     "worst_iae_per_substeps": worst_per_s,
                     "diverged": bool(bad),
+                    "worst_rms_voltage": rms_worst,
+                    "limit_cycle": not bad and rms_worst > LIMIT_CYCLE_RMS_SHARE * BENCHMARK_VMAX,
                     "n_diverged": len(bad),
                     "n_runs": int(total),
                     "diverged_runs": bad,
@@ -408,7 +417,7 @@ def _cell(row) -> str:
         return "-"
     if row["diverged"]:
         return f"**DIV** ({len(row['diverged_runs'])})"
-    return f"{row['worst_iae']:.3g}"
+    return f"{row['worst_iae']:.3g}" + (" lim" if row.get("limit_cycle") else "")
 
 
 def _columns(result):

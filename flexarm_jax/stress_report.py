@@ -14,7 +14,14 @@ import numpy as np
 
 from .io import savefig_atomic, write_text_atomic
 from .realism import EFFECTS
-from .stress import DOC_MARKERS, MODAL_BEAM_MASSES, breaking_table, stress_table, survival_text
+from .stress import (
+    DOC_MARKERS,
+    LIMIT_CYCLE_RMS_SHARE,
+    MODAL_BEAM_MASSES,
+    breaking_table,
+    stress_table,
+    survival_text,
+)
 from .style import controller_color, controller_label
 
 BEGIN, END = DOC_MARKERS
@@ -191,7 +198,9 @@ def generated_section(result, plot, command, doc_dir) -> str:
         "",
         "Each cell: the worst IAE (rad s) over the benchmark runs, seeds and substep counts; "
         "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite); a diverged "
-        "setting's IAE (up to the divergence) is not a score.",
+        "setting's IAE (up to the divergence) is not a score; lim: no run diverged, but the "
+        f"worst RMS voltage exceeds {LIMIT_CYCLE_RMS_SHARE:g} x {s['vmax']:g} V (a limit cycle "
+        "at the voltage limit, not a result).",
         "",
         stress_table(result),
         "",

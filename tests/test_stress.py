@@ -142,7 +142,7 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
         else:
             assert row["plant"] == "flexible-link"
             plant = fj.PAPER_PLANT
-        worst, diverged = -np.inf, []
+        worst, diverged, rms = -np.inf, [], 0.0
         for s in (1, 2):
             config = fj.SimConfig(substeps=s, vmax=stress.BENCHMARK_VMAX, friction="exact")
             for run in stress.benchmark_runs():
@@ -151,10 +151,13 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
                     "sm-adrc", gains, scenario, run.mass_ratio, plant=plant, config=config
                 )
                 worst = max(worst, float(m.metrics.iae))
+                rms = max(rms, float(m.metrics.rms_voltage))
                 if bool(m.metrics.diverged):
                     diverged.append(f"{run.label} (S={s}, seed 0)")
         assert row["worst_iae"] == pytest.approx(worst, rel=1e-9), row["label"]
         assert row["diverged_runs"] == diverged, row["label"]
+        assert row["worst_rms_voltage"] == pytest.approx(rms, rel=1e-9), row["label"]
+        assert row["limit_cycle"] == (not diverged and rms > 5.0)
     paper = {r["level"]: r for r in rows[:4]}
     assert not paper[None]["diverged"] and paper[0.015]["diverged"] and paper[0.05]["diverged"]
     assert paper[0.05]["diverged_runs"] == [
@@ -167,6 +170,9 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
     table = stress.stress_table(result)
     assert table.splitlines()[0].endswith("| nominal | modal 0.015 | modal 0.05 | modal 0.11 |")
     assert "Survives the modal link: no." in stress.survival_text(result).splitlines()[0]
+    # a setting with no divergence but the voltage at its limit is marked
+    lim = {**rows[3], "limit_cycle": True}
+    assert stress.stress_table({"rows": [lim]}).endswith(f"| {lim['worst_iae']:.3g} lim |")
     breaking = stress.breaking_table(result)
     assert "| modal link (beam mass, kg) |" in breaking.splitlines()[0]
     assert "| SM-ADRC | paper | 0/12 | 0.015, 0.05 |" in breaking
