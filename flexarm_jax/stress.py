@@ -58,9 +58,11 @@ MODAL_BEAM_MASSES = (0.015, 0.05, 0.11)
 MODAL_MODES = 2
 MODAL_DAMPING = 0.0
 STRESS_EFFECTS = (*EFFECTS, "rig", "modal")  # every --effects name, the default set
-# a setting whose worst RMS voltage exceeds this share of the voltage limit, with no run
-# diverged, is marked "lim" in the table: a limit cycle at the limit, not a result
+# a setting with no run diverged whose worst RMS voltage exceeds this share of the voltage
+# limit and this factor times the same gain set's nominal one is marked "lim" in the table: a
+# limit cycle at the limit (the deployability requirements' RMS voltage bound), not a result
 LIMIT_CYCLE_RMS_SHARE = 0.5
+LIMIT_CYCLE_NOMINAL_FACTOR = 2.0
 ARTICLE_PLANT = "flexible-link"
 
 
@@ -375,6 +377,7 @@ def _rows(name, sets, variants, runs, results):
     plant_idx, per substep count (iae, diverged))."""
     rows = []
     for si, gs in enumerate(sets):
+        nominal_rms = None
         for vi, v in enumerate(variants):
             modal = isinstance(v, ModalVariant)
             index, set_idx, plant_idx, per_s = results["modal" if modal else ARTICLE_PLANT]
@@ -388,6 +391,12 @@ def _rows(name, sets, variants, runs, results):
                 for j in sel[div[sel]]:
                     _, seed, r = index[plant_idx[j]]
                     bad.append(f"{runs[r].label} (S={s}, seed {seed})")
+            if v.effect == "nominal":
+                nominal_rms = rms_worst
+            high = rms_worst > LIMIT_CYCLE_RMS_SHARE * BENCHMARK_VMAX
+            above_nominal = (
+                nominal_rms is None or rms_worst > LIMIT_CYCLE_NOMINAL_FACTOR * nominal_rms
+            )
             rows.append(
                 {
                     "controller": name,
@@ -402,7 +411,7 @@ def _rows(name, sets, variants, runs, results):
                     "worst_iae_per_substeps": worst_per_s,
                     "diverged": bool(bad),
                     "worst_rms_voltage": rms_worst,
-                    "limit_cycle": not bad and rms_worst > LIMIT_CYCLE_RMS_SHARE * BENCHMARK_VMAX,
+                    "limit_cycle": not bad and high and above_nominal,
                     "n_diverged": len(bad),
                     "n_runs": int(total),
                     "diverged_runs": bad,

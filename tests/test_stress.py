@@ -157,7 +157,9 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
         assert row["worst_iae"] == pytest.approx(worst, rel=1e-9), row["label"]
         assert row["diverged_runs"] == diverged, row["label"]
         assert row["worst_rms_voltage"] == pytest.approx(rms, rel=1e-9), row["label"]
-        assert row["limit_cycle"] == (not diverged and rms > 5.0)
+        if row["effect"] == "nominal":
+            nominal_rms = rms
+        assert row["limit_cycle"] == (not diverged and rms > max(5.0, 2 * nominal_rms))
     paper = {r["level"]: r for r in rows[:4]}
     assert not paper[None]["diverged"] and paper[0.015]["diverged"] and paper[0.05]["diverged"]
     assert paper[0.05]["diverged_runs"] == [
