@@ -59,8 +59,9 @@ MODAL_MODES = 2
 MODAL_DAMPING = 0.0
 STRESS_EFFECTS = (*EFFECTS, "rig", "modal")  # every --effects name, the default set
 # a setting with no run diverged whose worst RMS voltage exceeds this share of the voltage
-# limit and this factor times the same gain set's nominal one is marked "lim" in the table: a
-# limit cycle at the limit (the deployability requirements' RMS voltage bound), not a result
+# limit and (where the gain set's nominal setting has no divergence) this factor times the
+# nominal one is marked "lim" in the table: a limit cycle at the limit (the deployability
+# requirements' RMS voltage bound), not a result
 LIMIT_CYCLE_RMS_SHARE = 0.5
 LIMIT_CYCLE_NOMINAL_FACTOR = 2.0
 ARTICLE_PLANT = "flexible-link"
@@ -391,7 +392,7 @@ def _rows(name, sets, variants, runs, results):
                 for j in sel[div[sel]]:
                     _, seed, r = index[plant_idx[j]]
                     bad.append(f"{runs[r].label} (S={s}, seed {seed})")
-            if v.effect == "nominal":
+            if v.effect == "nominal" and not bad:
                 nominal_rms = rms_worst
             high = rms_worst > LIMIT_CYCLE_RMS_SHARE * BENCHMARK_VMAX
             above_nominal = (
@@ -471,7 +472,7 @@ def stress_table(result) -> str:
 def survival(result) -> dict:
     """Per (controller, gain set): the settings it diverges under, whether it survives every
     single effect at every level and the rig, and ``modal``: whether no run diverges on the
-    modal link at any beam mass (None: not run)."""
+    modal link at any beam mass and none of them is a limit cycle ("lim"; None: not run)."""
     out = {}
     for r in result["rows"]:
         key = f"{r['controller']}/{r['gain_set']}"
@@ -479,7 +480,8 @@ def survival(result) -> dict:
         if r["effect"] == "rig":
             entry["rig"] = not r["diverged"]
         if r["effect"] == "modal":
-            entry["modal"] = (entry["modal"] is not False) and not r["diverged"]
+            held = not r["diverged"] and not r.get("limit_cycle", False)
+            entry["modal"] = (entry["modal"] is not False) and held
         if r["effect"] == "nominal":
             entry["nominal"] = r["worst_iae"]
         if r["diverged"]:
@@ -507,7 +509,8 @@ def survival_text(result) -> str:
         rig = "yes" if s["rig"] else "no" if s["rig"] is not None else "-"
         line = f"- {who}: no run diverges under: {ok}. Survives the realistic rig: {rig}."
         if s["modal"] is not None:
-            line += f" Survives the modal link: {'yes' if s['modal'] else 'no'}."
+            modal = "yes" if s["modal"] else "no"
+            line += f" Survives the modal link (no divergence, no limit cycle): {modal}."
         lines.append(line)
     return "\n".join(lines)
 

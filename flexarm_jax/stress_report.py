@@ -200,9 +200,9 @@ def generated_section(result, plot, command, doc_dir) -> str:
         "Each cell: the worst IAE (rad s) over the benchmark runs, seeds and substep counts; "
         "**DIV** (n): n of those runs diverged (|e| > 10 rad or non-finite); a diverged "
         "setting's IAE (up to the divergence) is not a score; lim: no run diverged, but the "
-        f"worst RMS voltage exceeds {LIMIT_CYCLE_RMS_SHARE:g} x {s['vmax']:g} V and "
-        f"{LIMIT_CYCLE_NOMINAL_FACTOR:g} x the gain set's nominal one (a limit cycle at the "
-        "voltage limit, not a result).",
+        f"worst RMS voltage exceeds {LIMIT_CYCLE_RMS_SHARE:g} x {s['vmax']:g} V and, where "
+        f"the gain set's nominal setting has no divergence, {LIMIT_CYCLE_NOMINAL_FACTOR:g} x "
+        "its nominal one (a limit cycle at the voltage limit, not a result).",
         "",
         stress_table(result),
         "",

@@ -158,7 +158,7 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
         assert row["diverged_runs"] == diverged, row["label"]
         assert row["worst_rms_voltage"] == pytest.approx(rms, rel=1e-9), row["label"]
         if row["effect"] == "nominal":
-            nominal_rms = rms
+            nominal_rms = 0.0 if diverged else rms  # a diverged nominal is no reference
         assert row["limit_cycle"] == (not diverged and rms > max(5.0, 2 * nominal_rms))
     paper = {r["level"]: r for r in rows[:4]}
     assert not paper[None]["diverged"] and paper[0.015]["diverged"] and paper[0.05]["diverged"]
@@ -171,10 +171,14 @@ def test_the_modal_column_equals_independent_simulations_on_the_modal_link(tmp_p
     assert summary["sm-adrc/paper"]["failed"] == ["modal 0.015", "modal 0.05"]
     table = stress.stress_table(result)
     assert table.splitlines()[0].endswith("| nominal | modal 0.015 | modal 0.05 | modal 0.11 |")
-    assert "Survives the modal link: no." in stress.survival_text(result).splitlines()[0]
+    text = stress.survival_text(result).splitlines()[0]
+    assert "Survives the modal link (no divergence, no limit cycle): no." in text
     # a setting with no divergence but the voltage at its limit is marked
     lim = {**rows[3], "limit_cycle": True}
     assert stress.stress_table({"rows": [lim]}).endswith(f"| {lim['worst_iae']:.3g} lim |")
+    held = [{**r, "diverged": False, "limit_cycle": False} for r in rows[:4]]
+    assert stress.survival({"rows": held})["sm-adrc/paper"]["modal"] is True
+    assert stress.survival({"rows": [*held[:3], lim]})["sm-adrc/paper"]["modal"] is False
     breaking = stress.breaking_table(result)
     assert "| modal link (beam mass, kg) |" in breaking.splitlines()[0]
     assert "| SM-ADRC | paper | 0/12 | 0.015, 0.05 |" in breaking
