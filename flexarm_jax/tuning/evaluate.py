@@ -207,10 +207,9 @@ def case_arrays(cases, duration: float):
     )
     if not any(c.realism for c in cases):
         return scen, ratios, stacked
-    from ..realism import realistic_plant, stack_plants
+    from ..realism import check_base, realistic_plant, stack_plants
 
-    if not isinstance(plant, PlantParams):
-        raise ValueError(f"realism wraps the article's plant; got {type(plant).__name__}")
+    check_base(plant)  # any plant with the article's motor and link fields
     plants = [
         realistic_plant(jax.tree.map(lambda v, i=i: float(v[i]), stacked), **dict(c.realism))
         for i, c in enumerate(cases)
