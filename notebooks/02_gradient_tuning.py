@@ -43,6 +43,7 @@ from IPython.display import Markdown, display
 
 import flexarm_jax as fj
 from flexarm_jax import tuning
+from flexarm_jax.tuning.config import NO_REQUIREMENTS
 from flexarm_jax.style import CONTROLLER_COLORS
 
 # %matplotlib inline
@@ -178,21 +179,26 @@ plt.show()
 # ## 2. Robust tuning across tip masses
 #
 # The robust benchmark (`docs/benchmark.md`) is `tracking` at tip-mass ratios 0.1, 0.3, 1, 4 and 18 plus the
-# `varying-mass` scenario, under the realistic preset ($|V| \le 10$ V). `tuning.run_method`
-# runs the gradient pipeline as a sequence of stages, each batch-wide:
+# `varying-mass` scenario, under the realistic preset ($|V| \le 10$ V). `tuning.tune` runs
+# the gradient pipeline as a sequence of stages, each batch-wide, under the deployability
+# requirements of `docs/benchmark.md` (loop gain, loop delay, computation delay, stiffness,
+# gain errors: constraints, not penalties) or, with them off, on the ideal model:
 #
 # * **screen**: scrambled Sobol candidates in the log-gain box, exact sign and friction;
-# * **margin**: the best ones scored on the benchmark and jittered plant copies (mass,
-#   stiffness, inertia, friction within 10 %) at S = 10, plus the judge's own float64 runs;
-# * **polish**: from the best distinct margin candidates, forward-mode gradients (tanh sign,
-#   exact friction) averaged over perturbed copies, a minimax LP step and a log-sum-exp step
-#   over the runs, and a line search on the exact margin score;
+# * **margin**: the best ones scored by the objective: with requirements, the nominal worst
+#   IAE of the gain sets that hold every requirement case; without, the benchmark and
+#   jittered plant copies at S = 10 plus the judge's own float64 runs;
+# * **polish**: from the best distinct candidates, forward-mode gradients (tanh sign, exact
+#   friction) averaged over perturbed copies, a minimax LP step and an Adam step (optax) on
+#   the log-sum-exp of the runs, and a line search on the exact objective;
 # * **global search**: CMA-ES from the best distinct gain sets so far, side by side, the worse
 #   half stopping every few rounds, until its run budget is spent;
 # * **refine**: a few small polish steps (the same gradient steps) from its best gain sets;
-# * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid.
+# * **judge**: float64, exact laws, the worse of S = 50 and S = 100, and a mass grid; with
+#   requirements, the best judged gain set that is deployable.
 #
-# Here a small version of `make tune` on SM-ADRC (FAST: a short horizon and few candidates).
+# Here a small version of `make tune` on SM-ADRC (FAST: a short horizon, few candidates and
+# the ideal model, so that it runs in seconds).
 
 # %%
 if FAST:
@@ -200,16 +206,17 @@ if FAST:
         "benchmark": {"duration": 3.0, "mass_ratios": [0.3, 4.0]},
         "screen": {"candidates": 64, "keep": 8, "substeps": 1},
         "margin": {"copies": 1, "substeps": 2},
-        "search": {"generations": 2, "popsize": 4},
-        "polish": {"starts": 2, "queue": 2, "steps": 3, "copies": 2, "substeps": 2},
-        "refine": {"steps": 1, "starts": 2},
-        "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8, "grid_substeps": 5},
+        "search": {"runs": 100, "popsize": 4},
+        "polish": {"starts": 2, "steps": 3, "copies": 2},
+        "refine": {"steps": 1},
+        "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8},
+        "requirements": NO_REQUIREMENTS,
     }
 else:
-    overrides = {"screen": {"candidates": 2000}, "polish": {"steps": 8}}
+    overrides = {"screen": {"candidates": 2000}, "search": {"runs": 6000}}
 config = tuning.load_config(overrides=overrides)
 t0 = time.perf_counter()
-result = tuning.run_method(config, "sm-adrc", "gradient", seed=0, log=print)
+result = tuning.tune(config, "sm-adrc", seed=0, log=print)
 print(f"tuning and judging took {time.perf_counter() - t0:.1f} s")
 
 # %% [markdown]
@@ -237,6 +244,12 @@ print(
     j["grid_diverged"] or "none",
 )
 print("runs per stage:", result["budget"]["runs"])
+req = result["requirements"]  # against the default requirements when tuned without them
+if req is not None:
+    print("deployable:", req["deployable"])
+    for c in req["cases"]:
+        ratios = "diverges" if c["diverged"] else f"IAE x{c['iae_ratio']:.2f}, RMS V x{c['rms_ratio']:.2f}"
+        print(f"  {c['requirement']:34s} {'holds' if c['holds'] else 'BREAKS'} ({ratios})")
 
 space = config.gains["sm-adrc"]
 paper = tuning.judge(
@@ -244,6 +257,7 @@ paper = tuning.judge(
     space.encode()[None],
     tuning.benchmark_cases(config.benchmark.mass_ratios),
     config.judge,
+    grid_range=config.grid_range,
     vmax=10.0,
     duration=config.benchmark.duration,
     mesh=None,

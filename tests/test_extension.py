@@ -254,7 +254,8 @@ def test_cli_evaluation_path_accepts_the_registered_controller_and_plant(registe
 
 @pytest.mark.parametrize("plant", ["flexible-link", "rigid-link"])
 def test_short_tuning_run_of_the_registered_controller(registered, plant):
-    from flexarm_jax.tuning import config_from_dict, run_method, target_names  # imported before
+    from flexarm_jax.tuning import config_from_dict, target_names, tune  # imported before
+    from flexarm_jax.tuning.config import NO_REQUIREMENTS
 
     assert "pd-ff" in target_names()
     tiny = {
@@ -265,13 +266,13 @@ def test_short_tuning_run_of_the_registered_controller(registered, plant):
         "benchmark": {"duration": SHORT, "mass_ratios": [0.5, 4.0], "plant": plant, "vmax": 1e6},
         "screen": {"candidates": 16, "keep": 3, "second_round": 0.5, "substeps": 1},
         "margin": {"copies": 1, "substeps": 2},
-        "polish": {"starts": 1, "queue": 1, "steps": 1, "copies": 1, "trials": 2, "substeps": 2},
-        "search": {"generations": 1, "popsize": 4},
-        "refine": {"steps": 1, "starts": 1},
-        "baseline": {"popsize": 4},
-        "judge": {"pool": 2, "substeps": [2, 4], "grid_points": 3, "grid_substeps": 2},
+        "polish": {"starts": 1, "steps": 1, "copies": 1},
+        "search": {"runs": 8, "starts": 1, "popsize": 4},
+        "refine": {"steps": 1},
+        "judge": {"pool": 2, "substeps": [2, 4], "grid_points": 3},
+        "requirements": NO_REQUIREMENTS,  # the realism options wrap the article's kind of plant
     }
-    result = run_method(config_from_dict(tiny), "pd-ff", "gradient", seed=0, log=lambda s: None)
+    result = tune(config_from_dict(tiny), "pd-ff", seed=0, log=lambda s: None)
     gains = result["gains"]
     assert set(gains) == {"kp", "kd", "kff"}
     for name, (lo, hi) in PDFF.default_bounds.items():

@@ -16,8 +16,9 @@ import tomllib
 from typing import Any
 
 from ..controllers import GAIN_RANGES
-from ..plant import PLANTS
+from ..plant import PLANTS, make_plant
 from ..realism import EFFECTS as REALISM_EFFECTS
+from ..realism import check_base
 from ..settings import ConfigError, check_value, section, setting
 from .targets import EPS, GainSpace, split_target, target_names
 
@@ -148,11 +149,11 @@ class TuneConfig:
             raise ConfigError("targets must name at least one of " + ", ".join(target_names()))
         if not self.benchmark.mass_ratios and not self.benchmark.varying_mass:
             raise ConfigError("[benchmark] needs at least one mass ratio or varying_mass = true")
-        if self.benchmark.realism and self.benchmark.plant != "flexible-link":
-            raise ConfigError(
-                '[benchmark] realism needs plant = "flexible-link" (the realism options wrap '
-                f"the article's plant); got plant = {self.benchmark.plant!r}"
-            )
+        if self.benchmark.realism or self.requirements.active:
+            try:  # the realism options wrap plants with the article's motor and link fields
+                check_base(make_plant(self.benchmark.plant))
+            except ValueError as exc:
+                raise ConfigError(f"[benchmark] plant: {exc}") from None
         if not self.judge.substeps:
             raise ConfigError("[judge] substeps must list at least one substep count")
         modal = self.requirements.modal
@@ -163,11 +164,6 @@ class TuneConfig:
             )
         if not self.continuation.eps:
             raise ConfigError("[continuation] eps must list at least one layer width")
-        if self.benchmark.plant != "flexible-link" and self.requirements.active:
-            raise ConfigError(
-                '[requirements] need plant = "flexible-link" (the realism options wrap the '
-                "article's plant), or every item off"
-            )
         for t in self.targets:
             space = self.gains[t]
             if not split_target(t)[1]:

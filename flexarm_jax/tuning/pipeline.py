@@ -19,6 +19,8 @@ import time
 
 import numpy as np
 
+from ..plant import make_plant
+from ..realism import check_base
 from .config import config_from_dict
 from .evaluate import Budget, benchmark_cases, distinct_best, fmt, realism_cases
 from .judge import judge
@@ -347,6 +349,10 @@ def pick_deployable(run: Run, judged: list, budget: Budget):
     if not req.any:
         config = dataclasses.replace(config, requirements=config_from_dict({}).requirements)
         budget = Budget()
+        try:  # the report's check needs a plant the realism options can wrap
+            check_base(make_plant(config.benchmark.plant))
+        except ValueError:
+            return order[0], None
     for j in order:
         if not j["passed"] and req.any:
             continue
