@@ -43,8 +43,8 @@ from IPython.display import Markdown, display
 
 import flexarm_jax as fj
 from flexarm_jax import tuning
-from flexarm_jax.tuning.config import NO_REQUIREMENTS
 from flexarm_jax.style import CONTROLLER_COLORS
+from flexarm_jax.tuning.config import NO_REQUIREMENTS
 
 # %matplotlib inline
 
@@ -248,7 +248,8 @@ req = result["requirements"]  # against the default requirements when tuned with
 if req is not None:
     print("deployable:", req["deployable"])
     for c in req["cases"]:
-        ratios = "diverges" if c["diverged"] else f"IAE x{c['iae_ratio']:.2f}, RMS V x{c['rms_ratio']:.2f}"
+        ratios = f"IAE x{c['iae_ratio']:.2f}, RMS V x{c['rms_ratio']:.2f}"
+        ratios = "diverges" if c["diverged"] else ratios
         print(f"  {c['requirement']:34s} {'holds' if c['holds'] else 'BREAKS'} ({ratios})")
 
 space = config.gains["sm-adrc"]
