@@ -441,61 +441,100 @@ def gradients(args, scenario):
     return rows
 
 
-def tuner_gradients(args):
-    """The polish stage's smoothed per-run gradients (`polish.smoothed_gradients`, the shipped
-    code, default `[polish]` settings: S = 10, exact friction, tanh sign) in each of its modes
-    on one step's batch of 16 candidates per target, float32, every device: which mode the
-    tuner should use. Interleaved, best of 3."""
-    from flexarm_jax import sharding
-    from flexarm_jax.tuning import polish
-    from flexarm_jax.tuning.config import POLISH_MODES, load_config
-    from flexarm_jax.tuning.evaluate import Budget
-    from flexarm_jax.tuning.pipeline import Context
+def alternative_gradient_fn(space, model, mesh, mode: str):
+    """The per-run gradients of the polish's batch computed the two other ways (for the
+    comparison only): ``jax.jacfwd`` inside the per-run vmap (tangents run-major,
+    "forward-per-run") or checkpointed reverse mode ("reverse")."""
+    from flexarm_jax.sharding import batch_jit
+    from flexarm_jax.simulate import run_closed_loop
+    from flexarm_jax.tuning.targets import build_controller
 
-    cfg = load_config(overrides={"benchmark": {"duration": args.duration}})
+    config = model.sim_config()
+    if mode == "reverse":
+        config = dataclasses.replace(config, checkpoint=True)
+
+    def run_loss(th, sc, m, pl, eps):
+        ctrl, gains = build_controller(space.target, space.full_vector(th), model.law, eps)
+        return run_closed_loop(ctrl, gains, sc, m, pl, config, False).metrics.iae_bounded
+
+    def flat(shared, batched):
+        (eps,) = shared
+
+        def one(th, sc, m, pl):
+            def loss(t):
+                value = run_loss(t, sc, m, pl, eps)
+                return value, value
+
+            if mode == "reverse":
+                (value, _), grad = jax.value_and_grad(loss, has_aux=True)(th)
+                return value, grad
+            jac, value = jax.jacfwd(loss, has_aux=True)(th)
+            return value, jac
+
+        return jax.vmap(one)(*batched)
+
+    return batch_jit(flat, mesh)
+
+
+def tuner_gradients(args):
+    """The polish stage's per-run gradients on one step's batch (the default `[polish]`
+    settings: 16 candidates x 2 smoothing copies x the margin's coarse runs, S = 10, exact
+    friction, tanh sign, float32, every device) in forward mode as the tuner computes them
+    (`polish.loss_and_grad_fn`: one jvp of the batch per free gain), and the two other ways:
+    which mode the tuner should use. Interleaved, best of 3."""
+    from flexarm_jax import sharding
+    from flexarm_jax.tuning import Run
+    from flexarm_jax.tuning.config import NO_REQUIREMENTS, load_config
+    from flexarm_jax.tuning.evaluate import Model, as_float, bucket, case_arrays
+    from flexarm_jax.tuning.pipeline import polish_settings
+    from flexarm_jax.tuning.polish import loss_and_grad_fn
+
+    over = {"benchmark": {"duration": args.duration}, "requirements": NO_REQUIREMENTS}
+    cfg = load_config(overrides=over)
+    settings = polish_settings(cfg)
     mesh = sharding.resolve_mesh("auto")
     rows = []
     for target in ("pid", "pid-dob", "adrc", "sm-adrc", "sm-adrc-bl"):
-        ctx = Context(cfg, target, 0, mesh, log=lambda m: None)
+        run = Run(cfg, target, 0, mesh=mesh, log=lambda m: None)
         rng = np.random.default_rng(0)
-        lo, hi = ctx.space.log_lower, ctx.space.log_upper
-        k = 2 if args.quick else cfg.polish.starts
-        thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (k, ctx.space.dim))
-        calls, budgets = {}, {}
-        for mode in POLISH_MODES:
-            pcfg = dataclasses.replace(cfg.polish, mode=mode)
-            budgets[mode] = Budget()
-            calls[mode] = functools.partial(
-                polish.smoothed_gradients,
-                ctx.space,
-                thetas,
-                ctx.margin.coarse,
-                pcfg,
-                seed=0,
-                step=0,
-                vmax=cfg.benchmark.vmax,
-                duration=args.duration,
-                mesh=mesh,
-                budget=budgets[mode],
-            )
+        lo, hi = run.space.log_lower, run.space.log_upper
+        k = 2 if args.quick else settings.starts
+        cases = run.objective.coarse
+        thetas = lo + (hi - lo) * rng.uniform(0.3, 0.7, (k * settings.copies, run.space.dim))
+        theta = np.repeat(thetas, len(cases), axis=0)
+        scen, ratios, plant = case_arrays(list(cases) * len(thetas), args.duration)
+        n = theta.shape[0]
+        size = sharding.round_up(bucket(n), sharding.mesh_size(mesh))
+        pad = np.concatenate([np.arange(n), np.full(size - n, n - 1)])
+        batch = jax.tree.map(
+            lambda x, p=pad: as_float(np.asarray(x)[p], jnp.float32), (theta, scen, ratios, plant)
+        )
+        model = Model(law="smooth", substeps=settings.substeps, vmax=cfg.benchmark.vmax)
+        fns = {"forward": loss_and_grad_fn(run.space, model, mesh)}
+        for mode in ("forward-per-run", "reverse"):
+            fns[mode] = alternative_gradient_fn(run.space, model, mesh, mode)
+        eps = (jnp.asarray(settings.eps, jnp.float32),)
+        calls = {
+            mode: functools.partial(lambda f, a, b: jax.block_until_ready(f(a, b)), f, eps, batch)
+            for mode, f in fns.items()
+        }
         best = interleaved(calls, 3)
-        runs = budgets["forward"].total // 4  # warm-up + 3 rounds
         for mode in calls:
-            loss = best[mode][2][0]
+            loss = np.asarray(best[mode][2][0])[:n]
             rows.append(
                 {
                     "target": target,
                     "mode": mode,
-                    "gains": ctx.space.dim,
-                    "runs": runs,
-                    "substeps": cfg.polish.substeps,
+                    "gains": run.space.dim,
+                    "runs": n,
+                    "substeps": settings.substeps,
                     "wall_s": best[mode][0],
-                    "runs_per_s": runs / best[mode][0],
+                    "runs_per_s": n / best[mode][0],
                     "mean_loss": float(np.mean(loss)),
-                    "default": mode == cfg.polish.mode,
+                    "default": mode == "forward",
                 }
             )
-            log(f"tuner gradient {target} {mode}: {best[mode][0]:.3g} s for {runs} runs")
+            log(f"tuner gradient {target} {mode}: {best[mode][0]:.3g} s for {n} runs")
     return rows
 
 
