@@ -248,8 +248,11 @@ req = result["requirements"]  # against the default requirements when tuned with
 if req is not None:
     print("deployable:", req["deployable"])
     for c in req["cases"]:
-        ratios = f"IAE x{c['iae_ratio']:.2f}, RMS V x{c['rms_ratio']:.2f}"
-        ratios = "diverges" if c["diverged"] else ratios
+        ratios = (
+            "diverges"
+            if c["diverged"]
+            else f"IAE x{c['iae_ratio']:.2f}, RMS V x{c['rms_ratio']:.2f}"
+        )
         print(f"  {c['requirement']:34s} {'holds' if c['holds'] else 'BREAKS'} ({ratios})")
 
 space = config.gains["sm-adrc"]

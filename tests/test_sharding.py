@@ -73,16 +73,17 @@ TWO_DEVICES = textwrap.dedent(
     )
     from flexarm_jax.tuning.config import load_config
     from flexarm_jax.tuning.evaluate import Budget, Case
+    from flexarm_jax.tuning.pipeline import polish_settings
     from flexarm_jax.tuning.polish import smoothed_gradients
     from flexarm_jax.tuning.targets import GainSpace
 
     # the polish's forward-mode gradient (tangents over the whole batch) under shard_map
-    space, pcfg = GainSpace.default("pid"), load_config().polish
+    space, pcfg = GainSpace.default("pid"), polish_settings(load_config())
     theta = np.stack([space.encode(), space.encode() + 0.1])
     cases = (Case("tracking", 0.5), Case("tracking", 4.0), Case("varying-mass"))
     grads = [
-        smoothed_gradients(space, theta, cases, pcfg, seed=0, step=0, vmax=10.0, duration=1.0,
-                           mesh=m, budget=Budget())
+        smoothed_gradients(space, theta, cases, pcfg, np.random.default_rng(0), vmax=10.0,
+                           duration=1.0, mesh=m, budget=Budget(), stage="polish")
         for m in (None, sharding.resolve_mesh("auto"))
     ]
     out["polish_equal"] = all(

@@ -70,20 +70,10 @@ class TuneState:
 
     @classmethod
     def from_json(cls, d: dict) -> TuneState:
-        b = d["budget"]
-        return cls(
-            budget=Budget(b["runs"], b["wall_s"]),
-            visited=list(d["visited"]),
-            curve=list(d["curve"]),
-            done=list(d["done"]),
-            calls=dict(d["calls"]),
-            kept=d["kept"],
-            polish=None if d["polish"] is None else PolishState.from_json(d["polish"]),
-            refine=None if d["refine"] is None else PolishState.from_json(d["refine"]),
-            exact=d["exact"],
-            nested=None if d["nested"] is None else TuneState.from_json(d["nested"]),
-            wall_before=float(d["wall_before"]),
-        )
+        out = cls(**{**d, "budget": Budget(d["budget"]["runs"], d["budget"]["wall_s"])})
+        for key, kind in (("polish", PolishState), ("refine", PolishState), ("nested", cls)):
+            setattr(out, key, None if d[key] is None else kind.from_json(d[key]))
+        return out
 
     def best(self, k: int, spacing: float):
         """(thetas, scores) of the ``k`` best distinct gain sets scored so far."""
@@ -339,20 +329,19 @@ def run_stages(run: Run, stages, state: TuneState) -> TuneState:
 
 
 def pick_deployable(run: Run, judged: list, budget: Budget):
-    """The pick of the judged pool and its deployability record: with requirements, the best
-    judged gain set that passes and is deployable (checked in order; the best judged one if
-    none is); without, the best judged one, checked against the default requirements (for
-    the report only, outside the budget)."""
+    """(pick, its deployability record) of judged gain sets: with requirements, the best that
+    passes and is deployable (checked in order; (the best, None) if none is); without, the
+    best, checked against the default requirements (for the report only, off the budget)."""
     order = sorted(judged, key=lambda j: j["score"])
     req = run.config.requirements
     config = run.config
     if not req.any:
-        config = dataclasses.replace(config, requirements=config_from_dict({}).requirements)
-        budget = Budget()
         try:  # the report's check needs a plant the realism options can wrap
             check_base(make_plant(config.benchmark.plant))
         except ValueError:
             return order[0], None
+        config = dataclasses.replace(config, requirements=config_from_dict({}).requirements)
+        budget = Budget()
     for j in order:
         if not j["passed"] and req.any:
             continue
@@ -368,9 +357,16 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
     """The result (JSON-able): the pick of the ``[judge] pool`` best distinct gain sets."""
     if not state.curve or state.curve[-1]["runs"] != state.budget.total:
         run.monitor(state, "done")
-    thetas, _ = state.best(run.config.judge.pool, 0.01)
-    judged = run.judge(thetas, state.budget)
-    pick, checked = pick_deployable(run, judged, state.budget)
+    judged, checked = [], None
+    for k in range(1, 4 if run.config.requirements.any else 2):  # more, while none deploys
+        thetas = state.best(run.config.judge.pool * k, 0.01)[0][len(judged) :]
+        if not len(thetas):
+            break
+        judged += (new := run.judge(thetas, state.budget))
+        pick, checked = pick_deployable(run, new, state.budget)
+        if checked is not None:
+            break
+    pick = pick if checked is not None else min(judged, key=lambda j: j["score"])
     state.curve.append(
         {"runs": state.budget.total, "label": "final pick", "judged": pick["score"], "margin": None}
     )

@@ -89,6 +89,7 @@ def main(argv=None) -> int:
     use_all_cores(args.devices)  # before JAX starts its backend
 
     from grid import (
+        SAMPLES,
         box_bound,
         box_markdown,
         grid_check,
@@ -100,7 +101,6 @@ def main(argv=None) -> int:
 
     from flexarm_jax.sharding import resolve_mesh
     from flexarm_jax.tuning import ConfigError, Run, load_config
-    from flexarm_jax.tuning.judge import SENSITIVITY_SAMPLES
 
     try:
         config = load_config(args.config, {"targets": args.target or ["pid"]})
@@ -159,7 +159,7 @@ def main(argv=None) -> int:
                 for r, s in zip(rows, sets, strict=True):
                     r["score"], r["label"] = s["score"], "the tuner's pick: " if "pick" in s else ""
                 spread = 100 * config.margin.spread
-                n = SENSITIVITY_SAMPLES
+                n = SAMPLES
                 parts += [
                     f"How the {len(box['judged_below_sets'][: args.knife_edge])} lowest of them"
                     " fare when the model or the plant moves"

@@ -73,12 +73,17 @@ def binding(result) -> str:
     return f"{c['requirement']} (IAE x{c['iae_ratio']:.2f}, RMS x{c['rms_ratio']:.2f})"
 
 
+def deployable(result, level) -> bool:
+    """Whether a pick counts at its level: passed, and deployable above level 0."""
+    ok = level == 0 or (result.get("requirements") or {}).get("deployable")
+    return bool(result["judge"]["passed"] and ok)
+
+
 def score_cell(result, level) -> str:
     j = result["judge"]
     if not j["passed"]:
         return "FAIL"
-    ok = level == 0 or (result.get("requirements") or {}).get("deployable")
-    return f"{j['score']:.4g}" + ("" if ok else " (not deployable)")
+    return f"{j['score']:.4g}" + ("" if deployable(result, level) else " (not deployable)")
 
 
 def write_page(results: dict, md_path: str, command: str) -> list[str]:
@@ -88,17 +93,19 @@ def write_page(results: dict, md_path: str, command: str) -> list[str]:
     os.makedirs(fig_dir, exist_ok=True)
     fig_path = os.path.join(fig_dir, "pareto.png")
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for t in targets:
-        xs = [lv for lv in levels if t in results[lv] and results[lv][t]["judge"]["passed"]]
-        ys = [results[lv][t]["judge"]["score"] for lv in xs]
-        style = "--" if split_target(t)[1] else "-"
-        ax.plot(
-            xs, ys, "o" + style, color=controller_color(split_target(t)[0]), label=target_label(t)
-        )
+    for t in targets:  # deployable picks joined; a pick that is not, an open marker
+        picks = [lv for lv in levels if t in results[lv] and results[lv][t]["judge"]["passed"]]
+        ok = [lv for lv in picks if deployable(results[lv][t], lv)]
+        color, style = controller_color(split_target(t)[0]), "--" if split_target(t)[1] else "-"
+        ys = [results[lv][t]["judge"]["score"] for lv in ok]
+        ax.plot(ok, ys, "o" + style, color=color, label=target_label(t))
+        bad = [lv for lv in picks if lv not in ok]
+        ys = [results[lv][t]["judge"]["score"] for lv in bad]
+        ax.plot(bad, ys, "o", mfc="none", color=color)
     ax.set_yscale("log")
     ax.set_xlabel("requirement level l (1: the default requirements)")
     ax.set_ylabel("judged nominal worst IAE (rad s)")
-    ax.set_title("The price of robustness")
+    ax.set_title("The price of robustness (open marker: the pick is not deployable)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -110,11 +117,7 @@ def write_page(results: dict, md_path: str, command: str) -> list[str]:
     wins = []
     for lv in levels:
         cells = [score_cell(results[lv][t], lv) if t in results[lv] else "-" for t in targets]
-        ok = {
-            t: r["judge"]["score"]
-            for t, r in results[lv].items()
-            if r["judge"]["passed"] and (lv == 0 or (r.get("requirements") or {}).get("deployable"))
-        }
+        ok = {t: r["judge"]["score"] for t, r in results[lv].items() if deployable(r, lv)}
         best = min(ok, key=ok.get) if ok else None
         table.append(
             f"| {lv:g} | " + " | ".join(cells) + f" | {target_label(best) if best else '-'} |"
@@ -144,7 +147,8 @@ def write_page(results: dict, md_path: str, command: str) -> list[str]:
         "+-10 l %, one sample of computation delay and 1 % gain errors at every l > 0; l = 1 is",
         "the default set, l = 0 the ideal model. Every score is the judge's nominal worst IAE",
         "over the benchmark's six runs; above l = 0 only deployable gain sets count (every case",
-        "checked in the judge's model).",
+        "checked in the judge's model); a pick marked not deployable is the best judged gain",
+        "set of a run that found none that is (an open marker in the figure).",
         "",
         "![judged IAE vs level](figures/pareto.png)",
         "",
@@ -157,9 +161,9 @@ def write_page(results: dict, md_path: str, command: str) -> list[str]:
         "What binds is a requirement case close to its limit (IAE at most x3, RMS voltage at most",
         "x2 the nominal, no divergence). A stiffness error makes the strain-gauge",
         "reconstruction y = thm/n - coup/c leak part of the hub angle into the measured tip angle",
-        "(docs/benchmark.md#realism-options), and each sample of loop delay makes the undamped",
-        "link mode ring more: only slower loops hold both, and the faster the ideal loop, the",
-        "higher its price.",
+        "([benchmark.md](benchmark.md#realism-options)), and each sample of loop delay makes the",
+        "undamped link mode ring more: only slower loops hold both, and the faster the ideal",
+        "loop, the higher its price.",
         "",
         "Settings: `flexarm_jax/tuning/default.toml`, overridden by the command's `--config` "
         f"and, per level, `[requirements]`; seed {first['seed']}; runs per target and level: "

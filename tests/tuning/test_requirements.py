@@ -78,34 +78,45 @@ def test_a_case_holds_when_it_stays_within_its_ratios():
 
 
 def test_the_constrained_score_equals_each_case_run_on_its_own():
-    """The raced batch (every gain set, case after case) gives what the cases give run one
-    gain set at a time; a gain set that breaks a case ranks after every one that holds."""
+    """The raced batch (every gain set, case after case, in two tiers) gives what the cases
+    give run one gain set at a time; a gain set that breaks a case ranks after every one that
+    holds."""
     config = config_from_dict({"margin": {"substeps": 2}, "judge": {"substeps": [4]}})
     space = GainSpace.default("pid")
     obj = RequirementObjective(space, BENCH, config, **KW)
+    limits = [r.limit for r in obj.requirements]
     thetas = np.stack([space.encode(SLOW), space.encode(KNIFE_EDGE), space.encode()])
     got = obj(thetas, Budget(), "x")
-    model = Model(substeps=2, vmax=10.0)
+
+    def broken(theta, model, n_iae, n_rms):  # the first case broken stops the race
+        for cases, limit in zip(obj.cases, limits, strict=True):
+            m = evaluate(space, theta[None], cases, model, metrics=METRICS, duration=SHORT)
+            v = float(violation(m, n_iae, np.array([n_rms]), limit)[0])
+            if v:
+                return v
+        return 0.0
+
+    coarse, fine = Model(substeps=2, vmax=10.0), Model(substeps=4, vmax=10.0)
     for i, theta in enumerate(thetas):
-        nominal = evaluate(space, theta[None], BENCH, model, metrics=METRICS, duration=SHORT)
+        nominal = evaluate(space, theta[None], BENCH, coarse, metrics=METRICS, duration=SHORT)
         n_iae, n_div = worst_parts(nominal)
-        n_rms = np.max(nominal.rms_voltage)
         if n_div[0]:  # no case runs for a gain set that diverges on the benchmark
             assert got[i] == pytest.approx(n_iae[0] + INFEASIBLE, rel=1e-9)
             continue
-        broken = 0.0
-        for cases in obj.cases:
-            if broken:
-                break
-            m = evaluate(space, theta[None], cases, model, metrics=METRICS, duration=SHORT)
-            broken += float(violation(m, n_iae, np.array([n_rms]))[0])
-        if broken:
-            assert got[i] == pytest.approx(INFEASIBLE + broken, rel=1e-9)
+        first = broken(theta, coarse, n_iae, np.max(nominal.rms_voltage))
+        if first:
+            assert got[i] == pytest.approx(INFEASIBLE + first, rel=1e-9)
+            continue
+        judged = evaluate(
+            space, theta[None], BENCH, Model(substeps=4, x64=True, vmax=10.0),
+            metrics=METRICS, duration=SHORT,
+        )
+        j_iae = worst_parts(judged)[0]
+        second = broken(theta, fine, j_iae, np.max(judged.rms_voltage))
+        if second:
+            assert got[i] == pytest.approx(INFEASIBLE + second, rel=1e-6)
         else:
-            judged = evaluate(
-                space, theta[None], BENCH, Model(substeps=4, x64=True), duration=SHORT
-            )
-            assert got[i] == pytest.approx(max(n_iae[0], worst_parts(judged)[0][0]), rel=1e-6)
+            assert got[i] == pytest.approx(max(n_iae[0], j_iae[0]), rel=1e-6)
     assert got[0] < INFEASIBLE <= got[1]  # the slow set holds, the knife edge does not
 
 
