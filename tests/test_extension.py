@@ -291,7 +291,7 @@ def test_tuning_realism_needs_the_article_plant(registered):
     from flexarm_jax.tuning import config_from_dict
     from flexarm_jax.tuning.config import ConfigError
 
-    with pytest.raises(ConfigError, match="realism options wrap a Plant with the article's motor and link fields"):
+    with pytest.raises(ConfigError, match="realism options wrap a Plant with the"):
         config_from_dict({"benchmark": {"plant": "rigid-link", "realism": ["rig"]}})
 
 

@@ -108,8 +108,12 @@ def test_the_constrained_score_equals_each_case_run_on_its_own():
             assert got[i] == pytest.approx(INFEASIBLE + first, rel=1e-9)
             continue
         judged = evaluate(
-            space, theta[None], BENCH, Model(substeps=4, x64=True, vmax=10.0),
-            metrics=METRICS, duration=SHORT,
+            space,
+            theta[None],
+            BENCH,
+            Model(substeps=4, x64=True, vmax=10.0),
+            metrics=METRICS,
+            duration=SHORT,
         )
         j_iae = worst_parts(judged)[0]
         second = broken(theta, fine, j_iae, np.max(judged.rms_voltage))
