@@ -206,10 +206,10 @@ if FAST:
         "benchmark": {"duration": 3.0, "mass_ratios": [0.3, 4.0]},
         "screen": {"candidates": 64, "keep": 8, "substeps": 1},
         "margin": {"copies": 1, "substeps": 2},
-        "search": {"runs": 100, "popsize": 4},
-        "polish": {"starts": 2, "steps": 3, "copies": 2},
+        "search": {"runs": 40, "popsize": 4},
+        "polish": {"starts": 2, "steps": 1, "copies": 2},
         "refine": {"steps": 1},
-        "judge": {"pool": 2, "substeps": [5, 10], "grid_points": 8},
+        "judge": {"pool": 2, "substeps": [5], "grid_points": 4},
         "requirements": NO_REQUIREMENTS,
     }
 else:

@@ -30,22 +30,34 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 TWO = tiny(targets=["pid", "sm-adrc-bl"])
 
 
+BOTH = tiny(targets=["pid", "sm-adrc-bl", "sm-adrc"])
+
+
 @pytest.fixture(scope="module")
-def two_targets(tmp_path_factory):
-    """pid and sm-adrc-bl (which runs sm-adrc's pipeline nested) tuned one after the other."""
-    out = tmp_path_factory.mktemp("two")
-    return out, run_tuning(TWO, str(out), log=quiet)
+def side_by_side(tmp_path_factory):
+    """pid, sm-adrc-bl and sm-adrc tuned two at a time (``jobs`` = 2), each target in its own
+    spawned process: sm-adrc-bl, listed before sm-adrc, waits for that target's worker and
+    continues its result."""
+    out = tmp_path_factory.mktemp("both")
+    return out, run_tuning(BOTH, str(out), log=quiet, jobs=2)
 
 
-def test_outputs_are_the_results_a_report_and_no_checkpoints(two_targets):
-    out, res = two_targets
-    assert list(res) == ["pid", "sm-adrc-bl"]
+def test_outputs_are_the_results_a_report_and_no_checkpoints(side_by_side):
+    out, res = side_by_side
+    assert list(res) == ["pid", "sm-adrc-bl", "sm-adrc"]
     for target, r in res.items():
         with open(out / f"tuned_{target}.json") as f:
             saved = json.load(f)
-        assert saved["gains"] == r["gains"] and saved["settings"] == TWO.to_dict()
+        assert saved["gains"] == r["gains"] and saved["settings"] == BOTH.to_dict()
         assert saved["provenance"] == provenance()
     assert not list(out.glob("checkpoint_*"))
+    # sm-adrc-bl continued sm-adrc's finished result: its nested runs are that target's runs
+    runs = res["sm-adrc-bl"]["budget"]["runs"]
+    exact = {k.removeprefix("sm-adrc "): v for k, v in runs.items() if k.startswith("sm-adrc ")}
+    assert exact == res["sm-adrc"]["budget"]["runs"]
+    assert os.path.getmtime(out / "tuned_sm-adrc.json") <= os.path.getmtime(
+        out / "tuned_sm-adrc-bl.json"
+    )
     files = write_tune_report(str(out), res)
     assert {"report.md", "iae_vs_mass.png"} <= set(files)
     report = (out / "report.md").read_text()
@@ -53,11 +65,12 @@ def test_outputs_are_the_results_a_report_and_no_checkpoints(two_targets):
 
 
 @pytest.mark.parametrize("stop_at", [2, 6])
-def test_a_stopped_run_resumes_to_the_same_result(two_targets, tmp_path, stop_at):
+def test_a_stopped_run_resumes_to_the_same_result(side_by_side, tmp_path, stop_at):
     """Stopped after a checkpoint (in pid's stages, or in sm-adrc's pipeline nested in
-    sm-adrc-bl's state), ``resume`` finishes to the uninterrupted results and keeps the
-    finished targets."""
-    _, whole = two_targets
+    sm-adrc-bl's state), ``resume`` finishes in this process, one target after the other, to
+    the bit of the uninterrupted side-by-side results, and keeps the finished targets."""
+    _, both = side_by_side
+    whole = {t: both[t] for t in TWO.targets}
     saves = {"n": 0}
 
     def stop():
@@ -71,29 +84,11 @@ def test_a_stopped_run_resumes_to_the_same_result(two_targets, tmp_path, stop_at
     res = run_tuning(TWO, str(tmp_path), resume=True, log=quiet)
     for target in whole:
         assert res[target]["gains"] == whole[target]["gains"]
+        assert res[target]["judge"]["worst_iae"] == whole[target]["judge"]["worst_iae"]
         assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
     lines = []
     run_tuning(TWO, str(tmp_path), resume=True, log=lines.append)
     assert sum("done (from" in s for s in lines) == 2
-
-
-def test_targets_side_by_side_give_the_results_of_one_after_the_other(two_targets, tmp_path):
-    """``jobs`` = 2: each target in its own spawned process computes what the in-process run
-    computes, to the bit; sm-adrc-bl, listed before sm-adrc, waits for that target's worker
-    and continues its result (the same runs as its in-process run of sm-adrc's pipeline)."""
-    _, whole = two_targets
-    both = tiny(targets=["pid", "sm-adrc-bl", "sm-adrc"])
-    res = run_tuning(both, str(tmp_path), log=quiet, jobs=2)
-    for target in whole:
-        assert res[target]["gains"] == whole[target]["gains"]
-        assert res[target]["judge"]["worst_iae"] == whole[target]["judge"]["worst_iae"]
-        assert res[target]["budget"]["runs"] == whole[target]["budget"]["runs"]
-    runs = whole["sm-adrc-bl"]["budget"]["runs"]
-    exact = {k.removeprefix("sm-adrc "): v for k, v in runs.items() if k.startswith("sm-adrc ")}
-    assert exact == res["sm-adrc"]["budget"]["runs"]
-    assert os.path.getmtime(tmp_path / "tuned_sm-adrc.json") <= os.path.getmtime(
-        tmp_path / "tuned_sm-adrc-bl.json"
-    )
 
 
 def test_a_failed_worker_is_reported_by_target_and_a_bad_checkpoint_before_any_work(tmp_path):
