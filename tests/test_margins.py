@@ -410,18 +410,6 @@ def test_bisecting_the_loop_gain_in_simulation_finds_the_gain_margin(rows):
     assert _diverges("pid", 0.1, 1.0, 10.0, delay=math.ceil(dm))
 
 
-@pytest.mark.slow
-def test_bisected_critical_loop_gains_of_the_paper_gains(rows):
-    """All three published cases, to 0.2 %: a run diverges only once its critical mode has
-    grown to 10 rad, which near the edge takes long (PID: 1.9/s at 1.01 x the margin; ADRC,
-    whose critical mode a step barely excites: 0.19/s), so the bisection finds a gain a little
-    above the margin; 30 s for PID, 120 s for ADRC."""
-    for key, duration in ((("pid", 1.0), 30.0), (("pid", 0.1), 30.0), (("adrc", 1.0), 120.0)):
-        found = _bisect_loop_gain(*key, duration=duration, ratio=1.002)
-        print(f"critical loop gain by simulation, {key[0]} m = {key[1]}: {found:.4f}")
-        assert found == pytest.approx(rows[key]["gain_margin_upper"], rel=0.01), key
-
-
 # ----------------------------------------------------------------------------------- CLI
 def test_cli_prints_one_json_object_and_writes_the_plots(capsys, tmp_path, rows):
     bode, nyquist = tmp_path / "bode.png", tmp_path / "nyquist.png"

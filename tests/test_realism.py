@@ -222,7 +222,8 @@ def test_mismatch_changes_the_true_plant_only():
 
 
 # ------------------------------------------------------------------------------- neutral
-@pytest.mark.parametrize("name", CONTROLLERS)
+# two controllers here, the other two in tests/test_modal.py's neutral check on the modal link
+@pytest.mark.parametrize("name", ["pid-dob", "sm-adrc"])
 def test_neutral_options_reproduce_the_nominal_metrics_exactly(name):
     config = fj.SimConfig(substeps=3, vmax=10.0)
     scenario = fj.make_scenario("varying-mass", duration=4.0)

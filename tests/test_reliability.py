@@ -134,6 +134,5 @@ def test_every_metric_finite_over_random_gains_masses_and_controllers():
     _finite_metrics_over_random_inputs(256, seed=0)
 
 
-@pytest.mark.slow
 def test_every_metric_finite_over_ten_thousand_random_inputs():
     _finite_metrics_over_random_inputs(10_000, seed=1)

@@ -62,7 +62,7 @@ def binding(result) -> str:
     limits), as "case (IAE xa / RMS xb)"; "-" without requirements."""
     q = result.get("requirements")
     if not q or not q["cases"]:
-        return "-"
+        return "no deployable pick" if q is None and result.get("settings") else "-"
 
     def load(c):
         if c["diverged"]:
