@@ -1,5 +1,7 @@
 """Shared test helpers: the linearised one-period map of the real simulator."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,6 +87,7 @@ TINY_TUNING = {
         "delay_samples": [],
         "stiffness": [],
         "gain_error": 0.0,
+        "report": False,  # no check against the default requirements (tests/tuning/test_pipeline)
     },
 }
 
@@ -97,3 +100,9 @@ def tiny_tuning(**over):
     for key, value in over.items():
         data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value
     return config_from_dict(data)
+
+
+def without_history(text: str) -> bool:
+    """A user-facing page cites no spec section (the project's docs define everything) and
+    no development session."""
+    return re.search(r"\bSPEC\s*\d|\bsession\s*\d", text, re.IGNORECASE) is None

@@ -94,6 +94,7 @@ class RequirementsConfig:
     gain_error: float = setting("float", 0.0, 0.5)
     modal: tuple = setting("floats", 0.0, 10.0)
     safety: float = setting("float", 0.0, 1.0)
+    report: bool = setting("bool")
 
     @property
     def active(self) -> bool:

@@ -331,11 +331,14 @@ def run_stages(run: Run, stages, state: TuneState) -> TuneState:
 def pick_deployable(run: Run, judged: list, budget: Budget):
     """(pick, its deployability record) of judged gain sets: with requirements, the best that
     passes and is deployable (checked in order; (the best, None) if none is); without, the
-    best, checked against the default requirements (for the report only, off the budget)."""
+    best, checked against the default requirements (``[requirements] report``; for the report
+    only, off the budget)."""
     order = sorted(judged, key=lambda j: j["score"])
     req = run.config.requirements
     config = run.config
     if not req.any:
+        if not req.report:
+            return order[0], None
         try:  # the report's check needs a plant the realism options can wrap
             check_base(make_plant(config.benchmark.plant))
         except ValueError:

@@ -48,6 +48,7 @@ loop_delay = []
 delay_samples = []
 stiffness = []
 gain_error = 0.0
+report = false
 """
 # runs of one fully margin-scored gain set: the benchmark (3 runs) and one jittered copy at
 # S = 2, and the benchmark at the judge's S = 4 and S = 8

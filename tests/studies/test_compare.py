@@ -8,6 +8,7 @@ import json
 import compare
 import pytest
 from conftest import PER_SET, TINY_TOML, quiet, tiny
+from helpers import without_history
 
 from flexarm_jax.provenance import provenance
 
@@ -74,7 +75,7 @@ def test_the_page_shows_the_results_medians_runs_and_verdicts(compared):
     assert (doc.parent / "figures" / "results_judged_vs_runs.png").read_bytes()[:4] == b"\x89PNG"
     assert "Command: `python optimize/studies/compare.py --config " in page
     assert "benchmark.md#the-judge" in page
-    assert "SPEC" not in page and "session" not in page.lower()
+    assert without_history(page)
 
 
 def test_a_rerun_reuses_every_result_and_rewrites_the_page(compared):

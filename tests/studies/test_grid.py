@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import quiet, tiny
 from grid import box_bound, grid_check, grid_minimum, knife_edge
+from helpers import without_history
 
 from flexarm_jax.tuning import Budget, Model, Run, evaluate, worst_score
 
@@ -138,7 +139,7 @@ def test_the_script_writes_the_grid_and_box_tables(tmp_path, tiny_toml):
     assert "| the tuner's pick: kp = 30, ki = 20, kd = 0.26 | 0.5 |" in page
     assert "diverges at S = 2, float32 | copy seeds diverging (of 6) | seeds whose" in page
     assert "Command: `python optimize/studies/judge_grid.py --config " in page
-    assert "SPEC" not in page
+    assert without_history(page)
 
 
 @pytest.mark.parametrize(

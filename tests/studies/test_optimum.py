@@ -10,6 +10,7 @@ import judge_optimum
 import numpy as np
 import pytest
 from conftest import quiet, tiny
+from helpers import without_history
 from optimum import OptimumSettings, evaluations_runs, optimum_markdown
 from optimum import judge_optimum as optimum_of
 
@@ -98,7 +99,7 @@ def test_the_script_writes_its_page_and_reuses_its_results(tmp_path, tiny_toml):
     page = doc.read_text()
     assert "| PID | given gains |" in page and "--generations 1" in page
     assert "the worse of S = 4 and S = 8" in page and "3-ratio grid" in page
-    assert "SPEC" not in page
+    assert without_history(page)
     code, log, _ = run_script(argv)
     assert code == 0 and "[pid] done (from" in log
     made = res["made_with"]

@@ -110,7 +110,22 @@ def test_a_boundary_layer_target_alone_runs_its_exact_pipeline_nested_and_resume
 
 
 def test_another_seed_gives_other_candidates_and_the_same_seed_the_same_ones():
-    config = tiny(targets=["pid"], polish={"steps": 0}, search={"runs": 0}, refine={"steps": 0})
+    stages = {"polish": {"steps": 0}, "search": {"runs": 0}, "refine": {"steps": 0}}
+    config = tiny(targets=["pid"], **stages)
     a, b, c = (tune(config, "pid", seed=s, log=quiet) for s in (0, 0, 1))
     assert a["pool"] == b["pool"] and a["pool"] != c["pool"]
     assert a["budget"]["runs"].keys() == {"screen", "margin", "judge"}
+    # tuned without requirements, the pick is checked against the default ones for the report
+    # (`[requirements] report`), off the budget: the same pick, runs and random streams
+    assert a["requirements"] is None
+    checked = tiny(targets=["pid"], requirements={"report": True}, **stages)
+    reported = tune(checked, "pid", seed=0, log=quiet)
+    assert reported["gains"] == a["gains"]
+    assert reported["budget"]["runs"] == a["budget"]["runs"]
+    record = reported["requirements"]
+    assert len(record["cases"]) == 6 and record["gain_errors"][0]["size"] == 0.01
+    assert record["deployable"] == (
+        reported["judge"]["passed"]
+        and all(c["holds"] for c in record["cases"])
+        and not any(g["diverged"] for g in record["gain_errors"])
+    )
