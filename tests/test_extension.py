@@ -270,7 +270,8 @@ def test_short_tuning_run_of_the_registered_controller(registered, plant):
         "search": {"runs": 8, "starts": 1, "popsize": 4},
         "refine": {"steps": 1},
         "judge": {"pool": 2, "substeps": [2, 4], "grid_points": 3},
-        "requirements": NO_REQUIREMENTS,  # the realism options wrap the article's kind of plant
+        # the realism options wrap the article's kind of plant; no check for the report
+        "requirements": {**NO_REQUIREMENTS, "report": False},
     }
     result = tune(config_from_dict(tiny), "pd-ff", seed=0, log=lambda s: None)
     gains = result["gains"]
