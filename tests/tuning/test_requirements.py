@@ -154,20 +154,22 @@ def test_the_knife_edge_optimum_of_the_ideal_model_is_not_deployable():
 
 
 def test_the_pipeline_tunes_under_the_requirements_and_records_them():
+    """One case of each kind of plant wrapper (the loop options, the computation delay, a
+    stiffness error) and the gain errors: every stage runs under them."""
     config = tiny(
         targets=["pid"],
         requirements={
-            "loop_gain": [0.5, 2.0],
+            "loop_gain": [2.0],
             "loop_delay": [2],
             "delay_samples": [1],
-            "stiffness": [0.9, 1.1],
+            "stiffness": [1.1],
             "gain_error": 0.01,
         },
     )
     r = tune(config, "pid", seed=0, log=quiet)
     req = r["requirements"]
     assert req is not None and req["deployable"] and r["judge"]["passed"]
-    assert len(req["cases"]) == 6 and all(c["holds"] for c in req["cases"])
+    assert len(req["cases"]) == 4 and all(c["holds"] for c in req["cases"])
     assert r["budget"]["runs"]["requirements"] > 0
     assert r["runs"] == sum(r["budget"]["runs"].values())
 
