@@ -106,3 +106,16 @@ def without_history(text: str) -> bool:
     """A user-facing page cites no spec section (the project's docs define everything) and
     no development session."""
     return re.search(r"\bSPEC\s*\d|\bsession\s*\d", text, re.IGNORECASE) is None
+
+
+def metrics_equal(a, b) -> bool:
+    """Two metrics tuples equal bit for bit."""
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b, strict=True))
+
+
+def metrics_close(a, b, rtol=1e-9) -> bool:
+    """Two metrics tuples equal to the last bits: XLA:CPU's multi-output fusion (the tests' and
+    the commands' setting, `flexarm_jax.host`) fuses a batch and a single run differently."""
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol, 1e-15, name)
+    return True

@@ -10,11 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import metrics_close
 
 import flexarm_jax as fj
 from flexarm_jax import cli
 from flexarm_jax.cli_common import wrap_plant
-from flexarm_jax.plant import Measurement, PlantState
+from flexarm_jax.plant import Measurement
 from flexarm_jax.realism import (
     RealisticPlant,
     realistic_plant,
@@ -22,24 +23,6 @@ from flexarm_jax.realism import (
 )
 
 SHORT = fj.make_scenario("tracking", duration=3.0)
-CONTROLLERS = ("pid", "pid-dob", "adrc", "sm-adrc")
-
-
-def _state(thm=0.3, tht=0.005):
-    f = jnp.float64
-    return realistic_plant().init()._replace(plant=PlantState(f(thm), f(0.2), f(tht), f(0.0)))
-
-
-def _equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b, strict=True))
-
-
-def _close(a, b, rtol=1e-9):
-    """Equal to the last bits: XLA:CPU's multi-output fusion (the tests' and the commands'
-    setting, `flexarm_jax.host`) fuses a batch with and without the wrapper differently."""
-    for name, x, y in zip(a._fields, a, b, strict=True):
-        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol, 1e-15, name)
-    return True
 
 
 # ------------------------------------------------------------ loop gain and delay at u
@@ -132,7 +115,7 @@ def test_mixed_loop_gains_and_delays_in_one_batch_equal_single_runs():
     assert len(set(iae.tolist())) == len(settings)  # every setting changes the run
     for i, plant in enumerate(plants):
         one = fj.simulate("adrc", None, SHORT, plant=plant).metrics
-        assert _close(jax.tree.map(lambda x, i=i: x[i], batch), one)
+        assert metrics_close(jax.tree.map(lambda x, i=i: x[i], batch), one)
     nominal = fj.simulate("adrc", None, SHORT).metrics
     assert float(iae[0]) == pytest.approx(float(nominal.iae), rel=1e-12)
 

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import metrics_close, metrics_equal
 
 import flexarm_jax as fj
 from flexarm_jax import cli
@@ -30,14 +31,6 @@ DAMPED = ModalLink(modes=2, modal_damping=0.02)
 
 
 # -------------------------------------------------------------- realism on the modal link
-def _equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b, strict=True))
-
-
-def _close(a, b, rtol=1e-9):
-    """Equal to the last bits (a batch is fused differently from a single run by XLA:CPU)."""
-    for name, x, y in zip(a._fields, a, b, strict=True):
-        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol, 1e-15, name)
 
 
 @pytest.mark.parametrize("name, gains", [("pid", SLOW_PID), ("adrc", None)])
@@ -50,7 +43,7 @@ def test_neutral_realism_options_on_the_modal_link_are_the_bare_link_bit_for_bit
         realistic_plant(DAMPED, loop_gain=1.0, loop_delay=0, max_loop_delay=2),
     ):
         got = fj.simulate(name, gains, scenario, 0.3, plant=plant, config=SHORT_CFG).metrics
-        assert _equal(got, ref)
+        assert metrics_equal(got, ref)
     masses = [0.015, 0.05, 0.11]
     bare = stack_modal_links([dataclasses.replace(DAMPED, beam_mass=b) for b in masses])
     wrapped = stack_plants(
@@ -58,7 +51,7 @@ def test_neutral_realism_options_on_the_modal_link_are_the_bare_link_bit_for_bit
     )
     kw = {"plants_batched": True, "config": SHORT_CFG}
     ref = fj.simulate_batch(name, gains, scenario, [0.3], plant=bare, **kw).metrics
-    _close(fj.simulate_batch(name, gains, scenario, [0.3], plant=wrapped, **kw).metrics, ref)
+    metrics_close(fj.simulate_batch(name, gains, scenario, [0.3], plant=wrapped, **kw).metrics, ref)
 
 
 @jax.tree_util.register_dataclass
@@ -149,7 +142,7 @@ def test_a_batch_of_modal_links_with_mixed_realism_equals_single_runs():
     assert len(set(np.asarray(batch.iae).tolist())) == len(settings)
     for i, plant in enumerate(plants):
         one = fj.simulate("pid", SLOW_PID, SHORT, plant=plant, config=SHORT_CFG).metrics
-        _close(jax.tree.map(lambda x, i=i: x[i], batch), one)
+        metrics_close(jax.tree.map(lambda x, i=i: x[i], batch), one)
     with pytest.raises(ValidationError, match="modes must match"):
         stack_plants([plants[0], realistic_plant(ModalLink(modes=3))])
     with pytest.raises(ValidationError, match="one class"):

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import metrics_close, metrics_equal
 
 import flexarm_jax as fj
 from flexarm_jax import cli
@@ -34,18 +35,6 @@ CONTROLLERS = ("pid", "pid-dob", "adrc", "sm-adrc")
 def _state(thm=0.3, tht=0.005):
     f = jnp.float64
     return realistic_plant().init()._replace(plant=PlantState(f(thm), f(0.2), f(tht), f(0.0)))
-
-
-def _equal(a, b):
-    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b, strict=True))
-
-
-def _close(a, b, rtol=1e-9):
-    """Equal to the last bits: XLA:CPU's multi-output fusion (the tests' and the commands'
-    setting, `flexarm_jax.host`) fuses a batch with and without the wrapper differently."""
-    for name, x, y in zip(a._fields, a, b, strict=True):
-        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol, 1e-15, name)
-    return True
 
 
 # ------------------------------------------------------------------------------- sensors
@@ -117,7 +106,7 @@ def test_noise_is_equal_for_equal_seeds_and_differs_for_different_ones():
         fj.simulate("adrc", None, SHORT, plant=realistic_plant(gauge_noise=1e-3, seed=s)).metrics
         for s in (1, 1, 2)
     ]
-    assert _equal(runs[0], runs[1])
+    assert metrics_equal(runs[0], runs[1])
     assert float(runs[0].iae) != float(runs[2].iae)
 
 
@@ -176,7 +165,7 @@ def test_delay_in_the_closed_loop():
     assert 900 < k0 < 1100  # the move starts at 1 s
     np.testing.assert_array_equal(v[: k0 + 3], 0.0)
     assert v[k0 + 3] == v0[k0]
-    assert not _equal(plain.metrics, late.metrics)
+    assert not metrics_equal(plain.metrics, late.metrics)
 
 
 # ------------------------------------------------------------------------------ mismatch
@@ -228,14 +217,14 @@ def test_neutral_options_reproduce_the_nominal_metrics_exactly(name):
     ref = fj.simulate(name, None, scenario, 0.3, config=config).metrics
     loop_neutral = realistic_plant(loop_gain=1.0, loop_delay=0, max_loop_delay=4)  # buffer on
     for plant in (realistic_plant(), realistic_plant(max_delay=5, seed=9), loop_neutral):
-        assert _equal(
+        assert metrics_equal(
             fj.simulate(name, None, scenario, 0.3, plant=plant, config=config).metrics, ref
         )
     ratios = [0.1, 1.0, 18.0]
     batch = fj.simulate_batch(name, None, scenario, ratios, config=config).metrics
     shared = realistic_plant(max_delay=2)
     got = fj.simulate_batch(name, None, scenario, ratios, plant=shared, config=config).metrics
-    assert _close(got, batch)
+    assert metrics_close(got, batch)
     # per-run plants: compare with per-run nominal plants (a batched plant leaf by itself moves
     # XLA's vector code by an ulp against a shared one, which the chaotic m = 0.1 run amplifies)
     nominal = jax.tree.map(lambda *x: np.stack(x), *[fj.PAPER_PLANT] * 3)
@@ -243,7 +232,7 @@ def test_neutral_options_reproduce_the_nominal_metrics_exactly(name):
     kw = {"plants_batched": True, "config": config}
     ref = fj.simulate_batch(name, None, scenario, ratios, plant=nominal, **kw).metrics
     got = fj.simulate_batch(name, None, scenario, ratios, plant=stacked, **kw).metrics
-    assert _close(got, ref)
+    assert metrics_close(got, ref)
 
 
 def test_cli_neutral_options_give_the_nominal_json(capsys):
