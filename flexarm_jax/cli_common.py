@@ -271,25 +271,61 @@ def write_trace_csv(path, trace):
             w.writerow([repr(float(x)) for x in row])
 
 
+def log_spaced_mass_ratios(args):
+    """The COUNT log-spaced ratios of ``--mass-ratio-range LO HI COUNT``, checked."""
+    import numpy as np
+
+    lo, hi, count = args.mass_ratio_range
+    lo, hi = (
+        positive_float("--mass-ratio-range LO")(lo),
+        positive_float("--mass-ratio-range HI")(hi),
+    )
+    count = positive_int("--mass-ratio-range COUNT")(count)
+    if hi < lo:
+        raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
+    return np.geomspace(lo, hi, count)
+
+
 def sweep_mass_ratios(args):
     import numpy as np
 
     if args.mass_ratios and args.mass_ratio_range:
         raise CLIError("give either --mass-ratios or --mass-ratio-range, not both")
     if args.mass_ratio_range:
-        lo, hi, count = args.mass_ratio_range
-        lo, hi = (
-            positive_float("--mass-ratio-range LO")(lo),
-            positive_float("--mass-ratio-range HI")(hi),
-        )
-        count = positive_int("--mass-ratio-range COUNT")(count)
-        if hi < lo:
-            raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
-        return np.geomspace(lo, hi, count)
+        return log_spaced_mass_ratios(args)
     if args.mass_ratios:
         parse = positive_float("--mass-ratios")
         return np.array([parse(x) for x in args.mass_ratios.split(",") if x.strip()])
     return np.array([1.0 if args.mass_ratio is None else args.mass_ratio])
+
+
+def add_repeatable_mass_ratio_options(p: argparse.ArgumentParser):
+    """--mass-ratio (repeatable) or --mass-ratio-range (read by `repeated_mass_ratios`)."""
+    p.add_argument(
+        "--mass-ratio",
+        type=positive_float("--mass-ratio"),
+        action="append",
+        default=None,
+        help="tip mass / m0 (repeatable; default 1)",
+    )
+    p.add_argument(
+        "--mass-ratio-range",
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=None,
+        help="COUNT log-spaced mass ratios from LO to HI",
+    )
+
+
+def repeated_mass_ratios(args):
+    """The --mass-ratio values (repeatable) or the log-spaced --mass-ratio-range; default 1."""
+    import numpy as np
+
+    if args.mass_ratio and args.mass_ratio_range:
+        raise CLIError("give either --mass-ratio (repeatable) or --mass-ratio-range, not both")
+    if args.mass_ratio_range:
+        return log_spaced_mass_ratios(args)
+    return np.array(args.mass_ratio or [1.0], float)
 
 
 SEED_HELP = "noise seed (0 .. 2**32 - 1); equal seeds give equal noise"

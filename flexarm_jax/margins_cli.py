@@ -15,13 +15,14 @@ import numpy as np
 from .cli_common import (
     CLIError,
     add_plant_options,
+    add_repeatable_mass_ratio_options,
     build_plant,
     controller_options,
     gains_dict,
     parse_gains,
     plant_description,
-    positive_float,
     positive_int,
+    repeated_mass_ratios,
 )
 from .controllers import CONTROLLERS
 
@@ -35,21 +36,6 @@ DESCRIPTION = (
 )
 
 
-def mass_ratios(args) -> np.ndarray:
-    """The --mass-ratio values (repeatable) or the log-spaced --mass-ratio-range (default 1)."""
-    if args.mass_ratio and args.mass_ratio_range:
-        raise CLIError("give either --mass-ratio (repeatable) or --mass-ratio-range, not both")
-    if args.mass_ratio_range:
-        lo, hi, count = args.mass_ratio_range
-        lo = positive_float("--mass-ratio-range LO")(lo)
-        hi = positive_float("--mass-ratio-range HI")(hi)
-        count = positive_int("--mass-ratio-range COUNT")(count)
-        if hi < lo:
-            raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
-        return np.geomspace(lo, hi, count)
-    return np.array(args.mass_ratio or [1.0], float)
-
-
 def cmd_margins(args):
     import jax
 
@@ -61,7 +47,7 @@ def cmd_margins(args):
         path = getattr(args, option)
         if path is not None and not path.endswith(".png"):
             raise CLIError(f"--{option} must end in .png; got {path!r}")
-    ratios = mass_ratios(args)
+    ratios = repeated_mass_ratios(args)
     controller = make_controller(args.controller, **controller_options(args.controller, args))
     gains = controller.make_gains(parse_gains(args.gains))
     plant = build_plant(args)
@@ -103,20 +89,7 @@ def register(sub):
         metavar="WD",
         help="PID / PID+DOB: low-pass bandwidth of the derivative, rad/s (0 = raw difference)",
     )
-    p.add_argument(
-        "--mass-ratio",
-        type=positive_float("--mass-ratio"),
-        action="append",
-        default=None,
-        help="tip mass / m0 (repeatable; default 1)",
-    )
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="COUNT log-spaced mass ratios from LO to HI",
-    )
+    add_repeatable_mass_ratio_options(p)
     add_plant_options(p)
     p.add_argument(
         "--substeps",

@@ -5,25 +5,14 @@ from __future__ import annotations
 
 import json
 
-from .cli_common import CLIError, number_in, positive_float, positive_int
+from .cli_common import (
+    CLIError,
+    add_repeatable_mass_ratio_options,
+    number_in,
+    positive_float,
+    repeated_mass_ratios,
+)
 from .modal_beam import MAX_MODES
-
-
-def mass_ratios(args):
-    """The --mass-ratio values (repeatable) or the log-spaced --mass-ratio-range; default 1."""
-    import numpy as np
-
-    if args.mass_ratio and args.mass_ratio_range:
-        raise CLIError("give either --mass-ratio or --mass-ratio-range, not both")
-    if args.mass_ratio_range:
-        lo, hi, count = args.mass_ratio_range
-        lo = positive_float("--mass-ratio-range LO")(lo)
-        hi = positive_float("--mass-ratio-range HI")(hi)
-        count = positive_int("--mass-ratio-range COUNT")(count)
-        if hi < lo:
-            raise CLIError(f"--mass-ratio-range: HI must be >= LO; got {lo:g} > {hi:g}")
-        return np.geomspace(lo, hi, count)
-    return np.array(args.mass_ratio or [1.0])
 
 
 def plot_modes(result: dict, path: str) -> str:
@@ -70,7 +59,7 @@ def cmd_modes(args):
         "link_stiffness": plant.link_stiffness,
         "flexural_rigidity": plant.flexural_rigidity,
         "nominal_tip_mass": plant.nominal_tip_mass,
-        "mass_ratios": describe_modes(plant, mass_ratios(args)),
+        "mass_ratios": describe_modes(plant, repeated_mass_ratios(args)),
     }
     if args.plot:
         plot_modes(result, args.plot)
@@ -94,19 +83,6 @@ def register(sub):
         default=2,
         help=f"number of modes, 1-{MAX_MODES} (default 2)",
     )
-    p.add_argument(
-        "--mass-ratio",
-        type=positive_float("--mass-ratio"),
-        action="append",
-        default=None,
-        help="tip mass / m0 (repeatable; default 1)",
-    )
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="log-spaced",
-    )
+    add_repeatable_mass_ratio_options(p)
     p.add_argument("--plot", default=None, metavar="FILE.png", help="omega_i vs mass ratio")
     p.set_defaults(func=cmd_modes)
