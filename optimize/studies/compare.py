@@ -159,8 +159,25 @@ def load_results(config, out_dir: str, seeds) -> dict:
 
 
 # ------------------------------------------------------------------------------ the page
+REQUIREMENT_ITEMS = ("loop_gain", "loop_delay", "delay_samples", "stiffness", "modal")
+
+
+def deployed(r) -> bool:
+    """Whether a result counts: its pick passed the judge and, tuned under requirements, is
+    deployable (its ``"requirements"`` record says so)."""
+    req = r["settings"]["requirements"]
+    under = any(req.get(k) for k in REQUIREMENT_ITEMS) or req.get("gain_error", 0) > 0
+    return bool(r["judge"]["passed"] and (not under or (r["requirements"] or {}).get("deployable")))
+
+
 def _scores(rs) -> list[float]:
-    return [r["judge"]["score"] for r in rs]
+    """The judged scores, + `DIVERGED_PENALTY` for a pick that passed the judge but is not
+    deployable (a failed judge's score has that penalty already)."""
+    out = []
+    for r in rs:
+        score = r["judge"]["score"]
+        out.append(score + DIVERGED_PENALTY if r["judge"]["passed"] and not deployed(r) else score)
+    return out
 
 
 def _median(values) -> float:
@@ -170,7 +187,7 @@ def _median(values) -> float:
 def comparison_table(results: dict) -> str:
     rows = [
         "| target | method | seeds | judged worst IAE: median [min, max] (rad s) | "
-        "spread (max/min - 1) | passed | runs (median) | wall s (median) |",
+        "spread (max/min - 1) | deployable | runs (median) | wall s (median) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for target, by_method in results.items():
@@ -180,7 +197,7 @@ def comparison_table(results: dict) -> str:
                 continue
             s = _scores(rs)
             lo, hi = min(s), max(s)
-            passed = sum(r["judge"]["passed"] for r in rs)
+            passed = sum(deployed(r) for r in rs)
             spread = f"{hi / lo - 1:.0%}" if passed == len(rs) and lo > 0 else "- (a seed failed)"
             rows.append(
                 f"| {target_label(target)} | {METHOD_LABELS[method]} | {len(rs)} | "
@@ -278,7 +295,8 @@ def write_compare_docs(results: dict, md_path: str, command: str, config) -> lis
         f"([baselines]({tuning_doc}#baselines-at-equal-runs-make-tune-compare)) with its run",
         f"count; all three end with the same final pick (the {config.judge.pool} best distinct",
         f"gain sets by margin score, judged) and the same [judge]({judge_doc}#the-judge).",
-        f"Failed = a judged run diverged (score shown + {DIVERGED_PENALTY:g}).",
+        f"Failed = a judged run diverged or, tuned under requirements, no judged gain set"
+        f" is deployable (score shown + {DIVERGED_PENALTY:g}).",
         "",
         status,
         "",

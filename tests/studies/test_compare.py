@@ -11,6 +11,7 @@ from conftest import PER_SET, TINY_TOML, quiet, tiny
 from helpers import without_history
 
 from flexarm_jax.provenance import provenance
+from flexarm_jax.tuning import config_from_dict
 
 
 def run_main(argv) -> tuple[int, str]:
@@ -181,9 +182,18 @@ def test_a_boundary_layer_target_continues_its_exact_sign_result_of_the_same_see
     assert calls == [("gradient", "sm-adrc-bl", 1, None, ("sm-adrc", 1, 101))]  # from its file
 
 
-def scored(*scores, runs=10):
+def scored(*scores, runs=10, undeployable=()):
+    """Results tuned under the default requirements, deployable but the seeds listed."""
+    settings = {"requirements": config_from_dict({}).to_dict()["requirements"]}
     return [
-        {"judge": {"score": s, "passed": s < 100}, "runs": runs, "wall_s": 1.0, "seed": i}
+        {
+            "judge": {"score": s, "passed": s < 100},
+            "requirements": None if i in undeployable else {"deployable": s < 100},
+            "settings": settings,
+            "runs": runs,
+            "wall_s": 1.0,
+            "seed": i,
+        }
         for i, s in enumerate(scores)
     ]
 
@@ -211,6 +221,11 @@ def test_the_verdicts_and_the_table_follow_the_medians_and_the_spread():
     assert "| PID | random search | 3 | 3 [2, 100.9] | - (a seed failed) | 2/3 | 10 | 1 |" in table
     assert "| PID | gradient pipeline | 3 | 1.05 [1, 1.08] | 8% | 3/3 | 10 | 1 |" in table
     assert " yes (1.05 vs 3) " in compare.verdict_table(results)
+    # a pick that passed the judge but is not deployable counts as failed
+    results["pid"]["cma"] = scored(0.5, 0.7, 0.9, undeployable=(0,))
+    table = compare.comparison_table(results)
+    assert "| PID | CMA-ES | 3 | 0.9 [0.7, 100.5] | - (a seed failed) | 2/3 | 10 | 1 |" in table
+    assert " **no** (1.05 vs 0.9) " in compare.verdict_table(results)  # the median with it
 
 
 def test_the_seeds_run_from_the_first_seed_and_the_page_shows_only_those(
