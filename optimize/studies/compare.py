@@ -44,7 +44,7 @@ from flexarm_jax.tune_report import (
     plot_judged_vs_runs,
 )
 from flexarm_jax.tune_runner import in_dependency_order, reusable
-from flexarm_jax.tuning import ConfigError, load_config, tune
+from flexarm_jax.tuning import ConfigError, config_from_dict, load_config, tune
 from flexarm_jax.tuning.evaluate import DIVERGED_PENALTY
 from flexarm_jax.tuning.pipeline import continues_from
 from flexarm_jax.tuning.targets import target_label, target_names
@@ -159,14 +159,10 @@ def load_results(config, out_dir: str, seeds) -> dict:
 
 
 # ------------------------------------------------------------------------------ the page
-REQUIREMENT_ITEMS = ("loop_gain", "loop_delay", "delay_samples", "stiffness", "modal")
-
-
 def deployed(r) -> bool:
     """Whether a result counts: its pick passed the judge and, tuned under requirements, is
     deployable (its ``"requirements"`` record says so)."""
-    req = r["settings"]["requirements"]
-    under = any(req.get(k) for k in REQUIREMENT_ITEMS) or req.get("gain_error", 0) > 0
+    under = config_from_dict({"requirements": r["settings"]["requirements"]}).requirements.any
     return bool(r["judge"]["passed"] and (not under or (r["requirements"] or {}).get("deployable")))
 
 

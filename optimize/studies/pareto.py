@@ -59,10 +59,12 @@ def run_levels(config_path, levels, out, *, targets=None, mesh=None, log=print) 
 
 def binding(result) -> str:
     """The requirement case closest to its limit (by the larger of its two ratios over their
-    limits), as "case (IAE xa / RMS xb)"; "-" without requirements."""
+    limits), as "case (IAE xa / RMS xb)"; "-" without requirement cases."""
     q = result.get("requirements")
-    if not q or not q["cases"]:
-        return "no deployable pick" if q is None and result.get("settings") else "-"
+    if q is None:
+        return "no deployable pick"
+    if not q["cases"]:
+        return "-"
 
     def load(c):
         if c["diverged"]:
