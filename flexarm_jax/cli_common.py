@@ -198,19 +198,24 @@ def plant_description(plant) -> dict:
     }
 
 
+def add_mass_ratio_range_option(p: argparse.ArgumentParser):
+    """--mass-ratio-range LO HI COUNT (read by `log_spaced_mass_ratios`)."""
+    p.add_argument(
+        "--mass-ratio-range",
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=None,
+        help="COUNT log-spaced mass ratios from LO to HI",
+    )
+
+
 def add_mass_ratio_options(p: argparse.ArgumentParser):
     """--mass-ratio, --mass-ratios or --mass-ratio-range (read by `sweep_mass_ratios`)."""
     p.add_argument(
         "--mass-ratio", type=positive_float("--mass-ratio"), default=None, help="default 1"
     )
     p.add_argument("--mass-ratios", default=None, help="R1,R2,...")
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="log-spaced",
-    )
+    add_mass_ratio_range_option(p)
 
 
 def declared_options(fields, args) -> dict:
@@ -308,13 +313,7 @@ def add_repeatable_mass_ratio_options(p: argparse.ArgumentParser):
         default=None,
         help="tip mass / m0 (repeatable; default 1)",
     )
-    p.add_argument(
-        "--mass-ratio-range",
-        nargs=3,
-        metavar=("LO", "HI", "COUNT"),
-        default=None,
-        help="COUNT log-spaced mass ratios from LO to HI",
-    )
+    add_mass_ratio_range_option(p)
 
 
 def repeated_mass_ratios(args):
