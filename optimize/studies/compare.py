@@ -240,7 +240,8 @@ def gains_table(results: dict) -> str:
     for target, by_method in results.items():
         for r in sorted(by_method.get("gradient", []), key=lambda r: r["seed"]):
             rows.append(
-                f"| {target_label(target)} | {r['seed']} | {r['judge']['score']:.4g} | "
+                f"| {target_label(target)} | {r['seed']} | {r['judge']['score']:.4g}"
+                f"{'' if deployed(r) else ' (not deployable)'} | "
                 f"{gains_text(r['gains'], r['free'])} |"
             )
     return "\n".join(rows)

@@ -190,6 +190,8 @@ def scored(*scores, runs=10, undeployable=()):
             "judge": {"score": s, "passed": s < 100},
             "requirements": None if i in undeployable else {"deployable": s < 100},
             "settings": settings,
+            "gains": {"kp": 1.0},
+            "free": ["kp"],
             "runs": runs,
             "wall_s": 1.0,
             "seed": i,
@@ -226,6 +228,11 @@ def test_the_verdicts_and_the_table_follow_the_medians_and_the_spread():
     table = compare.comparison_table(results)
     assert "| PID | CMA-ES | 3 | 0.9 [0.7, 100.5] | - (a seed failed) | 2/3 | 10 | 1 |" in table
     assert " **no** (1.05 vs 0.9) " in compare.verdict_table(results)  # the median with it
+    results["pid"]["gradient"] = scored(1.0, 1.05, undeployable=(1,))
+    rows = compare.gains_table(results).splitlines()
+    assert (
+        rows[2].startswith("| PID | 0 | 1 | ") and "| PID | 1 | 1.05 (not deployable) |" in rows[3]
+    )
 
 
 def test_the_seeds_run_from_the_first_seed_and_the_page_shows_only_those(
