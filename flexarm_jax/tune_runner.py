@@ -75,10 +75,16 @@ def result_name(target: str) -> str:
 
 
 def in_dependency_order(config, targets) -> list[str]:
-    """``targets`` with each one that `continues_from` another of them moved after the others
-    (it reuses their finished results); otherwise in the given order."""
+    """``targets`` with those another of them `continues_from` first and each one that
+    continues another of them last (it reuses their finished results, and the others run
+    beside the longest chains); otherwise in the given order."""
     names = frozenset(targets)
-    return sorted(targets, key=lambda t: continues_from(config, t) in names)
+    sources = {continues_from(config, t) for t in targets}
+
+    def rank(t):
+        return 0 if t in sources else 2 if continues_from(config, t) in names else 1
+
+    return sorted(targets, key=rank)
 
 
 def checkpoint_name(target: str) -> str:
@@ -104,13 +110,14 @@ def same_settings(
 
 def settings_of(settings: dict, target: str) -> dict:
     """The part of ``settings`` (a `TuneConfig.to_dict`) that a run of ``target`` reads: all
-    but ``[continuation]`` for an exact-law target, and of ``gains`` only the target's own and
-    those of the exact-sign target a boundary-layer target continues. So a change of
+    but ``[continuation]`` for a target without a boundary layer, and of ``gains`` only the
+    target's own and those of the target it continues (`continues_from`). So a change of
     ``[continuation]`` leaves the other targets' results reusable."""
-    name, boundary_layer = split_target(target)
+    boundary_layer = split_target(target)[1]
     out = {k: v for k, v in settings.items() if boundary_layer or k != "continuation"}
     if isinstance(settings.get("gains"), dict):
-        out["gains"] = {t: g for t, g in settings["gains"].items() if t in (target, name)}
+        own = (target, continues_from(None, target))
+        out["gains"] = {t: g for t, g in settings["gains"].items() if t in own}
     return out
 
 
@@ -188,11 +195,11 @@ def tune_target(
 
     log(f"[{target}] gradient pipeline: {', '.join(config.gains[target].free)} free")
     source = continues_from(config, target)
-    exact = finished_result(config, out_dir, source) if source else None
-    if exact is not None:
+    given = finished_result(config, out_dir, source) if source else None
+    if given is not None:
         log(f"[{target}] continues {source}'s finished pipeline ({result_name(source)})")
     result = tune(
-        config, target, seed=config.seed, mesh=mesh, log=log, state=state, save=save, exact=exact
+        config, target, seed=config.seed, mesh=mesh, log=log, state=state, save=save, source=given
     )
     result["settings"], result["provenance"] = config.to_dict(), provenance()
     write_json_atomic(os.path.join(out_dir, result_name(target)), result)

@@ -279,33 +279,26 @@ def config_from_dict(data: dict[str, Any]) -> TuneConfig:
     unknown = sorted(set(data) - set(allowed))
     if unknown:
         raise ConfigError(f"config: unknown key {unknown[0]!r}; allowed: {', '.join(allowed)}")
-    merged = {k: v for k, v in default_settings().items()}
+    merged = dict(default_settings())
     for key, value in data.items():
-        if key in SECTIONS and isinstance(value, dict):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
+        section_keys = key in SECTIONS and isinstance(value, dict)
+        merged[key] = {**merged[key], **value} if section_keys else value
     kwargs = {k: check_value("config", k, merged[k], meta) for k, meta in TOP_LEVEL.items()}
     kwargs |= {k: section(cls, merged[k], f"[{k}]") for k, cls in SECTIONS.items()}
     gains = merged.get("gains", {})
     if not isinstance(gains, dict):
         raise ConfigError(f"[gains] must be a table of targets; got {gains!r}")
-    for t in gains:
-        if t not in target_names():
-            raise ConfigError(
-                f"[gains]: unknown target {t!r}; allowed: {', '.join(target_names())}"
-            )
+    unknown = sorted(set(gains) - set(target_names()))
+    if unknown:
+        raise ConfigError(
+            f"[gains]: unknown target {unknown[0]!r}; allowed: {', '.join(target_names())}"
+        )
     kwargs["gains"] = {t: gain_space(t, gains.get(t)) for t in target_names()}
     return TuneConfig(**kwargs)
 
 
-NO_REQUIREMENTS = {
-    "loop_gain": [],
-    "loop_delay": [],
-    "delay_samples": [],
-    "stiffness": [],
-    "gain_error": 0.0,
-    "modal": [],
+NO_REQUIREMENTS = {"gain_error": 0.0} | {
+    k: [] for k in ("loop_gain", "loop_delay", "delay_samples", "stiffness", "modal")
 }
 
 

@@ -104,11 +104,7 @@ def jittered_cases(cases, copies: int, spread: float, rng: np.random.Generator):
 
 def gain_offsets(cases, dim: int) -> np.ndarray:
     """(R, dim) log-gain offsets of the cases (zeros where a case has none)."""
-    out = np.zeros((len(cases), dim))
-    for i, c in enumerate(cases):
-        if c.gain_offset:
-            out[i] = c.gain_offset
-    return out
+    return np.array([c.gain_offset or (0.0,) * dim for c in cases], float).reshape(-1, dim)
 
 
 def realism_cases(cases, effects, seeds: int):
@@ -230,10 +226,10 @@ def precision(x64: bool):
 # other metrics' bookkeeping from the loop (`batch.batched_runs`).
 SCORE_METRICS = ("iae", "diverged")
 CHUNK = 4096  # runs per jitted call at most (`evaluate`)
-# A float64 batch (the race's and the judge's S = 50 and S = 100) is padded to at least this
-# many runs: such small batches are bound by the period loop's latency, not by arithmetic,
-# so smaller sizes would only add programs to compile.
-X64_MIN_RUNS = 64
+# A batch (e.g. the race's and the judge's) is padded to at least this many runs: such small
+# batches are bound by the period loop's latency, not by arithmetic, so smaller sizes would
+# only add programs to compile.
+MIN_RUNS = 64
 SMOOTH_EPS = 0.01  # tanh width of a "smooth" law model when none is given, rad/s
 
 
@@ -275,7 +271,7 @@ def evaluate(
     ``metrics`` (e.g. `SCORE_METRICS`) only those fields, the others None.
 
     The P x R runs are simulated in equal chunks of at most ``chunk`` runs, each padded to its
-    `bucket` (in float64 at least `X64_MIN_RUNS`; rounded to the device count; a run's values
+    `bucket` (at least `MIN_RUNS`; rounded to the device count; a run's values
     do not depend on the padding); ``progress(done, total)`` is called after each chunk;
     ``budget`` counts the runs.
     """
@@ -352,9 +348,7 @@ def _start(space, thetas, cases, model, duration, mesh, chunk, smooth_eps, metri
         nominal = all(c.nominal for c in cases)
         fn = _flat_fn(space, model, mesh, nominal, None if metrics is None else tuple(metrics))
         # equal chunks of at most ``chunk`` runs (10 000 runs: 3 x 3584, not 3 x 4096)
-        runs = bucket(-(-n // -(-n // chunk)))
-        if model.x64:
-            runs = max(runs, X64_MIN_RUNS)
+        runs = max(bucket(-(-n // -(-n // chunk))), MIN_RUNS)
         size = round_up(min(chunk, runs), mesh_size(mesh))
         set_idx = np.repeat(np.arange(n_sets), n_cases)
         case_idx = np.tile(np.arange(n_cases), n_sets)

@@ -4,7 +4,6 @@ float64, exact sign (or the boundary-layer target's own tanh law) and exact stic
 friction; the score of a gain set is the worse of its worst benchmark IAE at S = 50 and at
 S = 100 substeps; it passes only if no benchmark run diverges at either and no `tracking` run
 on the 64-ratio grid in [0.1, 18] diverges at S = 50.
-
 """
 
 from __future__ import annotations
@@ -35,14 +34,9 @@ def judge(
     per_s = dict(
         zip(cfg.substeps, evaluate_models(space, thetas, cases, models, **kw), strict=True)
     )
-    grid = ()
-    if cfg.grid_points:  # on the benchmark's plant
-        grid = grid_cases(*grid_range, cfg.grid_points, cases[0].plant)
-    g = None
-    if grid:
-        g = evaluate(
-            space, thetas, grid, Model(substeps=cfg.substeps[0], x64=True, vmax=vmax), **kw
-        )
+    # the grid: on the benchmark's plant, at the first substep count
+    grid = grid_cases(*grid_range, cfg.grid_points, cases[0].plant) if cfg.grid_points else ()
+    g = evaluate(space, thetas, grid, models[0], **kw) if grid else None
     out = []
     for i in range(thetas.shape[0]):
         worst = {s: float(np.max(m.iae[i])) for s, m in per_s.items()}

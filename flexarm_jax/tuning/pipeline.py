@@ -6,10 +6,10 @@ stream: call i of stage s draws ``SeedSequence(seed, spawn_key=(s, i))`` (`strea
 that is not finished leaves its name out of ``state.done`` and is called again; `run_stages`
 checkpoints after every call, so a stopped run resumes to the same result.
 
-`PIPELINE`: screen, margin, polish, search, refine. A boundary-layer target runs
-`CONTINUATION`: its exact-sign target's pipeline (its runs and wall time count), the lift (that
-target's judged pool with every ``[continuation] eps``), refine. `finish` judges the ``[judge]
-pool`` best distinct gain sets and picks the best one (deployable, with requirements).
+`PIPELINE`: screen, margin, polish, search, refine. A target that continues another's pipeline
+(`continuation`) runs it first (its runs and wall time count), then lifts that target's judged
+pool by one gain. `finish` judges the ``[judge] pool`` best distinct gain sets and picks the
+best one (deployable, with requirements).
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ from .polish import PolishSettings, PolishState, init_polish, polish_step
 from .requirements import RequirementObjective, deployability
 from .screen import screen, sobol_candidates
 from .search import global_search
-from .targets import EPS, split_target
+from .targets import EPS, split_target, tuning_spec
 
 STREAMS = (
     *("screen", "margin", "polish", "search", "refine", "sensitivity"),
-    *("exact", "lift", "random", "cma"),
+    *("source", "lift", "random", "cma"),
 )
 START_SPACING = 0.2  # log units: the polish's and the search's starts differ at least this much
-EXACT_KEYS = ("target", "budget", "wall_s", "curve", "pool", "judge")
+SOURCE_KEYS = ("target", "budget", "wall_s", "curve", "pool", "judge")
 
 
 def stream(seed: int, name: str, call: int | None = None) -> np.random.Generator:
@@ -57,7 +57,7 @@ class TuneState:
     kept: list | None = None  # the screened gain sets (screen -> margin)
     polish: PolishState | None = None
     refine: PolishState | None = None
-    exact: dict | None = None  # a boundary-layer target: the exact-sign result it continues
+    source: dict | None = None  # a continuing target: the result of the target it continues
     nested: TuneState | None = None  # ... and that target's pipeline while it runs
     wall_before: float = 0.0  # wall time of finished work this run continues, s
 
@@ -86,10 +86,10 @@ class TuneState:
 class Run:
     """What the stages of one (target, seed) run read; ``save(state)`` checkpoints."""
 
-    def __init__(self, config, target, seed, *, mesh=None, log=print, save=None, exact=None):
+    def __init__(self, config, target, seed, *, mesh=None, log=print, save=None, source=None):
         self.config, self.target, self.seed, self.mesh, self.log = config, target, seed, mesh, log
         self.save = save or (lambda state: None)
-        self.exact = exact  # a boundary-layer target: its exact-sign target's finished result
+        self.source = source  # a continuing target: its source target's finished result
         self.space = config.gains[target]
         b = config.benchmark
         cases = benchmark_cases(b.mass_ratios, b.varying_mass, b.plant)
@@ -98,13 +98,9 @@ class Run:
         if config.requirements.active:
             self.objective = RequirementObjective(self.space, self.cases, config, **self.kw)
         else:
+            sub, rng = config.judge.substeps, self.rng("margin")
             self.objective = MarginObjective(
-                self.space,
-                self.cases,
-                config.margin,
-                judge_substeps=config.judge.substeps,
-                rng=self.rng("margin"),
-                **self.kw,
+                self.space, self.cases, config.margin, judge_substeps=sub, rng=rng, **self.kw
             )
         self.t0 = time.perf_counter()
 
@@ -119,15 +115,8 @@ class Run:
 
     def judge(self, thetas, budget: Budget, grid=True):
         cfg = self.config.judge if grid else dataclasses.replace(self.config.judge, grid_points=0)
-        return judge(
-            self.space,
-            thetas,
-            self.cases,
-            cfg,
-            grid_range=self.config.grid_range,
-            budget=budget,
-            **self.kw,
-        )
+        grid = self.config.grid_range
+        return judge(self.space, thetas, self.cases, cfg, grid_range=grid, budget=budget, **self.kw)
 
     def monitor(self, state: TuneState, label: str):
         """Judge the incumbent on the benchmark (no grid; not counted in the budget)."""
@@ -260,17 +249,30 @@ def refine_stage(run: Run, state: TuneState, rng) -> TuneState:
 
 
 def continues_from(config, target: str) -> str | None:
-    """The exact-sign target whose pipeline a boundary-layer target continues, or None."""
+    """The target whose pipeline ``target`` continues (`continuation`), or None."""
     name, boundary_layer = split_target(target)
-    return name if boundary_layer else None
+    start = tuning_spec(name).starts_from
+    return name if boundary_layer else start[0] if start and target == name else None
 
 
-def exact_stage(run: Run, state: TuneState, rng) -> TuneState:
-    """The exact-sign target's result (given, or its whole pipeline run here, nested in this
+def continuation(config, target: str):
+    """(source target, lifted gain, its values, stages) of a target that continues another's
+    pipeline, else None: a boundary-layer target lifts its exact-sign target's pool with every
+    ``[continuation] eps`` and refines (`CONTINUATION`); a controller whose `TuningSpec`
+    ``starts_from`` another (PID+DOB from PID) lifts with its values, searches and refines."""
+    source = continues_from(config, target)
+    if source is None:
+        return None
+    if split_target(target)[1]:
+        return source, EPS, tuple(config.continuation.eps), CONTINUATION
+    return (*tuning_spec(target).starts_from, STARTS_FROM)
+
+
+def source_stage(run: Run, state: TuneState, rng) -> TuneState:
+    """The source target's result (given, or its whole pipeline run here, nested in this
     state); its runs, curve and wall time become this run's."""
-    source = continues_from(run.config, run.target)
-    exact = run.exact
-    if exact is None:
+    source, result = continues_from(run.config, run.target), run.source
+    if result is None:
         run.log(f"[{run.target}] first the {source} pipeline (its runs count here)")
 
         def save_nested(nested):
@@ -279,27 +281,27 @@ def exact_stage(run: Run, state: TuneState, rng) -> TuneState:
 
         sub = Run(run.config, source, run.seed, mesh=run.mesh, log=run.log, save=save_nested)
         nested = run_stages(sub, PIPELINE, state.nested or TuneState())
-        exact = finish(sub, nested)
-    state.exact, state.nested = {k: exact[k] for k in EXACT_KEYS}, None
-    b = exact["budget"]
+        result = finish(sub, nested)
+    state.source, state.nested = {k: result[k] for k in SOURCE_KEYS}, None
+    b = result["budget"]
     state.budget = Budget(
         {f"{source} {k}": v for k, v in b["runs"].items()},
         {f"{source} {k}": v for k, v in b["wall_s"].items()},
     )
-    state.curve = [dict(c, label=f"{source}: {c['label']}") for c in exact["curve"]]
-    state.wall_before = exact["wall_s"]
+    state.curve = [dict(c, label=f"{source}: {c['label']}") for c in result["curve"]]
+    state.wall_before = result["wall_s"]
     run.t0 = time.perf_counter()  # this run's own wall time from here
-    state.done.append("exact")
+    state.done.append("source")
     return state
 
 
 def lift_stage(run: Run, state: TuneState, rng) -> TuneState:
-    cfg, exact = run.config.continuation, state.exact
-    pool = sorted(exact["pool"], key=lambda j: j["score"])[: run.config.judge.pool]
-    thetas = np.array([run.space.encode({**j["gains"], EPS: e}) for j in pool for e in cfg.eps])
+    (_, gain, values, _), source = continuation(run.config, run.target), state.source
+    pool = sorted(source["pool"], key=lambda j: j["score"])[: run.config.judge.pool]
+    thetas = np.array([run.space.encode({**j["gains"], gain: v}) for j in pool for v in values])
     run.log(
-        f"[{run.target}] from {exact['target']} (judged {fmt(exact['judge']['score'])}, "
-        f"{exact['budget']['total_runs']} runs): {len(pool)} gain sets x {len(cfg.eps)} eps"
+        f"[{run.target}] from {source['target']} (judged {fmt(source['judge']['score'])}, "
+        f"{source['budget']['total_runs']} runs): {len(pool)} gain sets x {len(values)} {gain}"
     )
     run.score(state, thetas, "lift")
     run.monitor(state, "lift")
@@ -314,7 +316,8 @@ PIPELINE = (
     ("search", search_stage),
     ("refine", refine_stage),
 )
-CONTINUATION = (("exact", exact_stage), ("lift", lift_stage), ("refine", refine_stage))
+CONTINUATION = (("source", source_stage), ("lift", lift_stage), ("refine", refine_stage))
+STARTS_FROM = (*CONTINUATION[:2], ("search", search_stage), ("refine", refine_stage))
 
 
 def run_stages(run: Run, stages, state: TuneState) -> TuneState:
@@ -392,16 +395,16 @@ def finish(run: Run, state: TuneState, method: str = "gradient") -> dict:
         "curve": state.curve,
         "polish_history": state.polish.history if state.polish else [],
         "refine_history": state.refine.history if state.refine else [],
-        "continued_from": (state.exact or {}).get("target"),
+        "continued_from": (state.source or {}).get("target"),
         "requirements": checked,
     }
 
 
-def tune(config, target, *, seed, mesh=None, log=print, state=None, save=None, exact=None):
+def tune(config, target, *, seed, mesh=None, log=print, state=None, save=None, source=None):
     """The gradient pipeline on one target; its result (`finish`). ``state``: a checkpointed
-    `TuneState` to continue; ``exact``: for a boundary-layer target, its exact-sign target's
-    finished result of the same settings and seed (None: that pipeline runs first)."""
-    run = Run(config, target, seed, mesh=mesh, log=log, save=save, exact=exact)
-    stages = CONTINUATION if continues_from(config, target) else PIPELINE
+    `TuneState` to continue; ``source``: for a target that `continues_from` another, that
+    target's finished result of the same settings and seed (None: that pipeline runs first)."""
+    run = Run(config, target, seed, mesh=mesh, log=log, save=save, source=source)
+    stages = (continuation(config, target) or (PIPELINE,))[-1]
     state = run_stages(run, stages, state or TuneState())
     return finish(run, state)

@@ -56,6 +56,7 @@ class Requirement(NamedTuple):
     value: float
     limit: float = 1.0
     modes: int = 0  # the modal link's modes (item "modal")
+    buffers: tuple = ()  # (max_delay, n), (max_loop_delay, n): one program for every case
 
     @property
     def label(self) -> str:
@@ -68,14 +69,23 @@ class Requirement(NamedTuple):
             options = (("beam_mass", self.value), ("modes", self.modes))
             return case._replace(plant="modal", plant_options=options, realism_label=self.label)
         value = int(self.value) if self.item in DELAYS else self.value
-        return case._replace(realism=((OPTIONS[self.item], value),), realism_label=self.label)
+        realism = tuple(sorted(((OPTIONS[self.item], value), *self.buffers)))
+        return case._replace(realism=realism, realism_label=self.label)
 
 
 def requirement_cases(cfg, safety: float = 0.0) -> tuple[Requirement, ...]:
     """The cases of a `config.RequirementsConfig` in race order, their ratios held with a
-    margin: at most ``1 / (1 + safety)`` of the stated ones."""
+    margin: at most ``1 / (1 + safety)`` of the stated ones. The delay buffers of every case
+    are sized for the largest delays of all of them: the cases share one compiled program (a
+    run's values do not depend on the buffers' lengths)."""
     limit = 1.0 / (1.0 + safety)
-    out = [Requirement(item, float(v), limit) for item in OPTIONS for v in getattr(cfg, item)]
+    sizes = {"max_delay": cfg.delay_samples, "max_loop_delay": cfg.loop_delay}
+    buffers = tuple((k, int(max(v, default=0))) for k, v in sizes.items())
+    out = [
+        Requirement(item, float(v), limit, buffers=buffers)
+        for item in OPTIONS
+        for v in getattr(cfg, item)
+    ]
     if cfg.modal:  # last: the slowest plant
         out.append(Requirement("modal", float(cfg.modal[0]), limit, int(cfg.modal[1])))
     return tuple(out)

@@ -34,6 +34,10 @@ class TuningSpec(NamedTuple):
     (other gain, box of the product) that may be searched as log(gain x other) instead of
     log(gain) (``[gains.<target>] ratios``); default_ratios: those searched so by default.
     eps_box: the box of a boundary-layer width eps (rad/s), for a switching law.
+    starts_from: (controller, gain, values): the target ``<name>`` continues that controller's
+    pipeline from its judged gain sets, each with ``gain`` at every one of ``values`` (its own
+    gains beyond that controller's), then searches and refines (PID+DOB from PID with a slow
+    DOB, low wq).
     """
 
     frozen: tuple = ()
@@ -41,6 +45,7 @@ class TuningSpec(NamedTuple):
     ratios: dict = {}  # noqa: RUF012
     default_ratios: tuple = ()
     eps_box: tuple = (1e-4, 1.0)
+    starts_from: tuple = ()
 
 
 # With SM-ADRC's eq. 24 law the observer's z2 update has the error terms
@@ -51,7 +56,9 @@ class TuningSpec(NamedTuple):
 _PID_FILTER = {"df": ("derivative_filter", (5.0, 5000.0))}
 TUNING: dict[str, TuningSpec] = {
     "pid": TuningSpec(option_targets=_PID_FILTER),
-    "pid-dob": TuningSpec(option_targets=_PID_FILTER),
+    "pid-dob": TuningSpec(
+        option_targets=_PID_FILTER, starts_from=("pid", "wq", (0.1, 0.2, 0.4, 0.8))
+    ),
     "adrc": TuningSpec(),
     "sm-adrc": TuningSpec(
         frozen=("lam2", "kappa0"), ratios={"lam": ("wo", (0.3, 30.0))}, default_ratios=("lam",)

@@ -82,12 +82,12 @@ def stored(config, path: str, given_runs: int | None = None):
     return (r, None) if why is None else (None, why)
 
 
-def run_method(config, target, method, seed, *, total_runs=None, exact=None, mesh=None, log=print):
-    """One method's result on (target, seed): the gradient pipeline (``exact``: for a
-    boundary-layer target, its exact-sign target's result of this seed, or None) or a
-    baseline given ``total_runs``."""
+def run_method(config, target, method, seed, *, total_runs=None, source=None, mesh=None, log=print):
+    """One method's result on (target, seed): the gradient pipeline (``source``: for a target
+    that continues another, that target's result of this seed, or None) or a baseline given
+    ``total_runs``."""
     if method == "gradient":
-        return tune(config, target, seed=seed, mesh=mesh, log=log, exact=exact)
+        return tune(config, target, seed=seed, mesh=mesh, log=log, source=source)
     return BASELINES[method](config, target, seed, total_runs, mesh=mesh, log=log)
 
 
@@ -110,18 +110,18 @@ def run_compare(config, out_dir: str, seeds, *, mesh=None, log=print) -> dict:
                     log(f"{label}: {why}; redoing")
                 if r is None:
                     log(label)
-                    exact = None
+                    given = None
                     if method == "gradient" and source:
-                        exact = grads.get((source, seed))
-                        if exact is None:
-                            exact = stored(config, result_path(out_dir, method, source, seed))[0]
+                        given = grads.get((source, seed))
+                        if given is None:
+                            given = stored(config, result_path(out_dir, method, source, seed))[0]
                     r = run_method(
                         config,
                         target,
                         method,
                         seed,
                         total_runs=total,
-                        exact=exact,
+                        source=given,
                         mesh=mesh,
                         log=log,
                     )

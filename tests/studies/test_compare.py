@@ -92,11 +92,12 @@ def test_a_rerun_reuses_every_result_and_rewrites_the_page(compared):
 @pytest.fixture
 def fake_methods(monkeypatch):
     """compare.run_method replaced: a gradient result has 100 + seed + bump runs, a baseline
-    the runs it is given; ``calls`` lists (method, target, seed, total_runs, exact seed)."""
+    the runs it is given; ``calls`` lists (method, target, seed, total_runs, its source's
+    (target, seed, runs))."""
     state = {"calls": [], "bump": 0}
 
-    def fake(config, target, method, seed, *, total_runs=None, exact=None, mesh=None, log=print):
-        given = None if exact is None else (exact["target"], exact["seed"], exact["runs"])
+    def fake(config, target, method, seed, *, total_runs=None, source=None, mesh=None, log=print):
+        given = None if source is None else (source["target"], source["seed"], source["runs"])
         state["calls"].append((method, target, seed, total_runs, given))
         runs = 100 + seed + state["bump"] if method == "gradient" else total_runs
         return {"target": target, "method": method, "seed": seed, "runs": runs}

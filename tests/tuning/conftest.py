@@ -26,5 +26,5 @@ def continued():
     """sm-adrc's tiny pipeline, and sm-adrc-bl continuing it (given its result)."""
     config = tiny(targets=["sm-adrc", "sm-adrc-bl"])
     exact = tune(config, "sm-adrc", seed=0, log=quiet)
-    bl = tune(config, "sm-adrc-bl", seed=0, log=quiet, exact=exact)
+    bl = tune(config, "sm-adrc-bl", seed=0, log=quiet, source=exact)
     return config, exact, bl

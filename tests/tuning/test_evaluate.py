@@ -10,7 +10,7 @@ import flexarm_jax as fj
 from flexarm_jax.params import PlantParams, SimConfig
 from flexarm_jax.tuning import Budget, Case, GainSpace, Model, benchmark_cases, evaluate
 from flexarm_jax.tuning.evaluate import (
-    X64_MIN_RUNS,
+    MIN_RUNS,
     bucket,
     distinct_best,
     jittered_cases,
@@ -91,18 +91,19 @@ def test_batch_buckets_pad_little_and_take_few_sizes():
     assert compilations() == before
 
 
-def test_small_float64_batches_share_one_program_and_padding_changes_no_value():
-    """Float64 batches of up to `X64_MIN_RUNS` runs (the race's and the judge's) compile once;
+@pytest.mark.parametrize("x64", [True, False])
+def test_small_batches_share_one_program_and_padding_changes_no_value(x64):
+    """Batches of up to `MIN_RUNS` runs (the race's and the judge's) compile once;
     a run's values do not depend on how many runs pad its batch (to the bit)."""
     space = GainSpace.default("adrc")
-    model = Model(substeps=2, x64=True)
+    model = Model(substeps=2, x64=x64)
     cases = (Case("tracking", 0.7), Case("tracking", 2.0), Case("varying-mass"))
     thetas = space.encode()[None] + 0.1 * np.random.default_rng(2).standard_normal((20, 3))
     first = [evaluate(space, thetas[:1], cases, model, duration=0.0731).iae[0]]
     before = compilations()
-    for n_sets in (4, 20):  # 12 and 60 runs: the batch of X64_MIN_RUNS again
+    for n_sets in (4, 20):  # 12 and 60 runs: the batch of MIN_RUNS again
         first.append(evaluate(space, thetas[:n_sets], cases, model, duration=0.0731).iae[0])
-    assert 3 * 20 <= X64_MIN_RUNS and compilations() == before
+    assert 3 * 20 <= MIN_RUNS and compilations() == before
     assert len({f.tobytes() for f in first}) == 1
 
 

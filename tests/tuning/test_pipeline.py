@@ -1,5 +1,5 @@
 """The pipeline (`tuning.pipeline`): stages driven by one loop, run accounting, random
-streams, the continuation of a boundary-layer target."""
+streams, the continuation of a boundary-layer target and PID+DOB's start from PID."""
 
 import json
 
@@ -8,7 +8,13 @@ import pytest
 from conftest import PER_SET, quiet, tiny
 
 from flexarm_jax.tuning import PIPELINE, Run, TuneState, finish, run_stages, stream, tune
-from flexarm_jax.tuning.pipeline import CONTINUATION, STREAMS, continues_from
+from flexarm_jax.tuning.pipeline import (
+    CONTINUATION,
+    STARTS_FROM,
+    STREAMS,
+    continuation,
+    continues_from,
+)
 
 
 def test_streams_are_independent_and_drawn_from_the_one_seed():
@@ -72,6 +78,26 @@ def test_the_boundary_layer_target_continues_the_exact_sign_pipeline(continued):
         assert near < 0.1  # the refine's steps are small (radius 0.02, then at most 1.5x)
     assert set(bl["gains"]) == set(config.gains["sm-adrc-bl"].names)
     assert bl["curve"][0]["label"].startswith("sm-adrc: ")
+
+
+def test_pid_dob_starts_from_the_pid_pipeline_with_a_slow_dob():
+    """pid-dob continues pid: pid's 2 best judged gain sets x 4 DOB bandwidths wq, scored in
+    full (here without a search and a refine, so the pick is one of them as lifted)."""
+    config = tiny(targets=["pid", "pid-dob"], search={"runs": 0}, refine={"steps": 0})
+    assert continuation(config, "pid-dob") == ("pid", "wq", (0.1, 0.2, 0.4, 0.8), STARTS_FROM)
+    assert continues_from(config, "pid-dob-df") is None and continuation(config, "pid") is None
+    pid = tune(config, "pid", seed=0, log=quiet)
+    dob = tune(config, "pid-dob", seed=0, log=quiet, source=pid)
+    assert dob["continued_from"] == "pid"
+    runs = dob["budget"]["runs"]
+    assert runs["lift"] == 2 * 4 * PER_SET
+    assert {k: v for k, v in runs.items() if k.startswith("pid ")} == {
+        f"pid {k}": v for k, v in pid["budget"]["runs"].items()
+    }
+    pool = sorted(pid["pool"], key=lambda j: j["score"])[:2]
+    lifted = [{**j["gains"], "wq": wq} for j in pool for wq in (0.1, 0.2, 0.4, 0.8)]
+    for j in dob["pool"]:
+        assert any(all(np.isclose(j["gains"][k], g[k]) for k in g) for g in lifted), j["gains"]
 
 
 def test_a_stopped_run_resumes_from_its_state_to_the_same_result(continued):

@@ -4,6 +4,7 @@ final check in the judge's model, and the pipeline tuning under them."""
 import numpy as np
 import pytest
 from conftest import SHORT, quiet, tiny
+from helpers import compilations
 
 from flexarm_jax.tuning import Budget, Case, GainSpace, Model, config_from_dict, evaluate, tune
 from flexarm_jax.tuning.config import ConfigError, requirements_at_level
@@ -41,10 +42,11 @@ def test_the_default_cases_in_race_order_with_the_safety_in_their_ratios():
     assert [(r.item, r.value) for r in margin] == stated
     assert all(r.limit == pytest.approx(1 / 1.1) for r in margin)
     case = requirement_cases(req)[0].apply(BENCH[0])
-    assert (
-        case.realism == (("loop_delay", 2),) and case.realism_label == "loop delay 2 samples at u"
-    )
-    assert requirement_cases(req)[1].apply(BENCH[0]).realism == (("stiffness_scale", 0.9),)
+    sizes = (("max_delay", 1), ("max_loop_delay", 2))
+    assert case.realism == (("loop_delay", 2), *sizes)
+    assert case.realism_label == "loop delay 2 samples at u"
+    stiffer = requirement_cases(req)[1].apply(BENCH[0]).realism
+    assert stiffer == (*sizes, ("stiffness_scale", 0.9))
 
 
 def test_the_ladder_of_requirement_levels():
@@ -122,6 +124,26 @@ def test_the_constrained_score_equals_each_case_run_on_its_own():
         else:
             assert got[i] == pytest.approx(max(n_iae[0], j_iae[0]), rel=1e-6)
     assert got[0] < INFEASIBLE <= got[1]  # the slow set holds, the knife edge does not
+
+
+def test_the_requirement_cases_share_one_program_with_the_values_of_their_own_buffers():
+    """Every case's delay buffers are sized for the largest delays of the set: the cases
+    compile once, and each run equals the same case with buffers of its own size."""
+    config = config_from_dict({})
+    space, model = GainSpace.default("pid"), Model(substeps=1)
+    theta, kw = space.encode(SLOW)[None], {"metrics": METRICS, "duration": 1.5}
+    reqs = requirement_cases(config.requirements)
+    assert {r.buffers for r in reqs} == {(("max_delay", 1), ("max_loop_delay", 2))}
+    shared = [evaluate(space, theta, tuple(r.apply(c) for c in BENCH), model, **kw) for r in reqs]
+    before = compilations()
+    own = [
+        evaluate(space, theta, tuple(r._replace(buffers=()).apply(c) for c in BENCH), model, **kw)
+        for r in reqs
+    ]
+    assert compilations() - before == 3  # the buffers of their own: 3 programs, not 1
+    for a, b in zip(shared, own, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True) if x is not None)
+    assert not np.array_equal(shared[0].iae, shared[1].iae)  # the cases differ
 
 
 def test_gain_error_patterns_are_every_sign_of_every_free_gain():

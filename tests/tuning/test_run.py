@@ -135,7 +135,8 @@ def test_results_and_checkpoints_of_other_code_or_settings_are_not_reused(tmp_pa
 
 def test_a_targets_result_depends_only_on_the_settings_it_reads():
     """[continuation] counts for a boundary-layer target only; of [gains] only the target's
-    own and, for a boundary-layer target, its exact-sign target's."""
+    own and those of the target it continues (a boundary-layer target's exact-sign target,
+    PID+DOB's PID)."""
     base = config_from_dict({})
     other = config_from_dict(
         {"continuation": {"eps": [1e-3]}, "gains": {"pid": {"initial": {"kp": 2.0}}}}
@@ -143,13 +144,15 @@ def test_a_targets_result_depends_only_on_the_settings_it_reads():
     saved = base.to_dict()
     for target, same in [
         ("pid", False),
-        ("pid-dob", True),
+        ("pid-dob", False),
+        ("adrc", True),
         ("sm-adrc", True),
         ("sm-adrc-bl", False),
     ]:
         assert same_settings(saved, other, target=target) is same, target
     assert not same_settings(saved, other)  # without a target every setting counts
     assert set(settings_of(saved, "sm-adrc-bl")["gains"]) == {"sm-adrc", "sm-adrc-bl"}
+    assert set(settings_of(saved, "pid-dob")["gains"]) == {"pid", "pid-dob"}
     assert "continuation" not in settings_of(saved, "adrc")
 
 
