@@ -32,28 +32,3 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(host.CACHE_MAX_BYTES
 jax.devices()
 
 sys.path.insert(0, os.path.dirname(__file__))
-
-# `make test` runs the files on two workers, each file on one (`--dist loadfile`), in the order
-# collected (`--no-loadscope-reorder`): the slowest files first (measured with
-# `pytest --durations=0`), so that no long file starts last and runs on alone.
-SLOWEST_FIRST = (
-    "test_notebooks.py",
-    "test_run.py",
-    "test_requirements.py",
-    "test_simulate.py",
-    "test_realism.py",
-    "test_modal_realism.py",
-    "test_grad.py",
-    "test_host.py",
-    "test_stress.py",
-    "test_sharding.py",
-    "test_reproduce.py",
-)
-
-
-def pytest_collection_modifyitems(items):
-    def rank(item):
-        name = item.path.name
-        return SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST)
-
-    items.sort(key=rank)  # stable: the others keep their order
