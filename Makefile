@@ -5,6 +5,12 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEV_STAMP := $(VENV)/.installed-dev
 
+# Python caches each module it compiles (.pyc, under .venv): an environment that turns this
+# off (PYTHONDONTWRITEBYTECODE) makes every process the tests and the tuner start compile
+# JAX's modules again (measured on the 2-core VM: 3.3 s per start without the cache, 1.2 s
+# with it).
+export PYTHONDONTWRITEBYTECODE :=
+
 .PHONY: venv test lint format tune tune-compare tune-pareto tune-optimum tune-grid tune-rig reproduce bench clean
 
 # The package and its runtime dependencies (what `make tune` needs); the test and dev tools on
