@@ -74,15 +74,15 @@ def result_name(target: str) -> str:
     return f"tuned_{target}.json"
 
 
-def in_dependency_order(config, targets) -> list[str]:
+def in_dependency_order(targets) -> list[str]:
     """``targets`` with those another of them `continues_from` first and each one that
     continues another of them last (it reuses their finished results, and the others run
     beside the longest chains); otherwise in the given order."""
     names = frozenset(targets)
-    sources = {continues_from(config, t) for t in targets}
+    sources = {continues_from(t) for t in targets}
 
     def rank(t):
-        return 0 if t in sources else 2 if continues_from(config, t) in names else 1
+        return 0 if t in sources else 2 if continues_from(t) in names else 1
 
     return sorted(targets, key=rank)
 
@@ -116,7 +116,7 @@ def settings_of(settings: dict, target: str) -> dict:
     boundary_layer = split_target(target)[1]
     out = {k: v for k, v in settings.items() if boundary_layer or k != "continuation"}
     if isinstance(settings.get("gains"), dict):
-        own = (target, continues_from(None, target))
+        own = (target, continues_from(target))
         out["gains"] = {t: g for t, g in settings["gains"].items() if t in own}
     return out
 
@@ -194,7 +194,7 @@ def tune_target(
             raise TuningInterrupted(f"stopped; checkpoint {path}")
 
     log(f"[{target}] gradient pipeline: {', '.join(config.gains[target].free)} free")
-    source = continues_from(config, target)
+    source = continues_from(target)
     given = finished_result(config, out_dir, source) if source else None
     if given is not None:
         log(f"[{target}] continues {source}'s finished pipeline ({result_name(source)})")
@@ -237,7 +237,7 @@ def run_tuning(
             if resume:
                 _load_checkpoint(config, out_dir, target)  # a bad one fails here, before work
             todo.append(target)
-    todo = in_dependency_order(config, todo)
+    todo = in_dependency_order(todo)
     if jobs > 1 and len(todo) > 1:
         _run_processes(config, out_dir, todo, resume, should_stop, jobs, mesh_size(mesh), log)
         for target in todo:
@@ -342,7 +342,7 @@ def _run_processes(config, out_dir, targets, resume, should_stop, jobs, mesh_dev
 
         def startable():  # the first pending target not waiting for another's pipeline
             waits = set(pending) | set(running)
-            return next((t for t in pending if continues_from(config, t) not in waits), None)
+            return next((t for t in pending if continues_from(t) not in waits), None)
 
         while running or (pending and not (stop() or failed)):
             while pending and len(running) < jobs and not (stop() or failed) and startable():

@@ -248,7 +248,7 @@ def refine_stage(run: Run, state: TuneState, rng) -> TuneState:
     return state
 
 
-def continues_from(config, target: str) -> str | None:
+def continues_from(target: str) -> str | None:
     """The target whose pipeline ``target`` continues (`continuation`), or None."""
     name, boundary_layer = split_target(target)
     start = tuning_spec(name).starts_from
@@ -260,7 +260,7 @@ def continuation(config, target: str):
     pipeline, else None: a boundary-layer target lifts its exact-sign target's pool with every
     ``[continuation] eps`` and refines (`CONTINUATION`); a controller whose `TuningSpec`
     ``starts_from`` another (PID+DOB from PID) lifts with its values, searches and refines."""
-    source = continues_from(config, target)
+    source = continues_from(target)
     if source is None:
         return None
     if split_target(target)[1]:
@@ -271,7 +271,7 @@ def continuation(config, target: str):
 def source_stage(run: Run, state: TuneState, rng) -> TuneState:
     """The source target's result (given, or its whole pipeline run here, nested in this
     state); its runs, curve and wall time become this run's."""
-    source, result = continues_from(run.config, run.target), run.source
+    source, result = continues_from(run.target), run.source
     if result is None:
         run.log(f"[{run.target}] first the {source} pipeline (its runs count here)")
 

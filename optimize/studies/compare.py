@@ -97,8 +97,8 @@ def run_compare(config, out_dir: str, seeds, *, mesh=None, log=print) -> dict:
     os.makedirs(out_dir, exist_ok=True)
     made_by, study = provenance(), study_sources()  # the code as it is now, before any work
     grads: dict = {}
-    for target in in_dependency_order(config, config.targets):
-        source = continues_from(config, target)
+    for target in in_dependency_order(config.targets):
+        source = continues_from(target)
         for seed in seeds:
             grad = None
             for method in METHODS:

@@ -57,8 +57,8 @@ def test_the_boundary_layer_target_continues_the_exact_sign_pipeline(continued):
     """sm-adrc-bl's runs are sm-adrc's (stage by stage) plus the lift (the exact pipeline's 2
     best judged gain sets x 2 eps, margin-scored in full), the refine and its own final pick."""
     config, exact, bl = continued
-    assert continues_from(config, "sm-adrc-bl") == "sm-adrc"
-    assert continues_from(config, "sm-adrc") is None
+    assert continues_from("sm-adrc-bl") == "sm-adrc"
+    assert continues_from("sm-adrc") is None
     assert bl["continued_from"] == "sm-adrc" and exact["continued_from"] is None
     runs = bl["budget"]["runs"]
     for stage, n in exact["budget"]["runs"].items():
@@ -85,7 +85,7 @@ def test_pid_dob_starts_from_the_pid_pipeline_with_a_slow_dob():
     full (here without a search and a refine, so the pick is one of them as lifted)."""
     config = tiny(targets=["pid", "pid-dob"], search={"runs": 0}, refine={"steps": 0})
     assert continuation(config, "pid-dob") == ("pid", "wq", (0.1, 0.2, 0.4, 0.8), STARTS_FROM)
-    assert continues_from(config, "pid-dob-df") is None and continuation(config, "pid") is None
+    assert continues_from("pid-dob-df") is None and continuation(config, "pid") is None
     pid = tune(config, "pid", seed=0, log=quiet)
     dob = tune(config, "pid-dob", seed=0, log=quiet, source=pid)
     assert dob["continued_from"] == "pid"
