@@ -28,7 +28,8 @@
 # plants_batched=True)`). The full stress test of the paper and tuned gains on the robust
 # benchmark is `flexarm stress`; its table and figure are in `docs/realism.md`.
 #
-# **FAST mode** (`FLEXARM_FAST=1`, what `make test` sets): 3 s runs and coarser grids.
+# **FAST mode** (`FLEXARM_FAST=1`, what `make test` sets): 3 s runs, coarser grids and two
+# controllers in the sweeps.
 
 # %%
 import os
@@ -82,9 +83,10 @@ def sweep(name, effect, values):
     return iae, div
 
 
+SWEPT = ["pid-dob", "sm-adrc"] if FAST else NAMES  # FAST: two of the four controllers
 fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
 for ax, (effect, values) in zip(axes, SWEEPS.items(), strict=True):
-    for name in NAMES:
+    for name in SWEPT:
         iae, div = sweep(name, effect, values)
         ax.plot(values, iae, "o-", ms=3, color=COLORS[name], label=LABELS[name])
         ax.plot(values[div], iae[div], "kx", ms=8)

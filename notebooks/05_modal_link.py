@@ -24,7 +24,7 @@
 # article's link and on the modal link.
 #
 # **FAST mode** (`FLEXARM_FAST=1`, what `make test` sets): 3 s runs, 5 substeps, fewer points,
-# no one-mode runs.
+# no one-mode runs, two of the four controllers in the comparison of the links.
 
 # %%
 import os
@@ -163,7 +163,7 @@ def tuned_dir():
     return None
 
 
-GAIN_SETS = load_gain_sets(NAMES, tuned_dir())
+GAIN_SETS = load_gain_sets(["pid-dob", "sm-adrc"] if FAST else NAMES, tuned_dir())
 print("gain sets:", ", ".join(f"{g.controller} {g.label}" for g in GAIN_SETS))
 PLANTS = {"article": fj.PAPER_PLANT, "modal, 1 mode": ModalLink(modes=1)}
 PLANTS["modal, 2 modes"] = ModalLink(modes=2)
