@@ -251,8 +251,8 @@ def refine_stage(run: Run, state: TuneState, rng) -> TuneState:
 def continues_from(target: str) -> str | None:
     """The target whose pipeline ``target`` continues (`continuation`), or None."""
     name, boundary_layer = split_target(target)
-    start = tuning_spec(name).starts_from
-    return name if boundary_layer else start[0] if start and target == name else None
+    start = tuning_spec(target).starts_from  # by target: an option target (pid-dob-df) has none
+    return name if boundary_layer else (start[0] if start else None)
 
 
 def continuation(config, target: str):
